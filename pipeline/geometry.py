@@ -1,0 +1,54 @@
+"""Rigid transforms and projection, in pycolmap's conventions.
+
+Transforms are named by what they map: `cam_from_world` takes world points into the camera
+frame (x_cam = R @ x_world + t). Pixel coordinates follow COLMAP: the centre of the top-left
+pixel is (0.5, 0.5).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+
+
+def project_to_so3(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (SVD), so matrices orthonormal only to ~1e-6 behave exactly."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of a rotation matrix in degrees, via atan2 (accurate for tiny angles, unlike acos)."""
+    R = project_to_so3(R)
+    axis_sin = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+    cos = (np.trace(R) - 1) / 2
+    return float(np.degrees(np.arctan2(axis_sin, cos)))
+
+
+def rigid(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
+    """A pycolmap.Rigid3d from a rotation matrix (projected to SO(3)) and translation."""
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(project_to_so3(R)), np.asarray(t, dtype=np.float64))
+
+
+def camera_center(cam_from_world: pycolmap.Rigid3d) -> np.ndarray:
+    """Camera centre in world coordinates, `[3]`."""
+    R = cam_from_world.rotation.matrix()
+    return -R.T @ cam_from_world.translation
+
+
+def to_camera(cam_from_world: pycolmap.Rigid3d, points_world: np.ndarray) -> np.ndarray:
+    """`[N x 3]` world points into the camera frame."""
+    R = cam_from_world.rotation.matrix()
+    return np.asarray(points_world, dtype=np.float64) @ R.T + cam_from_world.translation
+
+
+def project(camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, points_world: np.ndarray):
+    """Project `[N x 3]` world points. Returns (pixels `[N x 2]`, depth `[N]`); pixels of points
+    behind the camera are NaN."""
+    pc = to_camera(cam_from_world, points_world)
+    depth = pc[:, 2]
+    pix = np.full((len(pc), 2), np.nan)
+    front = depth > 1e-9
+    if front.any():
+        pix[front] = camera.img_from_cam(pc[front])
+    return pix, depth
