@@ -12,6 +12,9 @@ from ..pipeline.errors import FuseLocError
 
 # Modules (relative to fuseloc) that contribute subcommands, in help order.
 COMMAND_MODULES = [
+    "jobs.map_cli",
+    "jobs.evaluate_cli",
+    "jobs.dataset_cli",
 ]
 
 

@@ -43,3 +43,7 @@ class MissingDependencyError(FuseLocError, ImportError):
 
 class ShapeError(FuseLocError, ValueError):
     """An array has the wrong shape, dtype or dimension."""
+
+
+class ConfigError(FuseLocError, ValueError):
+    """A configuration value is out of its valid range (e.g. a negative threshold)."""

@@ -1,0 +1,113 @@
+"""`fuseloc evaluate RESULTS GROUND_TRUTH`: score benchmark-format pose results.
+
+Prints the table (medians in cm / deg, recall at each threshold), and writes into the output
+folder (default: the folder of RESULTS) `summary.json` (see `Evaluation.to_dict`, plus the
+inputs and the plot paths), `error_cdf.png` and `query_map.png`.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+SUMMARY_NAME = "summary.json"
+CDF_NAME = "error_cdf.png"
+QUERY_MAP_NAME = "query_map.png"
+
+
+def merge_thresholds(extra: Sequence[Sequence[float]] | None,
+                     base: Sequence[tuple[float, float]] | None = None) -> tuple[tuple[float, float], ...]:
+    """`base` (default: the benchmark's DEFAULT_THRESHOLDS) plus the user's thresholds,
+    duplicates dropped, ordered by metres then degrees."""
+    if base is None:
+        from ..pipeline.evaluation import DEFAULT_THRESHOLDS as base
+    return tuple(sorted({(float(t), float(r)) for t, r in [*base, *(extra or [])]}))
+
+
+def _write_json(obj, path: Path) -> Path:
+    from ..storage.records import atomic_output
+
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return path
+
+
+def evaluate_files(
+    results_path: str | Path,
+    gt_path: str | Path,
+    out_dir: str | Path | None = None,
+    records_path: str | Path | None = None,
+    thresholds: Sequence[tuple[float, float]] | None = None,
+    model_path: str | Path | None = None,
+    label: str | None = None,
+    plots: bool = True,
+) -> Path:
+    """Score a benchmark-format results file (`name qw qx qy qz tx ty tz`) against a
+    ground-truth pose file of the same format. Queries in the ground truth but not in the
+    results are failures. `records_path`: per-query Parquet records (`storage.records`) for
+    matches, inliers and timings. `model_path`: COLMAP model drawn under the query map.
+    `thresholds`: (metres, degrees) pairs, default the benchmark's DEFAULT_THRESHOLDS.
+    Returns the path of summary.json."""
+    from ..pipeline.evaluation import DEFAULT_THRESHOLDS, evaluate
+    from ..storage.colmap import read_model
+    from ..storage.poses import read_poses
+    from ..storage.records import read_records
+
+    results_path, gt_path = Path(results_path), Path(gt_path)
+    out = Path(out_dir) if out_dir is not None else results_path.parent
+    estimates = read_poses(results_path)
+    ground_truth = read_poses(gt_path)
+    records = read_records(records_path) if records_path is not None else None
+    model = read_model(model_path) if plots and model_path is not None else None  # fail before any output
+    evaluation = evaluate(estimates, ground_truth, thresholds or DEFAULT_THRESHOLDS, records=records)
+    label = label or results_path.stem
+    out.mkdir(parents=True, exist_ok=True)
+    print(evaluation.format_table(label))
+
+    plot_paths = {}
+    if plots:
+        from ..pipeline import viz
+
+        plot_paths["error_cdf"] = str(viz.plot_error_cdf({label: evaluation}, out / CDF_NAME))
+        plot_paths["query_map"] = str(viz.plot_query_map(evaluation, ground_truth, out / QUERY_MAP_NAME, model=model))
+    summary = {
+        "label": label,
+        "results": str(results_path),
+        "ground_truth": str(gt_path),
+        "records": None if records_path is None else str(records_path),
+        "model": None if model_path is None else str(model_path),
+        "plots": plot_paths,
+        **evaluation.to_dict(),
+    }
+    path = _write_json(summary, out / SUMMARY_NAME)
+    logger.info("wrote %s", path)
+    return path
+
+
+def _handler(args) -> int:
+    evaluate_files(
+        args.results, args.ground_truth, out_dir=args.out, records_path=args.records,
+        thresholds=merge_thresholds(args.threshold), model_path=args.model, label=args.label,
+        plots=not args.no_plots,
+    )
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="score pose results against ground truth (recall, medians, plots)",
+        description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+    p.add_argument("results", type=Path, metavar="RESULTS", help="results: name qw qx qy qz tx ty tz per line")
+    p.add_argument("ground_truth", type=Path, metavar="GROUND_TRUTH", help="ground-truth poses, same format")
+    p.add_argument("--records", type=Path, help="per-query records (Parquet) for matches, inliers and timings")
+    p.add_argument("--threshold", nargs=2, type=float, action="append", metavar=("T_M", "R_DEG"),
+                   help="extra recall threshold in metres and degrees, added to the benchmark's "
+                        "(0.25 m, 2°), (0.5 m, 5°), (5 m, 10°); repeatable")
+    p.add_argument("--model", type=Path, help="COLMAP model of the map, drawn under the query map")
+    p.add_argument("--label", help="method name in the table and plots (default: RESULTS file stem)")
+    p.add_argument("--out", type=Path, help="output folder (default: the folder of RESULTS)")
+    p.add_argument("--no-plots", action="store_true", help="write summary.json only")
+    p.set_defaults(func=_handler)

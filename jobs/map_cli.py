@@ -1,0 +1,114 @@
+"""`fuseloc map triangulate|attach MANIFEST ...`: the geometry of a map.
+
+    fuseloc map triangulate data/fountain/dataset.json --feature aliked-n16 --matcher mnn --out maps/
+    fuseloc map attach data/cambridge/KingsCollege/dataset.json --feature sift --radius 5 --out maps/
+
+`triangulate` builds 3D points for the manifest's model of known poses; `attach` re-expresses
+the manifest's shipped SfM model with our features. Both print the model's statistics and the
+path of the model folder they wrote (its points2D index the stored keypoints).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+logger = logging.getLogger(__name__)
+
+
+def _add_feature_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
+    p.add_argument("--feature", default="aliked-n16", help="local feature preset (default: aliked-n16)")
+    p.add_argument("--max-keypoints", type=int, default=None, help="keypoint budget (default: the preset's)")
+    p.add_argument("--resize-max", type=int, default=1024,
+                   help="longest image side for detection; 0 = full size (default: 1024)")
+    p.add_argument("--out", required=True, help="output folder; the run goes to a provenance-named subfolder")
+    p.add_argument("--feature-dir", default=None,
+                   help="shared features folder to reuse (default: the run's features/ subfolder)")
+
+
+def _feature_config(args):
+    from ..pipeline.errors import ConfigError
+    from ..pipeline.features.registry import default_config
+
+    if args.resize_max is not None and args.resize_max < 0:
+        raise ConfigError(f"--resize-max must be >= 0, got {args.resize_max}")
+    overrides = {"resize_max": args.resize_max or None}
+    if args.max_keypoints is not None:
+        if args.max_keypoints < 1:
+            raise ConfigError(f"--max-keypoints must be >= 1, got {args.max_keypoints}")
+        overrides["max_keypoints"] = args.max_keypoints
+    return default_config(args.feature, **overrides)
+
+
+def _manifest(path):
+    from ..storage.manifest import load_manifest
+
+    return load_manifest(path).check().resolve()
+
+
+def _report(model_path) -> None:
+    from ..storage.colmap import model_stats, read_model
+
+    stats = model_stats(read_model(model_path))
+    print(json.dumps(stats, indent=2))
+    print(model_path)
+
+
+def _triangulate(args) -> int:
+    from ..pipeline.matchers import MatcherConfig
+    from ..pipeline.triangulation import TriangulationConfig, triangulate_map
+
+    manifest = _manifest(args.manifest)
+    feature = _feature_config(args)
+    matcher = MatcherConfig(name=args.matcher, ratio=args.ratio if args.ratio > 0 else None)
+    config = TriangulationConfig(
+        max_epipolar_error=args.max_epipolar_error,
+        min_tri_angle_deg=args.min_tri_angle,
+        filter_max_reproj_error=args.max_reproj_error,
+        ignore_two_view_tracks=not args.two_view_tracks,
+        final_max_reproj_error=args.final_max_reproj_error,
+    )
+    model = triangulate_map(manifest.images, manifest.model, feature, matcher, args.out, pairs=args.pairs,
+                            config=config, feature_dir=args.feature_dir)
+    _report(model)
+    return 0
+
+
+def _attach(args) -> int:
+    from ..pipeline.sfm_attach import attach_features_to_model
+
+    manifest = _manifest(args.manifest)
+    model = attach_features_to_model(manifest.images, manifest.model, _feature_config(args), args.out,
+                                     radius_px=args.radius, min_track_length=args.min_track_length,
+                                     feature_dir=args.feature_dir)
+    _report(model)
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("map", help="map geometry: triangulate known poses, attach features to SfM")
+    sub = parser.add_subparsers(dest="map_command", metavar="ACTION", required=True)
+
+    tri = sub.add_parser("triangulate", help="triangulate 3D points for a model of known poses",
+                         description="Extract features, match covisible pairs, verify matches against the "
+                                     "known poses and triangulate with COLMAP (poses fixed). Pixel thresholds "
+                                     "are at the detection resolution (--resize-max).")
+    _add_feature_args(tri)
+    tri.add_argument("--matcher", default="mnn", help="mnn or lightglue (default: mnn)")
+    tri.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio for mnn; 0 = off (default: 0.8)")
+    tri.add_argument("--pairs", default=None, help="hloc pair file (default: pairs from pose covisibility)")
+    tri.add_argument("--max-epipolar-error", type=float, default=4.0, help="Sampson inlier threshold, px (default: 4)")
+    tri.add_argument("--max-reproj-error", type=float, default=4.0, help="COLMAP filter threshold, px (default: 4)")
+    tri.add_argument("--min-tri-angle", type=float, default=1.5, help="degrees (default: 1.5)")
+    tri.add_argument("--two-view-tracks", action="store_true", help="also create points seen in two images only")
+    tri.add_argument("--final-max-reproj-error", type=float, default=None, help="extra final filter, px (default: off)")
+    tri.set_defaults(func=_triangulate)
+
+    att = sub.add_parser("attach", help="attach our features to the manifest's shipped SfM model",
+                         description="Detect features on each registered image and move every SfM "
+                                     "observation to the nearest keypoint within --radius (original pixels).")
+    _add_feature_args(att)
+    att.add_argument("--radius", type=float, default=5.0, help="attach radius, original px (default: 5)")
+    att.add_argument("--min-track-length", type=int, default=2, help="drop points with fewer observations (default: 2)")
+    att.set_defaults(func=_attach)

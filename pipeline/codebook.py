@@ -1,0 +1,381 @@
+"""The in-memory reference codebook builder (FUSELOC, paper Eq. 1-2).
+
+Each 3D point i of an SfM model gets the mean of its fused appearance descriptors
+`d_ij = lambda * local_ij + (1 - lambda) * trunc(global_j)` over its track. This module is the
+ground truth for the distributed (Ray/Zarr) builder: it keeps everything in memory and is meant
+to be obviously right, not fast. `iter_fused_observations` is the part both builders share.
+
+    >>> codebook = build_codebook_from(reconstruction, feature_store, globals_by_name,
+    ...                                FusionConfig(lambda_=0.5))             # doctest: +SKIP
+    >>> fused_query = codebook.fuser()(query_local, query_global)            # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from .errors import FuseLocError, ShapeError
+from .features.base import LocalFeatures
+from .fusion import FusionConfig, Fuser, Truncation, make_truncation
+from .shapes import check_finite, check_shape
+
+logger = logging.getLogger(__name__)
+
+CODEBOOK_FORMAT = "fuseloc-codebook"
+CODEBOOK_VERSION = 1
+
+
+class CodebookError(FuseLocError, ValueError):
+    """The inputs cannot make a codebook: empty map, points without observations, features or
+    global descriptors that do not belong to the model."""
+
+
+class FeatureSource(Protocol):
+    """Local features by database image name (e.g. `storage.feature_store.FeatureStore`)."""
+
+    def get(self, name: str) -> LocalFeatures: ...
+
+
+@dataclass
+class Codebook:
+    """One fused descriptor and one 3D point per map point, plus what the query side needs.
+
+    point_ids: `[P]` int64 pycolmap point3D ids, increasing.
+    xyz: `[P x 3]` float64 world coordinates (pycolmap's precision).
+    descriptors: `[P x D]` float16, `sums / counts` computed in float32 then rounded.
+    sums: `[P x D]` float32 per-point sums of fused descriptors; counts: `[P]` int32 number of
+        observations (track length), so means can be updated incrementally.
+    db_image_names: `[M]` str, database images in pycolmap image-id order.
+    db_global: `[M x G]` float32 untruncated database global descriptors (heavy variant), kept
+        in float32 so the query side fuses exactly what the builder fused.
+    truncation_state: `Truncation.state()` (plain arrays).
+    global_state: the global descriptor's fitted model (e.g. a VLAD vocabulary), plain arrays.
+    meta: JSON-able: format/version, `fusion` (FusionConfig.to_dict()), `truncation`,
+        `local_features` and `global_descriptor` (name/tag/config), `num_observations`.
+    """
+
+    point_ids: np.ndarray
+    xyz: np.ndarray
+    descriptors: np.ndarray
+    sums: np.ndarray
+    counts: np.ndarray
+    db_image_names: np.ndarray
+    db_global: np.ndarray
+    truncation_state: dict[str, np.ndarray] = field(default_factory=dict)
+    global_state: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> "Codebook":
+        """Shapes and dtypes agree with each other (ShapeError otherwise)."""
+        p = len(self.point_ids)
+        check_shape("point_ids", self.point_ids, (p,))
+        check_shape("xyz", self.xyz, (p, 3))
+        check_shape("descriptors", self.descriptors, (p, None))
+        check_shape("sums", self.sums, self.descriptors.shape)
+        check_shape("counts", self.counts, (p,))
+        m = len(self.db_image_names)
+        check_shape("db_image_names", self.db_image_names, (m,))
+        check_shape("db_global", self.db_global, (m, None))
+        for name, arr, dtype in [("point_ids", self.point_ids, np.int64), ("xyz", self.xyz, np.float64),
+                                 ("descriptors", self.descriptors, np.float16), ("sums", self.sums, np.float32),
+                                 ("counts", self.counts, np.int32), ("db_global", self.db_global, np.float32)]:
+            if arr.dtype != dtype:
+                raise ShapeError(f"codebook {name}: expected {np.dtype(dtype)}, got {arr.dtype}")
+        if self.db_image_names.dtype.kind != "U":
+            raise ShapeError(f"codebook db_image_names: expected str, got {self.db_image_names.dtype}")
+        return self
+
+    @property
+    def num_points(self) -> int:
+        return len(self.point_ids)
+
+    @property
+    def dim(self) -> int:
+        return self.descriptors.shape[1]
+
+    @property
+    def fusion_config(self) -> FusionConfig:
+        return FusionConfig.from_dict(self.meta["fusion"])
+
+    def truncation(self) -> Truncation:
+        return Truncation.from_state(self.truncation_state)
+
+    def fuser(self) -> Fuser:
+        """The exact transform the map was built with, for the query side."""
+        return Fuser(self.fusion_config, self.truncation())
+
+    def mean_descriptors(self) -> np.ndarray:
+        """`[P x D]` float32 means from the sums (the unrounded codebook)."""
+        return self.sums / self.counts[:, None].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- observations
+
+
+@dataclass
+class ObservationBlock:
+    """Fused observations: row k is point `point_ids[k]` seen in image `image_ids[k]`.
+
+    point_ids `[B]` int64, image_ids `[B]` int64 (pycolmap ids), descriptors `[B x D]` float32.
+    """
+
+    point_ids: np.ndarray
+    image_ids: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.point_ids)
+
+
+@dataclass
+class ImageObservations:
+    """What one database image observes: point3D ids `[K]` int64, point2D indices `[K]` int64
+    (rows of the image's local features) and the model's 2D positions `[K x 2]` float64."""
+
+    point_ids: np.ndarray
+    point2D_idxs: np.ndarray
+    xy: np.ndarray
+
+
+def observations_by_image(reconstruction) -> dict[int, ImageObservations]:
+    """image_id -> its observations, in image-id order (images observing nothing are left out).
+
+    Read per image (pycolmap keeps tracks and images' 2D points consistent), which is ~2x faster
+    than walking every track element. Raises CodebookError for an empty map or a point without
+    observations.
+    """
+    if reconstruction.num_points3D() == 0:
+        raise CodebookError("the reconstruction has no 3D points: nothing to build a codebook from")
+    per_image = {}
+    for image_id in sorted(reconstruction.images.keys()):
+        image = reconstruction.image(image_id)
+        idxs = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
+        if len(idxs):
+            points2D = image.get_observation_points2D()  # same order as the indices
+            per_image[image_id] = ImageObservations(
+                point_ids=np.array([p.point3D_id for p in points2D], dtype=np.int64),
+                point2D_idxs=idxs,
+                xy=np.array([p.xy for p in points2D], dtype=np.float64).reshape(-1, 2),
+            )
+    observed = np.concatenate([o.point_ids for o in per_image.values()]) if per_image else np.zeros(0, np.int64)
+    lonely = np.setdiff1d(np.fromiter(reconstruction.point3D_ids(), dtype=np.int64), observed)
+    if len(lonely):
+        raise CodebookError(
+            f"3D point {lonely[0]} has no observations (empty track; {len(lonely)} such points)"
+        )
+    return per_image
+
+
+def _check_features(name: str, features: LocalFeatures, obs: ImageObservations, dim: int, tol: float | None):
+    """The features are the ones the model's tracks index (count, dimension, keypoint positions)."""
+    if features.dim != dim:
+        raise ShapeError(
+            f"image {name}: local descriptors have dimension {features.dim}, the truncation "
+            f"produces {dim} (all database images need the same local feature)"
+        )
+    idxs = obs.point2D_idxs
+    if idxs.max() >= len(features):
+        raise CodebookError(
+            f"image {name}: the model observes keypoint {idxs.max()} but the features have "
+            f"only {len(features)}: features and model do not match"
+        )
+    if tol is None:
+        return
+    err = np.abs(obs.xy - features.keypoints[idxs]).max(axis=1)
+    if err.max() > tol:
+        worst = int(err.argmax())
+        raise CodebookError(
+            f"image {name}: keypoint {idxs[worst]} is at {obs.xy[worst].round(2).tolist()} in the model "
+            f"but at {features.keypoints[idxs[worst]].round(2).tolist()} in the features (> {tol} px): "
+            "features and model do not match (or use another pixel convention)"
+        )
+
+
+def iter_fused_observations(
+    reconstruction,
+    features: FeatureSource | Mapping[str, LocalFeatures],
+    global_descs: Mapping[str, np.ndarray],
+    fuser: Fuser,
+    block_size: int = 65536,
+    keypoint_tolerance_px: float | None = 0.25,
+    progress: bool = False,
+    observations: dict[int, ImageObservations] | None = None,
+) -> Iterator[ObservationBlock]:
+    """Fused appearance descriptors of every observation, in blocks of at most `block_size` rows.
+
+    Images are visited in pycolmap image-id order and their features loaded once each; a block
+    may span images. features: name -> LocalFeatures (point2D_idx indexes its rows);
+    global_descs: name -> untruncated `[G]`. `keypoint_tolerance_px`: maximum disagreement
+    between the model's 2D points and the features' keypoints (None: do not check).
+    `observations`: `observations_by_image(reconstruction)` where the caller already has it.
+    """
+    if block_size < 1:
+        raise FuseLocError(f"block_size must be positive, got {block_size}")
+    if observations is None:
+        observations = observations_by_image(reconstruction)
+    buf: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    buffered = 0
+    for image_id, obs in tqdm(observations.items(), desc="fuse", unit="image", disable=not progress):
+        name = reconstruction.image(image_id).name
+        local = _features_of(features, name)
+        _check_features(name, local, obs, fuser.truncation.out_dim, keypoint_tolerance_px)
+        fused = fuser(local.descriptors[obs.point2D_idxs], _global_of(global_descs, name))
+        buf.append((obs.point_ids, np.full(len(obs.point_ids), image_id, np.int64), fused))
+        buffered += len(obs.point_ids)
+        while buffered >= block_size:
+            block, buf = _split_block(buf, block_size)
+            buffered -= block_size
+            yield block
+    if buffered:
+        yield _split_block(buf, buffered)[0]
+
+
+def _split_block(buf, n):
+    """First n rows of the buffered arrays as a block, and the rest as the new buffer."""
+    cat = [np.concatenate(parts) for parts in zip(*buf)]
+    block = ObservationBlock(*(a[:n] for a in cat))
+    rest = [tuple(a[n:] for a in cat)] if len(cat[0]) > n else []
+    return block, rest
+
+
+def _features_of(features, name: str) -> LocalFeatures:
+    local = features.get(name)  # a FeatureStore raises its own MissingFeaturesError; a dict gives None
+    if local is None:
+        raise CodebookError(f"no local features for database image {name}")
+    return local
+
+
+def _global_of(global_descs: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    if name not in global_descs:
+        raise CodebookError(f"no global descriptor for database image {name}")
+    g = np.asarray(global_descs[name], dtype=np.float32)
+    check_shape(f"global descriptor of {name}", g, (None,))
+    return check_finite(f"global descriptor of {name}", g)
+
+
+# ----------------------------------------------------------------------------- builder
+
+
+def build_codebook_from(
+    reconstruction,
+    features: FeatureSource | Mapping[str, LocalFeatures],
+    global_descs: Mapping[str, np.ndarray],
+    config: FusionConfig,
+    truncation: Truncation | None = None,
+    *,
+    local_meta: dict | None = None,
+    global_meta: dict | None = None,
+    global_state: dict[str, np.ndarray] | None = None,
+    block_size: int = 65536,
+    keypoint_tolerance_px: float | None = 0.25,
+    progress: bool = True,
+) -> Codebook:
+    """The codebook of a pycolmap Reconstruction (reference builder, all in memory).
+
+    features: database image name -> LocalFeatures (e.g. a FeatureStore); global_descs: name ->
+    `[G]` float32 for every image of the model. `truncation`: a ready (fitted) one, else made
+    from `config.truncation` for G -> D and, for pca, fitted on the model's database globals.
+    local_meta / global_meta: name, tag and config of the descriptors (stored in `meta` for the
+    query side); global_state: the global extractor's fitted arrays (VLAD vocabulary...).
+    """
+    observations = observations_by_image(reconstruction)  # empty map / empty tracks fail here, early
+    image_ids = sorted(reconstruction.images.keys())
+    names = [reconstruction.image(i).name for i in image_ids]
+    db_global = np.stack([_global_of(global_descs, n) for n in names]).astype(np.float32)
+    first = reconstruction.image(next(iter(observations)))
+    local_dim = _features_of(features, first.name).dim
+    G = db_global.shape[1]
+
+    if truncation is None:
+        truncation = make_truncation(config.truncation, G, local_dim)
+        truncation.fit(db_global)
+    elif truncation.in_dim != G or truncation.out_dim != local_dim:
+        raise ShapeError(
+            f"truncation {truncation.name!r} maps {truncation.in_dim} -> {truncation.out_dim}, but the "
+            f"global descriptors have {G} dimensions and the local descriptors {local_dim}"
+        )
+    fuser = Fuser(config, truncation)
+
+    point_ids = np.array(sorted(reconstruction.point3D_ids()), dtype=np.int64)
+    sums = np.zeros((len(point_ids), local_dim), np.float32)
+    counts = np.zeros(len(point_ids), np.int64)
+    for block in iter_fused_observations(reconstruction, features, global_descs, fuser, block_size,
+                                         keypoint_tolerance_px, progress, observations):
+        rows = np.searchsorted(point_ids, block.point_ids)
+        np.add.at(sums, rows, block.descriptors)
+        counts += np.bincount(rows, minlength=len(point_ids))
+    track_lengths = np.array([reconstruction.point3D(int(p)).track.length() for p in point_ids])
+    assert np.array_equal(counts, track_lengths), "every observation is visited exactly once"
+
+    means = sums / counts[:, None].astype(np.float32)
+    descriptors = means.astype(np.float16)
+    if not np.all(np.isfinite(descriptors)):
+        raise CodebookError("mean descriptors overflow float16 (are the local descriptors normalised?)")
+    xyz = np.array([reconstruction.point3D(int(p)).xyz for p in point_ids], dtype=np.float64).reshape(-1, 3)
+    meta = {
+        "format": CODEBOOK_FORMAT,
+        "version": CODEBOOK_VERSION,
+        "fusion": config.to_dict(),
+        "fusion_tag": config.tag,
+        "truncation": {"name": truncation.name, "in_dim": truncation.in_dim, "out_dim": truncation.out_dim},
+        "local_features": dict(local_meta or {}),
+        "global_descriptor": dict(global_meta or {}),
+        "num_observations": int(counts.sum()),
+    }
+    logger.info("codebook: %d points, %d observations, %d database images, D=%d, G=%d, %s",
+                len(point_ids), counts.sum(), len(names), local_dim, G, config.tag)
+    return Codebook(
+        point_ids=point_ids,
+        xyz=xyz,
+        descriptors=descriptors,
+        sums=sums,
+        counts=counts.astype(np.int32),
+        db_image_names=np.array(names, dtype=str),
+        db_global=db_global,
+        truncation_state=truncation.state(),
+        global_state={k: np.asarray(v) for k, v in (global_state or {}).items()},
+        meta=meta,
+    )
+
+
+def build_codebook(
+    model_path: str | Path,
+    feature_dir: str | Path,
+    global_descs_path: str | Path,
+    fusion_config: FusionConfig,
+    out_path: str | Path,
+    **kwargs,
+) -> Path:
+    """hloc-style stage: COLMAP model + feature store + global descriptors -> codebook `.npz`.
+
+    model_path: a COLMAP reconstruction folder (binary or text); feature_dir: a
+    `storage.feature_store.FeatureStore` folder (its name is recorded as the features' tag);
+    global_descs_path: an `.npz` read by `storage.codebook_file.read_global_descriptors`.
+    kwargs go to `build_codebook_from`.
+    Returns `out_path`.
+    """
+    from ..storage.codebook_file import read_global_descriptors, save_codebook
+    from ..storage.colmap import read_model
+    from ..storage.feature_store import FeatureStore
+
+    reconstruction = read_model(model_path)
+    store = FeatureStore(feature_dir)
+    globals_ = read_global_descriptors(global_descs_path)
+    if "local_meta" not in kwargs and reconstruction.num_images():
+        # The store's folder name is the features' provenance tag (FeatureConfig.tag).
+        first = reconstruction.image(min(reconstruction.images.keys())).name
+        feature = store.get(first).meta.get("feature", "") if first in store else ""
+        kwargs["local_meta"] = {"name": feature, "tag": Path(feature_dir).name}
+    kwargs.setdefault("global_meta", globals_.meta)
+    kwargs.setdefault("global_state", globals_.state)
+    codebook = build_codebook_from(reconstruction, store, globals_.as_dict(), fusion_config, **kwargs)
+    return save_codebook(codebook, out_path)

@@ -1,0 +1,146 @@
+"""Hierarchical localization (hloc's `localize_sfm`), the baseline FUSELOC is compared with.
+
+Per query: the top-k database images by global descriptor; 2D-2D matches of the query with each
+(mutual NN or LightGlue, any `pipeline.matchers` matcher); matched database keypoints lifted to
+3D through the map's observations (image_id, point2D_idx -> point3D_id); every resulting 2D-3D
+correspondence (a query keypoint may get several 3D points, one per database image, as in hloc)
+goes to the same RANSAC-PnP as the direct localizer (`pipeline.pose`). Returns the same
+LocalizationResult, so one harness runs every method.
+
+The database features must be the ones the map's observations index (point2D_idx = row of the
+stored keypoints), as the map builders write them.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+
+from .errors import ConfigError, ShapeError, UnknownNameError
+from .features.base import LocalFeatures
+from .global_features.retrieval import nearest_database_images
+from .localize import failure, pose_result
+from .pose import PoseConfig, estimate_pose
+from .results import LocalizationResult
+from .shapes import check_finite, check_shape
+
+logger = logging.getLogger(__name__)
+
+VARIANT = "hloc"
+
+
+@dataclass(frozen=True)
+class HierarchicalConfig:
+    """num_retrieved: database images matched per query (hloc uses 10-50)."""
+
+    num_retrieved: int = 10
+    pose: PoseConfig = field(default_factory=PoseConfig)
+
+    def __post_init__(self):
+        if self.num_retrieved < 1:
+            raise ConfigError(f"HierarchicalConfig.num_retrieved must be >= 1, got {self.num_retrieved}")
+
+
+class HierarchicalLocalizer:
+    """reconstruction: the map (pycolmap.Reconstruction); feature_store: `.get(name) ->
+    LocalFeatures` of the database images; db_global `[M x G]` with db_names `[M]` (images of
+    the reconstruction); matcher: `.match(f_query, f_db) -> [K x 2]`."""
+
+    def __init__(self, reconstruction: pycolmap.Reconstruction, feature_store, db_global: np.ndarray,
+                 db_names, local_extractor=None, global_extractor=None, matcher=None,
+                 config: HierarchicalConfig = HierarchicalConfig()):
+        db_global = check_finite("db_global", np.asarray(db_global, dtype=np.float32))
+        self.db_names = [str(n) for n in db_names]
+        check_shape("db_global", db_global, (len(self.db_names), None))
+        if not self.db_names:
+            raise ShapeError("db_global: no database images")
+        self.image_ids = []
+        for n in self.db_names:
+            image = reconstruction.find_image_with_name(n)
+            if image is None:
+                raise UnknownNameError("database image (not in the reconstruction)", n,
+                                       [im.name for im in reconstruction.images.values()][:20])
+            self.image_ids.append(image.image_id)
+        if matcher is None:
+            raise ConfigError("HierarchicalLocalizer needs a matcher (pipeline.matchers.get_matcher)")
+        self.reconstruction, self.feature_store, self.db_global = reconstruction, feature_store, db_global
+        self.local_extractor, self.global_extractor, self.matcher = local_extractor, global_extractor, matcher
+        self.config = config
+        self._point3D_ids: dict[int, np.ndarray] = {}
+
+    variant = VARIANT
+
+    def point3D_ids(self, image_id: int) -> np.ndarray:
+        """`[num_points2D]` int64: the 3D point each keypoint of a database image observes, -1 none."""
+        if image_id not in self._point3D_ids:
+            image = self.reconstruction.image(image_id)
+            ids = np.full(image.num_points2D(), -1, dtype=np.int64)
+            for idx, p in enumerate(image.points2D):
+                if p.has_point3D():
+                    ids[idx] = p.point3D_id
+            self._point3D_ids[image_id] = ids
+        return self._point3D_ids[image_id]
+
+    def localize(self, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
+        """Image `[H x W x 3]` uint8 RGB -> LocalizationResult (extraction timed too)."""
+        if self.local_extractor is None or self.global_extractor is None:
+            raise ConfigError("HierarchicalLocalizer.localize needs local and global extractors; "
+                              "use localize_features for precomputed descriptors")
+        t = time.perf_counter()
+        local = self.local_extractor.extract(image)
+        t_local = time.perf_counter() - t
+        t = time.perf_counter()
+        global_desc = self.global_extractor.extract(image, local)
+        t_global = time.perf_counter() - t
+        result = self.localize_features(local, global_desc, camera, name)
+        result.timings = {"extract": t_local, "global": t_global, **result.timings}
+        return result
+
+    def correspondences(self, local: LocalFeatures, retrieved: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(query keypoint rows `[K]`, point3D ids `[K]`) from matching the query to the
+        retrieved database images (indices into db_names)."""
+        rows, points = [], []
+        for j in retrieved:
+            name, image_id = self.db_names[j], self.image_ids[j]
+            db_features = self.feature_store.get(name)
+            ids = self.point3D_ids(image_id)
+            if len(db_features) != len(ids):
+                raise ShapeError(f"database image {name}: {len(db_features)} stored keypoints but the map "
+                                 f"has {len(ids)} 2D points: features and map do not belong together")
+            matches = np.asarray(self.matcher.match(local, db_features), dtype=np.int64).reshape(-1, 2)
+            lifted = ids[matches[:, 1]]
+            has_3d = lifted >= 0
+            rows.append(matches[has_3d, 0])
+            points.append(lifted[has_3d])
+        if not rows:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(rows), np.concatenate(points)
+
+    def localize_features(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
+                          name: str) -> LocalizationResult:
+        """Precomputed query features: LocalFeatures and the global descriptor `[G]`."""
+        timings = {}
+        check_finite(f"query {name} local descriptors", local.descriptors)
+        global_desc = check_finite(f"query {name} global descriptor", np.asarray(global_desc, np.float32))
+        if global_desc.shape != (self.db_global.shape[1],):
+            raise ShapeError(f"query {name}: global descriptor has shape {list(global_desc.shape)}, "
+                             f"the database [{self.db_global.shape[1]}]")
+        t = time.perf_counter()
+        nearest, sims = nearest_database_images(global_desc[None], self.db_global, self.config.num_retrieved)
+        retrieved = [int(j) for j in nearest[0]]
+        timings["retrieval"] = time.perf_counter() - t
+        info = {"retrieved": [self.db_names[j] for j in retrieved], "num_keypoints": len(local)}
+        if len(local) == 0:
+            return failure(name, VARIANT, "no keypoints in the query image", timings=timings, info=info)
+
+        t = time.perf_counter()
+        rows, point_ids = self.correspondences(local, retrieved)
+        timings["match"] = time.perf_counter() - t
+        xyz = np.array([self.reconstruction.point3D(int(p)).xyz for p in point_ids], dtype=np.float64).reshape(-1, 3)
+        t = time.perf_counter()
+        estimate = estimate_pose(local.keypoints[rows], xyz, camera, self.config.pose)
+        timings["pose"] = time.perf_counter() - t
+        return pose_result(name, VARIANT, estimate, len(rows), self.config.pose, timings, info)

@@ -1,0 +1,224 @@
+"""Nearest-neighbour index over codebook descriptors (FAISS), exact or approximate, CPU or GPU.
+
+The codebook stores one descriptor per map point (`[P x D]`, float16 on disk); localization
+searches each query keypoint's fused descriptor in it (L2). Small maps get exact (flat) search;
+large ones an inverted file. `auto` picks by size. Distances are squared L2, as FAISS returns.
+
+Default approximate parameters come from `bench/index_recall.py` on real SIFT descriptors of the
+Strecha scenes (see the table in that script's docstring).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ConfigError, MissingDependencyError, ShapeError, UnknownNameError
+from .shapes import check_finite
+
+logger = logging.getLogger(__name__)
+
+INDEX_KINDS = ("flat", "ivf-flat", "ivf-fp16", "hnsw", "ivf-pq", "auto")
+DEVICES = ("cpu", "cuda", "auto")
+# HNSW has no FAISS GPU implementation: it stays on the CPU even when a GPU is asked for.
+_GPU_KINDS = ("flat", "ivf-flat", "ivf-fp16", "ivf-pq")
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """How to index the codebook descriptors.
+
+    kind: "flat" (exact), "ivf-flat", "ivf-fp16" (IVF with float16 codes), "hnsw", "ivf-pq",
+        or "auto": flat up to `auto_flat_max` points, `auto_approximate` above.
+    nlist: IVF cells; None = 4 * sqrt(P) (FAISS's rule of thumb), capped so every cell gets
+        at least 39 training points. nprobe: cells visited per query.
+    hnsw_m / ef_construction / ef_search: HNSW graph degree and beam widths.
+    pq_m / pq_nbits: product-quantizer sub-vectors (must divide D) and bits per code.
+    max_train: most points used to train IVF centroids (a seeded random sample).
+    device: "cpu", "cuda" (error if FAISS has no GPU), "auto" (GPU when FAISS has one).
+    gpu_fp16: on the GPU, store flat/IVF vectors as float16 (halves memory, as in the paper).
+    num_threads: FAISS OpenMP threads (None: FAISS's default, all cores).
+    """
+
+    kind: str = "auto"
+    auto_flat_max: int = 100_000
+    auto_approximate: str = "ivf-flat"
+    nlist: int | None = None
+    nprobe: int = 16
+    hnsw_m: int = 32
+    ef_construction: int = 64
+    ef_search: int = 64
+    pq_m: int = 32
+    pq_nbits: int = 8
+    max_train: int = 200_000
+    seed: int = 0
+    device: str = "auto"
+    gpu_id: int = 0
+    gpu_fp16: bool = True
+    num_threads: int | None = None
+
+    def __post_init__(self):
+        if self.kind not in INDEX_KINDS:
+            raise UnknownNameError("index kind", self.kind, INDEX_KINDS)
+        if self.auto_approximate not in INDEX_KINDS[:-1] or self.auto_approximate == "flat":
+            raise UnknownNameError("approximate index kind", self.auto_approximate, INDEX_KINDS[1:-1])
+        if self.device not in DEVICES:
+            raise UnknownNameError("index device", self.device, DEVICES)
+        for name in ("nprobe", "hnsw_m", "ef_construction", "ef_search", "pq_m", "pq_nbits", "max_train"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"IndexConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+#: Named configurations (CLI/service `--index PRESET`).
+INDEX_PRESETS: dict[str, IndexConfig] = {
+    "auto": IndexConfig(),
+    "exact": IndexConfig(kind="flat"),
+    "ivf": IndexConfig(kind="ivf-flat"),
+    "ivf-fp16": IndexConfig(kind="ivf-fp16"),
+    "hnsw": IndexConfig(kind="hnsw"),
+    "ivf-pq": IndexConfig(kind="ivf-pq"),
+}
+
+
+def _faiss():
+    try:
+        import faiss
+    except ImportError as e:  # pragma: no cover - faiss is a hard dependency
+        raise MissingDependencyError("FAISS is required: pip install faiss-cpu (or faiss-gpu)") from e
+    return faiss
+
+
+def resolve_kind(config: IndexConfig, num_points: int) -> str:
+    """The concrete index kind for a map of `num_points` descriptors."""
+    if config.kind != "auto":
+        return config.kind
+    return "flat" if num_points <= config.auto_flat_max else config.auto_approximate
+
+
+def resolve_device(config: IndexConfig, kind: str, num_gpus: int) -> str:
+    """"cpu" or "cuda" given how many GPUs FAISS sees (`faiss.get_num_gpus()`)."""
+    if config.device == "cpu":
+        return "cpu"
+    if config.device == "cuda" and num_gpus == 0:
+        raise MissingDependencyError(
+            "IndexConfig(device='cuda') but FAISS sees no GPU: install faiss-gpu on a CUDA "
+            "machine, or use device='auto'/'cpu'"
+        )
+    if num_gpus == 0:
+        return "cpu"  # auto: CPU fallback
+    if kind not in _GPU_KINDS:
+        logger.info("FAISS has no GPU %s index; it stays on the CPU", kind)
+        return "cpu"
+    return "cuda"
+
+
+def resolve_nlist(config: IndexConfig, num_points: int) -> int:
+    """IVF cell count: configured or 4 sqrt(P), never more than P / 39 (FAISS's minimum of
+    training points per centroid) and at least 1."""
+    nlist = config.nlist if config.nlist is not None else int(round(4 * math.sqrt(num_points)))
+    return max(1, min(nlist, num_points // 39))
+
+
+class DescriptorIndex:
+    """A built index. `search(queries [N x D] float32, k) -> (distances [N x k] float32,
+    ids [N x k] int64)`, nearest first; distances are squared L2; ids are rows of the
+    indexed descriptors, -1 (distance inf) where fewer than k results exist."""
+
+    def __init__(self, index, kind: str, device: str, dim: int, size: int, config: IndexConfig,
+                 gpu_resources=None):
+        self._index = index
+        self._gpu_resources = gpu_resources
+        self.kind, self.device, self.dim, self.size, self.config = kind, device, dim, size, config
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __repr__(self) -> str:
+        return f"DescriptorIndex(kind={self.kind!r}, device={self.device!r}, size={self.size}, dim={self.dim})"
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        queries = np.asarray(queries)
+        if queries.ndim != 2 or queries.shape[1] != self.dim:
+            raise ShapeError(f"queries: expected [N x {self.dim}], got {list(queries.shape)}")
+        check_finite("queries", queries)
+        if k < 1:
+            raise ConfigError(f"k must be >= 1, got {k}")
+        n = len(queries)
+        if n == 0 or self.size == 0:
+            return np.full((n, k), np.inf, np.float32), np.full((n, k), -1, np.int64)
+        if self.config.num_threads is not None:
+            _faiss().omp_set_num_threads(self.config.num_threads)
+        dist, ids = self._index.search(np.ascontiguousarray(queries, dtype=np.float32), k)
+        dist = np.where(ids < 0, np.inf, dist).astype(np.float32, copy=False)
+        return dist, ids.astype(np.int64, copy=False)
+
+
+def _build_cpu(faiss, kind: str, x: np.ndarray, config: IndexConfig):
+    p, d = x.shape
+    if kind == "flat":
+        index = faiss.IndexFlatL2(d)
+    elif kind == "hnsw":
+        index = faiss.IndexHNSWFlat(d, config.hnsw_m)
+        index.hnsw.efConstruction = config.ef_construction
+        index.hnsw.efSearch = config.ef_search
+    else:
+        nlist = resolve_nlist(config, p)
+        quantizer = faiss.IndexFlatL2(d)
+        if kind == "ivf-flat":
+            index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_L2)
+        elif kind == "ivf-fp16":
+            index = faiss.IndexIVFScalarQuantizer(
+                quantizer, d, nlist, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2
+            )
+        else:  # ivf-pq
+            if d % config.pq_m:
+                raise ShapeError(f"ivf-pq: pq_m={config.pq_m} must divide the descriptor dimension {d}")
+            index = faiss.IndexIVFPQ(quantizer, d, nlist, config.pq_m, config.pq_nbits)
+        index.cp.seed = config.seed
+        # PQ also trains 2^nbits centroids per sub-quantizer: at least 39 * 256 samples are wanted.
+        n_train = min(p, max(config.max_train, 39 * nlist))
+        rng = np.random.default_rng(config.seed)
+        sample = x if n_train >= p else x[np.sort(rng.choice(p, n_train, replace=False))]
+        index.train(sample)
+        index.nprobe = min(config.nprobe, nlist)  # FAISS's wrapper keeps the quantizer alive
+    index.add(x)
+    return index
+
+
+def _to_gpu(faiss, index, config: IndexConfig):
+    res = faiss.StandardGpuResources()
+    options = faiss.GpuClonerOptions()
+    options.useFloat16 = config.gpu_fp16
+    # The resources (the GPU memory pool) must live as long as the index: return both.
+    return faiss.index_cpu_to_gpu(res, config.gpu_id, index, options), res
+
+
+def build_index(descriptors: np.ndarray, config: IndexConfig = IndexConfig()) -> DescriptorIndex:
+    """Index `descriptors` `[P x D]` (float16 or float32) for L2 nearest-neighbour search.
+
+    Float16 codebooks are widened to float32 for the CPU indices (FAISS searches float32);
+    on the GPU, `gpu_fp16` stores them as float16 again.
+    """
+    descriptors = np.asarray(descriptors)
+    if descriptors.ndim != 2 or descriptors.shape[1] == 0:
+        raise ShapeError(f"descriptors: expected [P x D], got {list(descriptors.shape)}")
+    if descriptors.dtype not in (np.float16, np.float32, np.float64):
+        raise ShapeError(f"descriptors: expected float16/float32, got {descriptors.dtype}")
+    check_finite("descriptors", descriptors)
+    faiss = _faiss()
+    if config.num_threads is not None:
+        faiss.omp_set_num_threads(config.num_threads)
+    p, d = descriptors.shape
+    kind = resolve_kind(config, p)
+    if kind != "flat" and p < 39:
+        logger.info("only %d descriptors: exact search instead of %s", p, kind)
+        kind = "flat"
+    device = resolve_device(config, kind, faiss.get_num_gpus())
+    x = np.ascontiguousarray(descriptors, dtype=np.float32)
+    index, resources = _build_cpu(faiss, kind, x, config), None
+    if device == "cuda":
+        index, resources = _to_gpu(faiss, index, config)
+    logger.info("built %s index on %s over %d x %d descriptors", kind, device, p, d)
+    return DescriptorIndex(index, kind, device, d, p, config, resources)

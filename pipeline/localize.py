@@ -1,0 +1,172 @@
+"""FUSELOC query side: fused 2D-3D matching against the codebook, then RANSAC-PnP.
+
+light: each query keypoint's descriptor is fused with the query's own truncated global
+    descriptor; heavy: with the truncated global descriptor of the query's nearest database
+    image (by global descriptor, over `codebook.db_global`). Both use the codebook's own
+    `Fuser` (its FusionConfig and truncation state), so query descriptors go through exactly the
+    transform the map was built with. With lambda = 1 both reduce to local-only matching.
+
+    >>> localizer = Localizer(codebook, local_extractor, global_extractor, LocalizerConfig("heavy"))  # doctest: +SKIP
+    >>> result = localizer.localize(image, camera, "query.jpg")                                       # doctest: +SKIP
+
+The global extractor must be the one the map was built with, with its fitted state
+(`get_global_extractor(config, state=codebook.global_state)`).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+
+from .codebook import Codebook
+from .errors import ConfigError, ShapeError, UnknownNameError
+from .features.base import LocalFeatureExtractor, LocalFeatures
+from .global_features.retrieval import nearest_database_images
+from .index import DescriptorIndex, IndexConfig, build_index
+from .pose import PoseConfig, PoseEstimate, estimate_pose
+from .results import LocalizationResult
+from .shapes import check_finite
+
+logger = logging.getLogger(__name__)
+
+VARIANTS = ("light", "heavy")
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """variant: "light" | "heavy". ratio: Lowe's ratio test on L2 distances to the two nearest
+    codebook points (k=2 search; None: plain nearest neighbour, as in the paper).
+    """
+
+    variant: str = "light"
+    ratio: float | None = None
+    index: IndexConfig = field(default_factory=IndexConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise UnknownNameError("localizer variant", self.variant, VARIANTS)
+        if self.ratio is not None and not 0 < self.ratio <= 1:
+            raise ConfigError(f"LocalizerConfig.ratio must be in (0, 1], got {self.ratio}")
+
+
+#: Named configurations (CLI / service).
+LOCALIZER_PRESETS: dict[str, LocalizerConfig] = {
+    "light": LocalizerConfig(variant="light"),
+    "heavy": LocalizerConfig(variant="heavy"),
+    "light-ratio": LocalizerConfig(variant="light", ratio=0.9),
+    "heavy-ratio": LocalizerConfig(variant="heavy", ratio=0.9),
+}
+
+
+def match_to_codebook(index: DescriptorIndex, descriptors: np.ndarray, ratio: float | None):
+    """Nearest codebook point per descriptor `[N x D]` -> (query rows `[K]`, codebook rows `[K]`).
+
+    With `ratio`, a match is kept only if its distance is below `ratio` times the distance to
+    the second nearest point (squared distances compared against ratio^2).
+    """
+    k = 1 if ratio is None else 2
+    dist, ids = index.search(descriptors, k)
+    keep = ids[:, 0] >= 0
+    if ratio is not None:
+        keep &= dist[:, 0] < (ratio * ratio) * dist[:, 1]  # no second neighbour: inf, kept
+    rows = np.flatnonzero(keep)
+    return rows, ids[rows, 0]
+
+
+def failure(name: str, variant: str, reason: str, **kw) -> LocalizationResult:
+    logger.debug("%s not localized: %s", name, reason)
+    return LocalizationResult(name=name, cam_from_world=None, variant=variant, reason=reason, **kw)
+
+
+def pose_result(name: str, variant: str, estimate: PoseEstimate | None, num_matches: int,
+                pose_config: PoseConfig, timings: dict, info: dict) -> LocalizationResult:
+    """The LocalizationResult for an `estimate_pose` outcome (None -> failure with its reason)."""
+    if estimate is None:
+        if num_matches < pose_config.min_inliers:
+            reason = f"too few 2D-3D matches: {num_matches} < min_inliers={pose_config.min_inliers}"
+        else:
+            reason = f"RANSAC-PnP kept fewer than min_inliers={pose_config.min_inliers} inliers of {num_matches}"
+        return failure(name, variant, reason, num_matches=num_matches, timings=timings, info=info)
+    info = {**info, "pose": estimate.info}
+    return LocalizationResult(name=name, cam_from_world=estimate.cam_from_world, num_matches=num_matches,
+                              num_inliers=estimate.num_inliers, timings=timings, variant=variant, info=info)
+
+
+class Localizer:
+    """Localizes query images against a codebook. The index is built once, here (or passed in)."""
+
+    def __init__(self, codebook: Codebook, local_extractor: LocalFeatureExtractor | None = None,
+                 global_extractor=None, config: LocalizerConfig = LocalizerConfig(),
+                 index: DescriptorIndex | None = None):
+        self.codebook, self.config = codebook, config
+        self.local_extractor, self.global_extractor = local_extractor, global_extractor
+        self.fuser = codebook.fuser()
+        if self.fuser.truncation.out_dim != codebook.dim:
+            raise ShapeError(f"codebook descriptors have dimension {codebook.dim} but its truncation "
+                             f"produces {self.fuser.truncation.out_dim}")
+        if config.variant == "heavy" and len(codebook.db_global) == 0:
+            raise ShapeError("heavy variant: the codebook holds no database global descriptors")
+        if index is not None and (index.dim != codebook.dim or len(index) != codebook.num_points):
+            raise ShapeError(f"index {index} does not belong to a codebook of "
+                             f"{codebook.num_points} x {codebook.dim}")
+        self.index = index if index is not None else build_index(codebook.descriptors, config.index)
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    def localize(self, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
+        """Image `[H x W x 3]` uint8 RGB -> LocalizationResult (extraction timed too)."""
+        if self.local_extractor is None or self.global_extractor is None:
+            raise ConfigError("Localizer.localize needs local and global extractors; "
+                              "use localize_features for precomputed descriptors")
+        t = time.perf_counter()
+        local = self.local_extractor.extract(image)
+        t_local = time.perf_counter() - t
+        t = time.perf_counter()
+        global_desc = self.global_extractor.extract(image, local)
+        t_global = time.perf_counter() - t
+        result = self.localize_features(local, global_desc, camera, name)
+        result.timings = {"extract": t_local, "global": t_global, **result.timings}
+        return result
+
+    def localize_features(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
+                          name: str) -> LocalizationResult:
+        """Precomputed query features: local `[N x D]` keypoints/descriptors, global `[G]`."""
+        variant, timings, info = self.config.variant, {}, {"index": self.index.kind}
+        if local.dim != self.codebook.dim:
+            raise ShapeError(f"query {name}: local descriptors have dimension {local.dim}, "
+                             f"the codebook {self.codebook.dim} (another local feature?)")
+        check_finite(f"query {name} local descriptors", local.descriptors)
+        check_finite(f"query {name} keypoints", local.keypoints)
+        global_desc = check_finite(f"query {name} global descriptor", np.asarray(global_desc, np.float32))
+        if global_desc.ndim != 1 or len(global_desc) != self.fuser.truncation.in_dim:
+            raise ShapeError(f"query {name}: global descriptor has shape {list(global_desc.shape)}, "
+                             f"the codebook expects [{self.fuser.truncation.in_dim}]")
+
+        if variant == "heavy":
+            t = time.perf_counter()
+            nearest, sims = nearest_database_images(global_desc[None], self.codebook.db_global, 1)
+            j = int(nearest[0, 0])
+            info.update(retrieved=str(self.codebook.db_image_names[j]), retrieved_similarity=float(sims[0, 0]))
+            global_desc = self.codebook.db_global[j]
+            timings["retrieval"] = time.perf_counter() - t
+        info["num_keypoints"] = len(local)
+        if len(local) == 0:
+            return failure(name, variant, "no keypoints in the query image", timings=timings, info=info)
+
+        t = time.perf_counter()
+        fused = self.fuser(local.descriptors, global_desc)
+        timings["fuse"] = time.perf_counter() - t
+        t = time.perf_counter()
+        rows, points = match_to_codebook(self.index, fused, self.config.ratio)
+        timings["search"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        estimate = estimate_pose(local.keypoints[rows], self.codebook.xyz[points], camera, self.config.pose)
+        timings["pose"] = time.perf_counter() - t
+        return pose_result(name, variant, estimate, len(rows), self.config.pose, timings, info)

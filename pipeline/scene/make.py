@@ -1,0 +1,213 @@
+"""`make_scene`: render the embedded city into a dataset folder in the standard layout.
+
+    OUT/images/db/*.png               database images (vehicle, several cameras)
+    OUT/images/query/<condition>/*.png query images, the same poses under every condition
+    OUT/depth/db/*.npy, depth/query/*.npy  z-depth `[H x W]` float32 per pose (0: sky / beyond far)
+    OUT/model/                        COLMAP model: database poses, PINHOLE camera, no points
+    OUT/queries.txt                   hloc query list with intrinsics
+    OUT/queries_gt.txt                ground-truth cam_from_world of every query image
+    OUT/scene.json                    layout: buildings, quads, facade design per quad, landmarks
+    OUT/dataset.json                  the dataset manifest (returned)
+
+Deterministic: the same preset and seed give the same bytes, whatever the number of workers
+(every image depends only on its pose and its own noise seed; PNGs have no metadata).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from .layout import CityLayout, build_city
+from .presets import ScenePreset, get_preset
+from .render import (
+    CONDITIONS,
+    DATABASE_CONDITION,
+    MATERIAL_SIZE,
+    Condition,
+    Intrinsics,
+    SceneAssets,
+    render_view,
+)
+from .textures import MipTexture, make_facade, make_material
+from .trajectories import Pose, database_poses, query_poses
+
+log = logging.getLogger(__name__)
+
+PNG_OPTIONS = {"compress_level": 6, "optimize": False}  # fixed: same pixels -> same bytes
+
+
+def depth_path(out_dir: str | Path, image_name: str) -> Path:
+    """Depth map of an image: `db/x.png` -> depth/db/x.npy; `query/<cond>/q.png` -> depth/query/q.npy
+    (all conditions of a query pose share its geometry)."""
+    parts = Path(image_name).parts
+    if parts[0] == "query":
+        parts = ("query", parts[-1])
+    return Path(out_dir) / "depth" / Path(*parts).with_suffix(".npy")
+
+
+def read_depth(out_dir: str | Path, image_name: str) -> np.ndarray:
+    """`[H x W]` float32 z-depth of an image of a rendered scene (0 where nothing was hit)."""
+    return np.load(depth_path(out_dir, image_name))
+
+
+# ---------------------------------------------------------------------------------------------
+# Work done in pool workers (module-level so it pickles; assets are loaded once per process)
+
+_WORKER_ASSETS: dict[str, SceneAssets] = {}
+
+
+def _build_texture(args) -> MipTexture:
+    kind, seed, a, b, tpm, landmark = args
+    if kind == "facade":
+        return MipTexture.build(make_facade(seed, a, b, tpm, landmark), wrap=False)
+    return MipTexture.build(make_material(seed, kind, MATERIAL_SIZE, tpm), wrap=True)
+
+
+def _assets(cache: str, layout: CityLayout) -> SceneAssets:
+    if cache not in _WORKER_ASSETS:
+        with open(cache, "rb") as f:
+            textures = pickle.load(f)
+        _WORKER_ASSETS.clear()
+        _WORKER_ASSETS[cache] = SceneAssets(layout, textures)
+    return _WORKER_ASSETS[cache]
+
+
+def _render_task(args) -> str:
+    cache, layout, intr, pose, conditions, outputs, depth_file, noise_seed, far = args
+    assets = _assets(cache, layout)
+    depth, images = render_view(assets, intr, pose.R, pose.t, conditions, noise_seed, far)
+    for c in conditions:
+        path = Path(outputs[c.name])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(images[c.name]).save(path, format="PNG", **PNG_OPTIONS)
+    depth_file = Path(depth_file)
+    depth_file.parent.mkdir(parents=True, exist_ok=True)
+    np.save(depth_file, depth)
+    return pose.name
+
+
+def _texture_jobs(layout: CityLayout) -> list[tuple]:
+    tpm = layout.texels_per_m
+    jobs = [("facade", d.seed, d.width, d.height, tpm, d.landmark) for d in layout.designs]
+    n = len(layout.material_seeds)
+    jobs += [("roof" if i == n - 1 else "wall", s, 0, 0, tpm, None) for i, s in enumerate(layout.material_seeds)]
+    return jobs
+
+
+def _pool_map(fn, items, workers: int, desc: str):
+    from tqdm import tqdm
+
+    if workers <= 1:
+        return [fn(x) for x in tqdm(items, desc=desc, disable=None)]
+    # spawn: safe when the caller already runs threads (torch, Ray); results do not depend on it
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
+        return list(tqdm(ex.map(fn, items, chunksize=1), total=len(items), desc=desc, disable=None))
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: int = 0, workers: int | None = None) -> Path:
+    """Render the procedural city of `preset` for `seed` into `out_dir` (layout in the module
+    docstring) on `workers` processes (None: all cores; 1: in this process). Returns the path of
+    the dataset manifest `out_dir/dataset.json`."""
+    from ...storage.colmap import add_posed_image, write_model
+    from ...storage.manifest import DatasetManifest, save_manifest
+    from ...storage.poses import write_poses
+    from ...storage.queries import QueryEntry, write_query_list
+    from ..geometry import rigid
+    import pycolmap
+
+    p = get_preset(preset)
+    conditions = [CONDITIONS[c] for c in p.conditions]
+    workers = default_workers() if workers is None else max(1, int(workers))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    layout = build_city(p, seed)
+    intr = Intrinsics.from_fov(p.width, p.height, p.fov_deg)
+    db = database_poses(layout, p)
+    queries = query_poses(layout, p, seed)
+    log.info("scene %s seed %d: %d quads, %d designs, %d database and %d x %d query images",
+             p.name, seed, layout.num_quads, len(layout.designs), len(db), len(queries), len(conditions))
+
+    tmp = Path(tempfile.mkdtemp(prefix="fuseloc-scene-"))
+    try:
+        textures = _pool_map(_build_texture, _texture_jobs(layout), workers, "textures")
+        cache = tmp / "textures.pkl"
+        with open(cache, "wb") as f:
+            pickle.dump(textures, f, protocol=pickle.HIGHEST_PROTOCOL)
+        del textures
+        tasks = []
+        for i, pose in enumerate(db):
+            tasks.append((str(cache), layout, intr, pose, [DATABASE_CONDITION],
+                          {DATABASE_CONDITION.name: str(out / "images" / pose.name)},
+                          str(depth_path(out, pose.name)), [seed, 3, i], p.far))
+        for i, pose in enumerate(queries):
+            outputs = {c.name: str(out / "images" / "query" / c.name / pose.name) for c in conditions}
+            tasks.append((str(cache), layout, intr, pose, conditions, outputs,
+                          str(depth_path(out, f"query/{pose.name}")), [seed, 4, i], p.far))
+        _pool_map(_render_task, tasks, workers, f"render {p.name}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _WORKER_ASSETS.clear()
+
+    camera = pycolmap.Camera(model="PINHOLE", width=intr.width, height=intr.height, params=intr.params)
+    rec = pycolmap.Reconstruction()
+    for pose in db:
+        add_posed_image(rec, pose.name, camera, rigid(pose.R, pose.t))
+    write_model(rec, out / "model")
+    entries, gt = [], {}
+    for c in conditions:
+        for pose in queries:
+            name = f"query/{c.name}/{pose.name}"
+            entries.append(QueryEntry(name, camera))
+            gt[name] = rigid(pose.R, pose.t)
+    write_query_list(entries, out / "queries.txt")
+    write_poses(gt, out / "queries_gt.txt")
+    (out / "scene.json").write_text(json.dumps(scene_description(layout, p, intr, conditions, len(db), len(queries)), indent=1) + "\n")
+    manifest = DatasetManifest(
+        name=f"scene-{p.name}-seed{seed}", images=(out / "images").resolve(), model=(out / "model").resolve(),
+        queries=(out / "queries.txt").resolve(), ground_truth=(out / "queries_gt.txt").resolve(),
+    )
+    path = save_manifest(manifest, out / "dataset.json")
+    log.info("scene %s written to %s in %.1f s", p.name, out, time.perf_counter() - t0)
+    return path
+
+
+def scene_description(layout: CityLayout, p: ScenePreset, intr: Intrinsics, conditions: list[Condition],
+                      num_db: int, num_query_poses: int) -> dict:
+    """scene.json: the layout plus how the images were taken and a summary of the aliasing."""
+    js = layout.to_json()
+    uses = layout.design_uses()
+    shared = [d.id for d in layout.designs if len(uses[d.id]) > 1]
+    js["camera"] = {"model": "PINHOLE", "width": intr.width, "height": intr.height, "params": intr.params}
+    js["depth"] = "depth/<db|query>/<stem>.npy: z in the camera frame, float32, 0 where nothing within far"
+    js["far"] = p.far
+    js["conditions"] = {c.name: {k: v for k, v in c.__dict__.items() if k != "name"} for c in conditions}
+    js["num_database_images"] = num_db
+    js["num_query_poses"] = num_query_poses
+    js["aliasing"] = {
+        "num_designs": len(layout.designs),
+        "num_landmarks": sum(d.landmark is not None for d in layout.designs),
+        "num_shared_designs": len(shared),
+        "facade_quads": int(sum(len(v) for v in uses.values())),
+        "max_uses": max((len(v) for v in uses.values()), default=0),
+        "mean_uses_of_shared": float(np.mean([len(uses[d]) for d in shared])) if shared else 0.0,
+    }
+    return js

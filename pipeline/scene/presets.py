@@ -1,0 +1,71 @@
+"""Named sizes of the embedded scene: `tiny` for tests, `small` for experiments, `city` for scale."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import UnknownNameError
+
+
+@dataclass(frozen=True)
+class ScenePreset:
+    """How big a city to build and how to photograph it.
+
+    City: `blocks` (nx, ny) square blocks of `block_size` m between streets `street_width` m wide
+    (sidewalks of `sidewalk_width` m on both sides); each block holds two rows of buildings.
+    Facades: `num_designs` reusable designs (each appears at several places far apart: the
+    perceptual aliasing), `num_landmarks` unique ones, `side_designs_per_height` designs for the
+    side walls exposed at block ends (per height class, also reused), textures at `texels_per_m`.
+    Database: the vehicle drives `db_streets` ("all" streets, or "middle": one street through the
+    centre), one image every `db_step` m per camera in `db_yaws` (degrees from the driving
+    direction, positive to the left), at `db_height` m. Queries: `num_query_poses` poses off the
+    database path, each rendered under every condition in `conditions`.
+    """
+
+    name: str
+    width: int
+    height: int
+    fov_deg: float
+    blocks: tuple[int, int]
+    block_size: float = 32.0
+    street_width: float = 14.0
+    sidewalk_width: float = 3.0
+    num_designs: int = 24
+    num_landmarks: int = 4
+    side_designs_per_height: int = 2
+    texels_per_m: float = 40.0
+    db_streets: str = "all"
+    db_step: float = 8.0
+    db_yaws: tuple[float, ...] = (50.0, -50.0)
+    db_height: float = 2.0
+    db_pitch_deg: float = 4.0
+    num_query_poses: int = 24
+    conditions: tuple[str, ...] = ("day", "overexposed", "underexposed", "warm", "cool", "noise", "blur", "night")
+    far: float = 400.0
+
+
+PRESETS: dict[str, ScenePreset] = {
+    p.name: p
+    for p in [
+        ScenePreset(
+            name="tiny", width=320, height=240, fov_deg=65.0, blocks=(2, 2), num_designs=5, num_landmarks=2, side_designs_per_height=1,
+            texels_per_m=32.0, db_streets="middle", db_step=9.0, db_yaws=(45.0, -45.0),
+            num_query_poses=4, conditions=("day", "night"), far=250.0,
+        ),
+        ScenePreset(
+            name="small", width=640, height=480, fov_deg=65.0, blocks=(4, 4), num_designs=24, num_landmarks=4,
+            db_step=12.0, num_query_poses=24,
+        ),
+        ScenePreset(
+            name="city", width=640, height=480, fov_deg=65.0, blocks=(10, 10), num_designs=48, num_landmarks=12, side_designs_per_height=3,
+            db_step=6.0, num_query_poses=200,
+        ),
+    ]
+}
+
+
+def get_preset(name: str | ScenePreset) -> ScenePreset:
+    if isinstance(name, ScenePreset):
+        return name
+    if name not in PRESETS:
+        raise UnknownNameError("scene preset", name, PRESETS)
+    return PRESETS[name]

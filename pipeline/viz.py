@@ -1,0 +1,397 @@
+"""Quick-look pictures (PNG): error curves, maps seen from above, keypoints, and the paper's
+Figure 2 (matched map points inside / outside the query's ground-truth frustum).
+
+Figures are drawn on `matplotlib.figure.Figure` objects with the Agg canvas, never through
+pyplot, so importing this module changes no global backend and works without a display.
+Every function takes the output path and returns the path it wrote.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+
+from .errors import FuseLocError, ShapeError
+from .evaluation import Evaluation, threshold_label
+from .geometry import camera_center, project, to_camera
+from .images import read_image
+from .shapes import check_shape
+
+logger = logging.getLogger(__name__)
+
+INSIDE_COLOR = "#1a9850"  # green: inside the ground-truth frustum
+OUTSIDE_COLOR = "#d73027"  # red: outside
+MAP_COLOR = "0.6"  # grey: map points and database cameras
+MAX_PLOT_POINTS = 200_000  # map points drawn at most (a random, seeded subset beyond that)
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    # zlib level 1: photographs compress ~10x faster than at the default 6, for ~20% more bytes.
+    fig.savefig(path, dpi=fig.dpi, pil_kwargs={"compress_level": 1})
+    return path
+
+
+def _as_image(image) -> np.ndarray:
+    """A path or an `[H x W x 3]` / `[H x W]` array, as an array."""
+    if isinstance(image, (str, Path)):
+        return read_image(image)
+    a = np.asarray(image)
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (3, 4)):
+        raise ShapeError(f"image: expected [H x W x 3] or [H x W], got {list(a.shape)}")
+    return a
+
+
+def _image_axes(image: np.ndarray, width_in: float = 10.0) -> tuple[Figure, object]:
+    """A figure sized to the image, with the image shown in COLMAP pixel coordinates (the
+    top-left pixel covers [0, 1] x [0, 1], so its centre is (0.5, 0.5))."""
+    h, w = image.shape[:2]
+    fig = Figure(figsize=(width_in, width_in * h / w + 0.6), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    step = max(1, int(math.ceil(max(h, w) / 1200)))  # draw ~figure resolution (1000 px): speed
+    ax.imshow(image[::step, ::step], extent=(0, w, h, 0), cmap="gray" if image.ndim == 2 else None,
+              interpolation="antialiased")
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return fig, ax
+
+
+def _marker_size(width: int) -> float:
+    return max(4.0, 12.0 * width / 1000)
+
+
+# ---------------------------------------------------------------------------------- error curves
+
+def _cdf_axis(ax, evaluations, attr: str, marks: Sequence[float], unit: str, floor: float):
+    """One cumulative curve per evaluation; errors below `floor` (e.g. exact poses) are drawn
+    at the left edge so the axis stays readable."""
+    errors = {label: getattr(e, attr) for label, e in evaluations.items()}
+    finite = np.concatenate([x[np.isfinite(x)] for x in errors.values()])
+    lo = max(floor, min([*marks, *finite[finite > 0]]) / 2)
+    hi = max([*marks, *finite]) * 2
+    for (label, x), e in zip(errors.items(), evaluations.values()):
+        ok = np.sort(np.clip(x[np.isfinite(x)], lo, None))
+        y = 100.0 * np.arange(1, len(ok) + 1) / len(x)
+        recall = "/".join(f"{p:.0f}" for p in e.recall_percent)
+        ax.step(np.r_[lo, ok, hi], np.r_[0.0, y, y[-1] if len(y) else 0.0], where="post",
+                label=f"{label}: {e.num_localized}/{e.num_queries} localized, recall {recall} %")
+    for m in marks:
+        ax.axvline(m, color="0.3", ls="--", lw=0.8)
+        ax.text(m, 0.98, f"{m:g}{unit} ", transform=ax.get_xaxis_transform(), va="top", ha="right",
+                rotation=90, fontsize=8, color="0.3")
+    ax.set_xscale("log")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(0, 100)
+    ax.grid(True, which="major", alpha=0.3)
+    ax.set_ylabel("queries with smaller error [%]")
+
+
+def plot_error_cdf(evaluations: Mapping[str, Evaluation], path: str | Path, title: str | None = None) -> Path:
+    """Cumulative translation and rotation error curves, one line per method (e.g. FUSELOC
+    light, local-only, hloc), thresholds as dashed lines. Failures never reach the curve, so
+    each curve plateaus at its localized fraction. Log error axes; zero errors are drawn at the
+    left edge."""
+    if not evaluations:
+        raise FuseLocError("plot_error_cdf: no evaluations to plot")
+    thresholds = sorted({th for e in evaluations.values() for th in e.thresholds})
+    fig = Figure(figsize=(11, 4.5), dpi=100, layout="constrained")
+    ax_t, ax_r = fig.subplots(1, 2)
+    _cdf_axis(ax_t, evaluations, "translation_errors_m", sorted({t for t, _ in thresholds}), " m", 1e-4)
+    _cdf_axis(ax_r, evaluations, "rotation_errors_deg", sorted({r for _, r in thresholds}), "°", 1e-3)
+    ax_t.set_xlabel("translation error (camera centre distance) [m]")
+    ax_r.set_xlabel("rotation error [deg]")
+    ax_t.legend(loc="upper left", fontsize=8)
+    first = next(iter(evaluations.values()))
+    labels = ", ".join(threshold_label(t, r) for t, r in first.thresholds)
+    fig.suptitle(title or f"Cumulative pose error over {first.num_queries} queries "
+                          f"(recall at {labels}; failures never reach the curve)", fontsize=10)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------- maps from above
+
+def _axes_in_world(cam_from_world: pycolmap.Rigid3d) -> tuple[np.ndarray, np.ndarray]:
+    """(camera 'up' = -y axis, viewing direction = +z axis) in world coordinates."""
+    R = cam_from_world.rotation.matrix()
+    return -R[1], R[2]
+
+
+def topdown_axes(poses: Sequence[pycolmap.Rigid3d], up: np.ndarray | None = None,
+                 points: np.ndarray | None = None) -> np.ndarray:
+    """`[3 x 3]` rows (e1, e2, up): a right-handed frame whose first two axes are the map plane
+    seen from above (e1 along the cameras' main spread).
+
+    Without `up`: the axis of least variance of the camera centres, when it is clearly least
+    (cameras spread over an area or an arc at about one height); otherwise (few cameras,
+    cameras along one straight street) the mean camera up direction (-y in COLMAP). The sign is chosen so that the cameras
+    are upright or look down, so the view is from above, not mirrored from below.
+    """
+    centres = np.array([camera_center(p) for p in poses]).reshape(-1, 3)
+    cam_up = np.array([_axes_in_world(p)[0] for p in poses]).reshape(-1, 3)
+    view = np.array([_axes_in_world(p)[1] for p in poses]).reshape(-1, 3)
+    spread = centres if len(centres) >= 3 else (np.asarray(points, dtype=np.float64).reshape(-1, 3)
+                                                if points is not None else centres)
+    evals, evecs = (np.linalg.eigh(np.cov(spread.T)) if len(spread) >= 3
+                    else (np.zeros(3), np.eye(3)))
+    if up is None:
+        planar = len(spread) >= 3 and evals[1] > 1e-2 * evals[2] and evals[0] < 0.25 * evals[1]
+        if planar:
+            up = evecs[:, 0]
+        elif len(cam_up) and np.linalg.norm(cam_up.mean(0)) > 0.3:
+            up = cam_up.mean(0)
+        else:
+            up = np.array([0.0, 0.0, 1.0])
+        if len(cam_up) and np.dot(up, cam_up.mean(0) - view.mean(0)) < 0:
+            up = -up
+    up = np.asarray(up, dtype=np.float64)
+    if up.shape != (3,) or not np.linalg.norm(up) > 0:
+        raise ShapeError(f"up: expected a nonzero [3] vector, got {up!r}")
+    up = up / np.linalg.norm(up)
+    e1 = evecs[:, -1] - np.dot(evecs[:, -1], up) * up  # main spread, made horizontal
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(up, e1), up])
+
+
+def _subsample(points: np.ndarray, colors: np.ndarray | None, limit: int):
+    if len(points) <= limit:
+        return points, colors
+    keep = np.sort(np.random.default_rng(0).choice(len(points), limit, replace=False))
+    return points[keep], None if colors is None else colors[keep]
+
+
+def _robust_limits(ax, xy: np.ndarray, must_show: np.ndarray):
+    """Axis limits covering the cameras and the bulk (1-99 %) of the points, so a few far
+    outlier points do not shrink the map to a dot."""
+    parts = [must_show.reshape(-1, 2)]
+    if len(xy):
+        parts.append(np.percentile(xy, [1, 99], axis=0))
+    b = np.concatenate(parts)
+    lo, hi = b.min(0), b.max(0)
+    pad = 0.05 * max(hi - lo) + 1e-9
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal", adjustable="datalim")  # fill the figure, keep metres square
+
+
+def _model_arrays(reconstruction: pycolmap.Reconstruction):
+    """(posed images [(image, camera)], points `[N x 3]`, colours `[N x 3]` in 0..1)."""
+    images = [(im, reconstruction.cameras[im.camera_id]) for im in reconstruction.images.values() if im.has_pose]
+    pts = list(reconstruction.points3D.values())
+    xyz = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
+    rgb = np.array([p.color for p in pts], dtype=np.float64).reshape(-1, 3) / 255.0
+    return images, xyz, rgb
+
+
+def _frusta_segments(images, basis: np.ndarray, depth: float) -> np.ndarray:
+    """`[M x 2 x 2]` segments: each camera's frustum (apex to image corners at `depth`, and the
+    far rectangle), projected onto the map plane."""
+    segs = []
+    for im, cam in images:
+        pose = im.cam_from_world()
+        corners = np.array([[0, 0], [cam.width, 0], [cam.width, cam.height], [0, cam.height]], dtype=np.float64)
+        rays = np.c_[cam.cam_from_img(corners), np.ones(4)] * depth
+        R, t = pose.rotation.matrix(), pose.translation
+        world = np.vstack([camera_center(pose), (rays - t) @ R])  # x_w = R^T (x_c - t)
+        p = world @ basis[:2].T
+        for a, b in ((0, 1), (0, 2), (0, 3), (0, 4), (1, 2), (2, 3), (3, 4), (4, 1)):
+            segs.append([p[a], p[b]])
+    return np.array(segs).reshape(-1, 2, 2)
+
+
+def plot_map_topdown(reconstruction: pycolmap.Reconstruction, path: str | Path, up: np.ndarray | None = None,
+                     frustum_depth: float | None = None, title: str | None = None) -> Path:
+    """A COLMAP model seen from above: points (in their colours) and camera frusta (black).
+    `up`: the world's up axis `[3]`, else chosen by `topdown_axes`. `frustum_depth`: drawn
+    frustum length in map units (default 4 % of the camera spread)."""
+    images, xyz, rgb = _model_arrays(reconstruction)
+    if not images and not len(xyz):
+        raise FuseLocError("plot_map_topdown: the reconstruction has no posed images and no points")
+    poses = [im.cam_from_world() for im, _ in images]
+    basis = topdown_axes(poses, up, points=xyz)
+    xyz_s, rgb_s = _subsample(xyz, rgb, MAX_PLOT_POINTS)
+    pts = xyz_s @ basis[:2].T
+    centres = (np.array([camera_center(p) for p in poses]).reshape(-1, 3)) @ basis[:2].T
+    fig = Figure(figsize=(9, 8), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    if len(pts):
+        ax.scatter(pts[:, 0], pts[:, 1], s=1.0, c=rgb_s, linewidths=0, rasterized=True, label=f"{len(xyz)} points")
+    if images:
+        extent = np.ptp(np.vstack([centres, np.percentile(pts, [1, 99], axis=0) if len(pts) else centres]), axis=0).max()
+        depth = frustum_depth or 0.04 * max(extent, 1e-6)
+        ax.add_collection(LineCollection(_frusta_segments(images, basis, depth), colors="k", linewidths=0.7))
+        ax.plot(centres[:, 0], centres[:, 1], "k.", ms=3, label=f"{len(images)} cameras")
+    _robust_limits(ax, pts, centres)
+    ax.set_xlabel("map x (main camera spread) [m]")
+    ax.set_ylabel("map y [m]")
+    ax.legend(loc="best", fontsize=8, markerscale=4)
+    ax.set_title(title or f"Map seen from above: {len(xyz)} points, {len(images)} cameras\n"
+                          f"(up = [{basis[2, 0]:.2f}, {basis[2, 1]:.2f}, {basis[2, 2]:.2f}])", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_query_map(evaluation: Evaluation, gt_poses: Mapping[str, pycolmap.Rigid3d], path: str | Path,
+                   model: pycolmap.Reconstruction | None = None, up: np.ndarray | None = None,
+                   title: str | None = None) -> Path:
+    """Queries on the map from above, at their ground-truth positions, coloured by translation
+    error (log scale); failures as red crosses. With `model`, its points and database camera
+    centres are drawn in grey underneath and fix the up axis."""
+    missing = [n for n in evaluation.names if n not in gt_poses]
+    if missing:
+        raise FuseLocError(f"plot_query_map: no ground-truth pose for {len(missing)} queries, e.g. {missing[0]!r}")
+    q_poses = [gt_poses[n] for n in evaluation.names]
+    images, xyz, _ = _model_arrays(model) if model is not None else ([], np.zeros((0, 3)), None)
+    db_poses = [im.cam_from_world() for im, _ in images]
+    basis = topdown_axes(db_poses or q_poses, up, points=xyz if len(xyz) else None)
+    q = np.array([camera_center(p) for p in q_poses]) @ basis[:2].T
+    db = np.array([camera_center(p) for p in db_poses]).reshape(-1, 3) @ basis[:2].T
+    pts = _subsample(xyz, None, MAX_PLOT_POINTS)[0] @ basis[:2].T
+
+    fig = Figure(figsize=(9, 8), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    if len(pts):
+        ax.scatter(pts[:, 0], pts[:, 1], s=0.5, c=MAP_COLOR, linewidths=0, rasterized=True, label="map points")
+    if len(db):
+        ax.scatter(db[:, 0], db[:, 1], s=10, marker="^", c="0.45", linewidths=0, label="database cameras")
+    ok = evaluation.localized
+    err = evaluation.translation_errors_m
+    if ok.any():
+        lo = min(max(err[ok].min(), 1e-3), evaluation.thresholds[0][0] / 10)  # exact poses: 1 mm
+        hi = max(err[ok].max(), max(t for t, _ in evaluation.thresholds))
+        sc = ax.scatter(q[ok, 0], q[ok, 1], c=np.clip(err[ok], lo, hi), norm=LogNorm(lo, hi), cmap="viridis_r",
+                        s=30, edgecolors="k", linewidths=0.4, label="localized queries", zorder=3)
+        cb = fig.colorbar(sc, ax=ax, shrink=0.8)
+        cb.set_label("translation error [m]")
+        for t, _ in evaluation.thresholds:
+            cb.ax.axhline(t, color="k", lw=0.8, ls="--")
+    if (~ok).any():
+        ax.scatter(q[~ok, 0], q[~ok, 1], marker="x", c=OUTSIDE_COLOR, s=40, linewidths=1.5,
+                   label=f"not localized ({int((~ok).sum())})", zorder=4)
+    _robust_limits(ax, pts, np.vstack([q, db]))
+    ax.set_xlabel("map x [m]")
+    ax.set_ylabel("map y [m]")
+    ax.legend(loc="best", fontsize=8)
+    recall = ", ".join(f"{threshold_label(t, r)}: {p:.1f}%" for (t, r), p in
+                       zip(evaluation.thresholds, evaluation.recall_percent))
+    ax.set_title(title or f"Query positions (ground truth) coloured by translation error\n"
+                          f"{evaluation.num_localized}/{evaluation.num_queries} localized; recall {recall}", fontsize=10)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------- images
+
+def plot_keypoints(image, keypoints: np.ndarray, path: str | Path, scores: np.ndarray | None = None,
+                   title: str | None = None) -> Path:
+    """An image (path or `[H x W x 3]` array) with its keypoints `[N x 2]` (COLMAP pixel
+    coordinates), coloured by `scores` `[N]` when given."""
+    image = _as_image(image)
+    kp = check_shape("keypoints", np.asarray(keypoints, dtype=np.float64), (None, 2))
+    fig, ax = _image_axes(image)
+    s = _marker_size(image.shape[1]) / 2
+    if scores is not None:
+        scores = check_shape("scores", np.asarray(scores, dtype=np.float64), (len(kp),))
+        sc = ax.scatter(kp[:, 0], kp[:, 1], s=s, c=scores, cmap="plasma", linewidths=0)
+        fig.colorbar(sc, ax=ax, shrink=0.6).set_label("score")
+    else:
+        ax.scatter(kp[:, 0], kp[:, 1], s=s, c="#ffdd00", edgecolors="k", linewidths=0.2)
+    ax.set_title(title or f"{len(kp)} keypoints ({image.shape[1]} x {image.shape[0]} px)", fontsize=10)
+    return _save(fig, path)
+
+
+def in_frustum(camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, points3D: np.ndarray,
+               max_depth: float | None = None) -> np.ndarray:
+    """`[N]` bool: is each world point `[N x 3]` inside the camera's viewing frustum: in front
+    of it, projecting inside the image (0 <= u <= width, 0 <= v <= height), and no deeper than
+    `max_depth` when given? With lens distortion, points far outside the field of view can fold
+    back into the image; they are caught by checking that the projected pixel maps back to the
+    point's ray."""
+    points3D = check_shape("points3D", np.asarray(points3D, dtype=np.float64), (None, 3))
+    pix, depth = project(camera, cam_from_world, points3D)
+    with np.errstate(invalid="ignore"):
+        inside = (depth > 0) & (pix[:, 0] >= 0) & (pix[:, 0] <= camera.width) & (pix[:, 1] >= 0) & (pix[:, 1] <= camera.height)
+    if max_depth is not None:
+        inside &= depth <= max_depth
+    if inside.any() and not camera.is_undistorted():
+        idx = np.flatnonzero(inside)
+        ray = to_camera(cam_from_world, points3D[idx])
+        ray = ray[:, :2] / ray[:, 2:]
+        back = camera.cam_from_img(pix[idx])
+        folded = np.linalg.norm(back - ray, axis=1) > 1e-3 * (1 + np.linalg.norm(ray, axis=1))
+        inside[idx[folded]] = False
+    return inside
+
+
+def _to_border(camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, points3D: np.ndarray) -> np.ndarray:
+    """Pixels `[N x 2]` on the image border in the direction of each (in-front) point, from the
+    principal point, using the pinhole part of the camera (distortion is meaningless out there)."""
+    pc = to_camera(cam_from_world, points3D)
+    c = np.array([camera.principal_point_x, camera.principal_point_y])
+    f = np.array([camera.focal_length_x, camera.focal_length_y])
+    d = f * pc[:, :2] / pc[:, 2:]  # offset from the principal point
+    lo, hi = -c, np.array([camera.width, camera.height]) - c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d > 0, hi / d, np.where(d < 0, lo / d, np.inf)).min(axis=1)
+    s = np.clip(s, 0, 1)[:, None]
+    margin = 0.005 * max(camera.width, camera.height)  # keep markers visible on the edge
+    return np.clip(c + s * d, margin, np.array([camera.width, camera.height]) - margin)
+
+
+def plot_matched_points(image, camera: pycolmap.Camera, cam_from_world_gt: pycolmap.Rigid3d,
+                        points3D: np.ndarray, path: str | Path, max_depth: float | None = None,
+                        keypoints: np.ndarray | None = None, title: str | None = None) -> Path:
+    """The paper's Figure 2: the map points `[N x 3]` matched to one query, green when inside
+    the query's ground-truth frustum (`in_frustum`), red when not, with the percentage inside
+    in the top-right corner.
+
+    With `keypoints` `[N x 2]` (the query keypoint each point was matched from) every match is
+    drawn at its keypoint, as in the paper. Without, green points are drawn where they project
+    and red ones in front of the camera on the image border in their direction; red ones behind
+    the camera cannot be placed and are counted in the title. `image` may be None (a blank
+    canvas of the camera's size)."""
+    points3D = check_shape("points3D", np.asarray(points3D, dtype=np.float64), (None, 3))
+    if image is None:
+        image = np.full((camera.height, camera.width, 3), 235, np.uint8)
+    image = _as_image(image)
+    if image.shape[:2] != (camera.height, camera.width):
+        raise ShapeError(f"image is {image.shape[1]} x {image.shape[0]} px but the camera is "
+                         f"{camera.width} x {camera.height}")
+    inside = in_frustum(camera, cam_from_world_gt, points3D, max_depth)
+    fig, ax = _image_axes(image)
+    s = _marker_size(camera.width)
+    n_behind = 0
+    if keypoints is not None:
+        kp = check_shape("keypoints", np.asarray(keypoints, dtype=np.float64), (len(points3D), 2))
+        xy_in, xy_out = kp[inside], kp[~inside]
+    else:
+        pix, depth = project(camera, cam_from_world_gt, points3D)
+        xy_in = pix[inside]
+        front_out = ~inside & (depth > 0)
+        xy_out = _to_border(camera, cam_from_world_gt, points3D[front_out])
+        n_behind = int(np.count_nonzero(depth <= 0))
+    ax.scatter(xy_out[:, 0], xy_out[:, 1], s=s, c=OUTSIDE_COLOR, edgecolors="k", linewidths=0.3,
+               label=f"outside the frustum ({len(points3D) - int(inside.sum())})")
+    ax.scatter(xy_in[:, 0], xy_in[:, 1], s=s, c=INSIDE_COLOR, edgecolors="k", linewidths=0.3,
+               label=f"inside the frustum ({int(inside.sum())})")
+    pct = 100.0 * inside.mean() if len(inside) else 0.0
+    ax.text(0.98, 0.97, f"{pct:.1f}%", transform=ax.transAxes, ha="right", va="top", fontsize=16,
+            color="white", bbox=dict(facecolor="black", alpha=0.6, edgecolor="none"))
+    ax.legend(loc="lower left", fontsize=8)
+    where = "" if keypoints is not None else (
+        "; red in front of the camera drawn on the border" + (f", {n_behind} behind it not drawn" if n_behind else ""))
+    depth_note = f", depth <= {max_depth:g}" if max_depth is not None else ""
+    ax.set_title(title or f"{int(inside.sum())}/{len(points3D)} matched points inside the ground-truth frustum"
+                          f"{depth_note}{where}", fontsize=10)
+    return _save(fig, path)

@@ -1,0 +1,261 @@
+"""Evaluation harness: pose errors on constructed poses, recall/medians with failures, the JSON
+summary, Parquet records, and `fuseloc evaluate` end to end on Strecha ground-truth poses."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fuseloc.jobs.cli import main
+from fuseloc.pipeline.errors import FormatError, FuseLocError
+from fuseloc.pipeline.evaluation import (DEFAULT_THRESHOLDS, Evaluation, estimates_from_records, evaluate,
+                                         format_comparison, pose_error)
+from fuseloc.pipeline.geometry import camera_center, rigid
+from fuseloc.pipeline.results import LocalizationResult
+from fuseloc.storage.poses import write_poses
+from fuseloc.storage.records import read_records, write_records
+
+AXIS = np.array([2.0, -1.0, 3.0]) / np.linalg.norm([2.0, -1.0, 3.0])
+
+
+def _gt(seed: int = 0) -> pycolmap.Rigid3d:
+    rng = np.random.default_rng(seed)
+    return rigid(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.normal(size=3) * 10)
+
+
+def _perturbed(gt: pycolmap.Rigid3d, angle_deg: float = 0.0, offset=(0.0, 0.0, 0.0), R_gt=None) -> pycolmap.Rigid3d:
+    """The camera of `gt` turned by `angle_deg` about AXIS (in the camera frame, so R_est R_gt^T
+    has exactly that angle) and moved by `offset` in world coordinates: errors (|offset|, angle)."""
+    D = Rotation.from_rotvec(np.radians(angle_deg) * AXIS).as_matrix()
+    R = D @ (gt.rotation.matrix() if R_gt is None else R_gt)
+    c = camera_center(gt) + np.asarray(offset)
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c)
+
+
+def test_pose_error_identity_and_known_offsets():
+    gt = _gt()
+    assert pose_error(gt, gt) == pytest.approx((0.0, 0.0), abs=1e-12)
+    for offset in ([0.001, 0, 0], [0.3, -0.4, 0.0], [0, 0, 12.5]):
+        t, r = pose_error(_perturbed(gt, offset=offset), gt)
+        assert t == pytest.approx(np.linalg.norm(offset), rel=1e-9, abs=1e-12)
+        assert r == pytest.approx(0.0, abs=1e-9)
+    # The error is the distance of the centres, not of the translation vectors: a rotation about
+    # the camera centre changes t but not the centre.
+    est = _perturbed(gt, angle_deg=30.0)
+    assert np.linalg.norm(est.translation - gt.translation) > 1.0
+    assert pose_error(est, gt)[0] == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("angle", [0.01, 1.0, 90.0, 179.9])
+def test_pose_error_rotation_angles_exact(angle):
+    gt = _gt(1)
+    t, r = pose_error(_perturbed(gt, angle, offset=[0.1, 0.2, 0.2]), gt)
+    assert r == pytest.approx(angle, rel=1e-9)
+    assert t == pytest.approx(0.3, rel=1e-9)
+
+
+def test_pose_error_non_orthonormal_input():
+    """Strecha-like matrices orthonormal only to ~1e-6: a naive acos would be off by ~0.1 deg
+    at 0.01 deg; projected to SO(3) with atan2 the error stays within 1e-4 deg."""
+    gt0 = _gt(2)
+    R_noisy = gt0.rotation.matrix() + 1e-6 * np.random.default_rng(3).normal(size=(3, 3))
+    gt = pycolmap.Rigid3d(pycolmap.Rotation3d(R_noisy), gt0.translation)
+    assert np.abs(gt.rotation.matrix() @ gt.rotation.matrix().T - np.eye(3)).max() > 1e-7  # really not orthonormal
+    est = _perturbed(gt, 0.01, R_gt=R_noisy)
+    naive = math.degrees(math.acos(min(1.0, (np.trace(est.rotation.matrix() @ gt.rotation.matrix().T) - 1) / 2)))
+    assert abs(naive - 0.01) > 1e-3  # the failure mode this guards against
+    assert pose_error(est, gt)[1] == pytest.approx(0.01, abs=1e-4)
+    assert pose_error(gt, gt)[1] == pytest.approx(0.0, abs=1e-4)
+    # cam_from_world matrices [3 x 4] are accepted too (projected to SO(3)).
+    m = np.c_[R_noisy, gt0.translation]
+    assert pose_error(m, gt0) == pytest.approx((0.0, 0.0), abs=1e-4)
+
+
+def _constructed_set():
+    gt = {f"q{i}.jpg": _gt(10 + i) for i in range(6)}
+    est = {
+        "q0.jpg": gt["q0.jpg"],  # exact
+        "q1.jpg": _perturbed(gt["q1.jpg"], 1.0, [0.1, 0, 0]),  # inside all thresholds
+        "q2.jpg": _perturbed(gt["q2.jpg"], 3.0, [0, 0.4, 0]),  # fails (0.25, 2)
+        "q3.jpg": _perturbed(gt["q3.jpg"], 8.0, [0, 0, 3.0]),  # only (5, 10)
+        "q4.jpg": None,  # not localized
+        # q5.jpg missing: not localized either
+    }
+    return est, gt
+
+
+def test_evaluate_recall_and_medians_count_failures():
+    est, gt = _constructed_set()
+    ev = evaluate(est, gt)
+    assert ev.names == tuple(sorted(gt))
+    assert ev.num_queries == 6 and ev.num_localized == 4
+    assert ev.localized.tolist() == [True, True, True, True, False, False]
+    assert np.isinf(ev.translation_errors_m[4:]).all() and np.isinf(ev.rotation_errors_deg[4:]).all()
+    assert ev.recall == pytest.approx((2 / 6, 3 / 6, 4 / 6))
+    assert ev.recall_percent == pytest.approx((100 / 3, 50.0, 200 / 3))
+    # sorted translations: 0, 0.1, 0.4, 3, inf, inf; rotations 0, 1, 3, 8, inf, inf
+    assert ev.median_translation_error_m == pytest.approx(1.7)
+    assert ev.median_rotation_error_deg == pytest.approx(5.5)
+    assert ev.median_translation_error_localized_m == pytest.approx(0.25)
+    assert ev.median_rotation_error_localized_deg == pytest.approx(2.0)
+    assert ev.error_of("q3.jpg") == pytest.approx((3.0, 8.0))
+
+    # A failure is never some other pose: giving q4 q0's (perfect) pose is just wrong, not "close".
+    wrong = evaluate({**est, "q4.jpg": gt["q0.jpg"]}, gt)
+    assert wrong.error_of("q4.jpg")[0] > 1.0
+
+    # Most queries failing makes the all-queries median infinite.
+    ev2 = evaluate({"q0.jpg": gt["q0.jpg"]}, gt)
+    assert math.isinf(ev2.median_translation_error_m) and ev2.median_translation_error_localized_m == 0.0
+    none = evaluate({}, gt)
+    assert none.recall == (0.0, 0.0, 0.0) and math.isnan(none.median_translation_error_localized_m)
+
+
+def test_table_shows_cm_deg_and_recall_row():
+    est, gt = _constructed_set()
+    table = evaluate(est, gt).format_table("fuseloc-light")
+    assert "0.25m/2°  0.5m/5°  5m/10°" in table
+    assert "170.0 cm / 5.50°" in table and "25.0 cm / 2.00°" in table
+    assert "4/6" in table and "33.3" in table and "66.7" in table
+    both = format_comparison({"fuseloc": evaluate(est, gt), "local-only": evaluate({}, gt)})
+    assert "local-only" in both and "inf cm / inf°" in both and "n/a" in both
+
+
+def test_unknown_names_and_bad_inputs_are_errors():
+    est, gt = _constructed_set()
+    with pytest.raises(FuseLocError, match="not in the ground truth: 'db/q9.jpg'"):
+        evaluate({**est, "db/q9.jpg": gt["q0.jpg"]}, gt)
+    with pytest.raises(FuseLocError, match="empty"):
+        evaluate({}, {})
+    with pytest.raises(FuseLocError, match="positive"):
+        evaluate(est, gt, thresholds=[(0.25, -2.0)])
+    with pytest.raises(FuseLocError, match="pair"):
+        evaluate(est, gt, thresholds=[(0.25,)])
+    rec = [LocalizationResult("q0.jpg", None), LocalizationResult("q0.jpg", None)]
+    with pytest.raises(FuseLocError, match="more than once: 'q0.jpg'"):
+        estimates_from_records(rec)
+    with pytest.raises(FuseLocError, match="record.*not in the ground truth: 'x.jpg'"):
+        evaluate(est, gt, records=[LocalizationResult("x.jpg", None)])
+
+
+def _records(est) -> list[LocalizationResult]:
+    out = []
+    for i, (name, pose) in enumerate(sorted(est.items())):
+        timings = {"extract": 0.05 + 0.01 * i, "match": 0.02}
+        if pose is not None:
+            timings["pose"] = 0.005
+        out.append(LocalizationResult(
+            name, pose, num_matches=100 + i, num_inliers=0 if pose is None else 40 + i, timings=timings,
+            variant="light", reason="" if pose is not None else "too few inliers",
+            info={"retrieved": f"db{i}.jpg", "scores": np.array([0.5, 0.25])}))
+    return out
+
+
+def test_record_stats_and_json_round_trip():
+    est, gt = _constructed_set()
+    ev = evaluate(est, gt, thresholds=(*DEFAULT_THRESHOLDS, (1.0, 3.0)), records=_records(est))
+    s = ev.record_stats
+    assert s["num_inliers"]["mean"] == pytest.approx((40 + 41 + 42 + 43) / 5)
+    assert s["time_pose"]["total"] == pytest.approx(4 * 0.005)  # only the queries that timed it
+    assert s["time_extract"]["median"] == pytest.approx(0.07)
+
+    text = json.dumps(ev.to_dict(), allow_nan=False)  # strictly JSON-safe
+    d = json.loads(text)
+    assert d["median_translation_error_m"] == pytest.approx(1.7)
+    assert d["queries"][4] == {"name": "q4.jpg", "localized": False, "translation_error_m": "inf",
+                               "rotation_error_deg": "inf"}
+    assert json.loads(json.dumps(evaluate({}, gt).to_dict()))["median_rotation_error_localized_deg"] is None
+    back = Evaluation.from_dict(d)
+    assert back.names == ev.names and back.thresholds == ev.thresholds
+    np.testing.assert_array_equal(back.translation_errors_m, ev.translation_errors_m)
+    np.testing.assert_array_equal(back.rotation_errors_deg, ev.rotation_errors_deg)
+    assert back.recall == ev.recall and back.record_stats == ev.record_stats
+    with pytest.raises(FuseLocError, match="not an evaluation summary"):
+        Evaluation.from_dict({"queries": []})
+
+
+def test_parquet_records_round_trip(tmp_path):
+    est, _ = _constructed_set()
+    recs = _records(est)
+    path = write_records(recs, tmp_path / "out" / "records.parquet")
+    assert path == tmp_path / "out" / "records.parquet"
+    assert [p.name for p in path.parent.iterdir()] == ["records.parquet"]  # no temp file left
+    back = read_records(path)
+    assert [r.name for r in back] == [r.name for r in recs]
+    for a, b in zip(recs, back):
+        assert b.localized == a.localized
+        if a.localized:
+            assert pose_error(a.cam_from_world, b.cam_from_world) == pytest.approx((0.0, 0.0), abs=1e-9)
+            np.testing.assert_allclose(b.cam_from_world.translation, a.cam_from_world.translation, rtol=0, atol=0)
+        assert (b.num_matches, b.num_inliers, b.variant, b.reason) == (a.num_matches, a.num_inliers, a.variant, a.reason)
+        assert b.timings == a.timings  # the stages each query timed, no more
+        assert b.info == {"retrieved": a.info["retrieved"], "scores": [0.5, 0.25]}
+
+    import pyarrow.parquet as pq
+
+    cols = pq.read_schema(path).names
+    assert {"name", "localized", "qvec", "tvec", "time_extract", "time_match", "time_pose"} <= set(cols)
+    (tmp_path / "bad.parquet").write_text("name qw qx\n")
+    with pytest.raises(FormatError, match="bad.parquet.*not a Parquet"):
+        read_records(tmp_path / "bad.parquet")
+    with pytest.raises(FormatError, match="not found"):
+        read_records(tmp_path / "missing.parquet")
+
+
+def _strecha_poses(scene_dir) -> dict[str, pycolmap.Rigid3d]:
+    """Ground-truth cam_from_world of a Strecha scene (README: R camera-to-world, C centre)."""
+    poses = {}
+    for f in sorted((scene_dir / "gt_dense_cameras").glob("*.camera")):
+        rows = np.loadtxt(f, max_rows=8)  # K, distortion, R, C (line 9, the size, has 2 values)
+        R_c2w, C = rows[4:7], rows[7]
+        poses[f.name.removesuffix(".camera")] = rigid(R_c2w.T, -R_c2w.T @ C)
+    return poses
+
+
+def _is_png(path) -> bool:
+    return path.is_file() and path.stat().st_size > 1000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_evaluate_end_to_end(tmp_path, strecha_root, capsys):
+    poses = _strecha_poses(strecha_root / "fountain-P11")
+    gt = {n: p for i, (n, p) in enumerate(sorted(poses.items())) if i % 3 == 1}  # the README's query split
+    names = sorted(gt)
+    assert len(names) == 4
+    est = {names[0]: _perturbed(gt[names[0]], 0.5, [0.02, 0, 0]),
+           names[1]: _perturbed(gt[names[1]], 4.0, [0, 0.3, 0]),
+           names[2]: None}  # names[3] missing
+    write_poses(gt, tmp_path / "gt.txt")
+    write_poses(est, tmp_path / "results.txt")
+    write_records(_records(est), tmp_path / "records.parquet")
+    out = tmp_path / "eval"
+
+    rc = main(["evaluate", str(tmp_path / "results.txt"), str(tmp_path / "gt.txt"), "--records",
+               str(tmp_path / "records.parquet"), "--threshold", "0.1", "1", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "0.1m/1°  0.25m/2°  0.5m/5°  5m/10°" in printed and "2/4" in printed
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_queries"] == 4 and summary["num_localized"] == 2
+    assert [t["label"] for t in summary["thresholds"]] == ["0.1m/1°", "0.25m/2°", "0.5m/5°", "5m/10°"]
+    assert summary["recall"] == pytest.approx([0.25, 0.25, 0.5, 0.5])
+    assert summary["median_translation_error_m"] == "inf"
+    assert summary["median_translation_error_localized_m"] == pytest.approx(0.16, rel=1e-6)
+    assert summary["record_stats"]["num_matches"]["mean"] == pytest.approx(101.0)
+    assert summary["plots"] == {"error_cdf": str(out / "error_cdf.png"), "query_map": str(out / "query_map.png")}
+    assert _is_png(out / "error_cdf.png") and _is_png(out / "query_map.png")
+
+    # Default output folder: beside RESULTS. Python entry point returns the summary path.
+    from fuseloc.jobs.evaluate_cli import evaluate_files
+
+    path = evaluate_files(tmp_path / "results.txt", tmp_path / "gt.txt", plots=False)
+    assert path == tmp_path / "summary.json" and json.loads(path.read_text())["plots"] == {}
+
+    # A result for an image the ground truth does not have: exit 2 with the name.
+    write_poses({**est, "9999.jpg": gt[names[0]]}, tmp_path / "bad.txt")
+    assert main(["evaluate", str(tmp_path / "bad.txt"), str(tmp_path / "gt.txt"), "--no-plots"]) == 2
+    assert "'9999.jpg'" in capsys.readouterr().err

@@ -1,0 +1,128 @@
+"""FAISS descriptor index: exactness of flat search, recall of the approximate kinds on real SIFT
+descriptors (Strecha fountain-P11), and the kind/device selection. FAISS here is faiss-cpu, which
+has no GPU: the GPU path is tested through its selection logic and the CPU fallback only."""
+from __future__ import annotations
+
+import faiss
+import numpy as np
+import pytest
+
+from fuseloc.pipeline.errors import ConfigError, MissingDependencyError, ShapeError, UnknownNameError
+from fuseloc.pipeline.features.base import FeatureConfig
+from fuseloc.pipeline.features.registry import get_extractor
+from fuseloc.pipeline.images import read_image
+from fuseloc.pipeline.index import (
+    INDEX_PRESETS,
+    IndexConfig,
+    build_index,
+    resolve_device,
+    resolve_kind,
+    resolve_nlist,
+)
+
+
+@pytest.fixture(scope="module")
+def sift(strecha_root):
+    """(database `[P x 128]` float16, queries `[Q x 128]` float32): database images 0, 2, 3 and
+    query image 1 of fountain-P11."""
+    extractor = get_extractor(FeatureConfig(name="sift", max_keypoints=2048, resize_max=1024))
+    images = strecha_root / "fountain-P11" / "images"
+    db = np.concatenate([extractor.extract(read_image(images / f"{i:04d}.jpg")).descriptors for i in (0, 2, 3)])
+    queries = extractor.extract(read_image(images / "0001.jpg")).descriptors
+    return db.astype(np.float16), queries.astype(np.float32)
+
+
+def brute_force(db: np.ndarray, queries: np.ndarray, k: int):
+    x = db.astype(np.float64)
+    d2 = (queries.astype(np.float64) ** 2).sum(1)[:, None] - 2 * queries @ x.T + (x**2).sum(1)[None]
+    ids = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(d2, ids, axis=1), ids
+
+
+def test_flat_equals_brute_force(sift):
+    db, queries = sift
+    index = build_index(db, IndexConfig(kind="flat"))
+    assert index.kind == "flat" and index.device == "cpu" and len(index) == len(db)
+    dist, ids = index.search(queries, 2)
+    ref_dist, ref_ids = brute_force(db, queries, 2)
+    assert dist.dtype == np.float32 and ids.dtype == np.int64 and ids.shape == (len(queries), 2)
+    np.testing.assert_allclose(dist, ref_dist, atol=1e-4)
+    # Ids agree except where two database descriptors are (nearly) equidistant.
+    tie = np.isclose(ref_dist[:, 0], ref_dist[:, 1], atol=1e-5)
+    assert np.array_equal(ids[~tie, 0], ref_ids[~tie, 0])
+    assert tie.mean() < 0.05
+
+
+@pytest.mark.parametrize("kind,options,floor", [
+    ("ivf-flat", {"nprobe": 16}, 0.95),
+    ("ivf-fp16", {"nprobe": 16}, 0.95),
+    ("hnsw", {"ef_search": 64}, 0.95),
+    ("ivf-pq", {"nprobe": 16, "pq_m": 32}, 0.5),
+])
+def test_approximate_recall_against_flat(sift, kind, options, floor):
+    db, queries = sift
+    _, exact = build_index(db, IndexConfig(kind="flat")).search(queries, 1)
+    index = build_index(db, IndexConfig(kind=kind, **options))
+    assert index.kind == kind
+    _, ids = index.search(queries, 1)
+    recall = float((ids[:, 0] == exact[:, 0]).mean())
+    assert recall > floor, (kind, recall)
+
+
+def test_kind_selection():
+    auto = IndexConfig(kind="auto", auto_flat_max=1000)
+    assert resolve_kind(auto, 1000) == "flat"
+    assert resolve_kind(auto, 1001) == "ivf-flat"
+    assert resolve_kind(IndexConfig(kind="auto", auto_flat_max=10, auto_approximate="hnsw"), 11) == "hnsw"
+    assert resolve_kind(IndexConfig(kind="ivf-pq"), 5) == "ivf-pq"
+    assert resolve_nlist(IndexConfig(), 1_000_000) == 4000
+    assert resolve_nlist(IndexConfig(nlist=1000), 3900) == 100  # >= 39 training points per cell
+    x = np.random.default_rng(0).standard_normal((3000, 16)).astype(np.float32)
+    assert build_index(x, IndexConfig(kind="auto", auto_flat_max=2999)).kind == "ivf-flat"
+    assert build_index(x, IndexConfig(kind="auto", auto_flat_max=3000)).kind == "flat"
+    assert build_index(x[:20], IndexConfig(kind="ivf-flat")).kind == "flat"  # too few to train
+    assert set(INDEX_PRESETS) >= {"auto", "exact", "ivf", "hnsw"}
+
+
+def test_device_selection_and_cpu_fallback():
+    gpu_kinds = ("flat", "ivf-flat", "ivf-fp16", "ivf-pq")
+    for kind in gpu_kinds:
+        assert resolve_device(IndexConfig(device="auto"), kind, num_gpus=1) == "cuda"
+        assert resolve_device(IndexConfig(device="cuda"), kind, num_gpus=2) == "cuda"
+        assert resolve_device(IndexConfig(device="cpu"), kind, num_gpus=1) == "cpu"
+        assert resolve_device(IndexConfig(device="auto"), kind, num_gpus=0) == "cpu"
+    assert resolve_device(IndexConfig(device="auto"), "hnsw", num_gpus=1) == "cpu"  # no GPU HNSW
+    with pytest.raises(MissingDependencyError, match="no GPU"):
+        resolve_device(IndexConfig(device="cuda"), "flat", num_gpus=0)
+    # On this machine (faiss-cpu): auto falls back, an explicit cuda request fails clearly.
+    assert faiss.get_num_gpus() == 0
+    x = np.random.default_rng(0).standard_normal((100, 8)).astype(np.float32)
+    assert build_index(x, IndexConfig(device="auto")).device == "cpu"
+    with pytest.raises(MissingDependencyError):
+        build_index(x, IndexConfig(device="cuda"))
+
+
+def test_threads_and_edge_cases():
+    x = np.random.default_rng(0).standard_normal((50, 8)).astype(np.float16)
+    before = faiss.omp_get_max_threads()
+    try:
+        index = build_index(x, IndexConfig(kind="flat", num_threads=1))
+        assert faiss.omp_get_max_threads() == 1
+    finally:
+        faiss.omp_set_num_threads(before)
+    dist, ids = index.search(x[:3].astype(np.float32), 60)  # more neighbours than points
+    assert (ids[:, :50] >= 0).all() and (ids[:, 50:] == -1).all() and np.isinf(dist[:, 50:]).all()
+    assert ids[0, 0] == 0 and dist[0, 0] == pytest.approx(0, abs=1e-5)
+    assert index.search(np.zeros((0, 8), np.float32), 2)[1].shape == (0, 2)
+    with pytest.raises(ShapeError, match=r"\[N x 8\]"):
+        index.search(np.zeros((2, 9), np.float32), 1)
+    with pytest.raises(ShapeError, match="NaN"):
+        index.search(np.full((2, 8), np.nan, np.float32), 1)
+    with pytest.raises(ShapeError, match="NaN"):
+        build_index(np.full((5, 8), np.inf, np.float32))
+    with pytest.raises(ShapeError, match="pq_m"):
+        build_index(np.zeros((100, 10), np.float32), IndexConfig(kind="ivf-pq", pq_m=4))
+    with pytest.raises(UnknownNameError):
+        IndexConfig(kind="lsh")
+    with pytest.raises(ConfigError):
+        IndexConfig(nprobe=0)

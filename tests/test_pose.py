@@ -1,0 +1,137 @@
+"""PoseLib RANSAC-PnP through pipeline.pose, on correspondences made by projecting through real
+pycolmap cameras (so the pixel convention and parameter order are pycolmap's, not assumed)."""
+from __future__ import annotations
+
+import numpy as np
+import poselib
+import pycolmap
+import pytest
+
+from fuseloc.pipeline.errors import ConfigError, ShapeError, UnknownNameError
+from fuseloc.pipeline.geometry import camera_center, project, rigid, rotation_angle_deg
+from fuseloc.pipeline.pose import (
+    POSELIB_CAMERA_MODELS,
+    PoseConfig,
+    camera_to_poselib,
+    estimate_pose,
+)
+
+W, H = 1024, 683
+# A small distortion per model, in pycolmap's parameter order.
+CAMERAS = {
+    "SIMPLE_PINHOLE": [900.0, 511.3, 342.1],
+    "PINHOLE": [900.0, 905.0, 511.3, 342.1],
+    "SIMPLE_RADIAL": [900.0, 511.3, 342.1, -0.04],
+    "RADIAL": [900.0, 511.3, 342.1, -0.04, 0.01],
+    "OPENCV": [900.0, 905.0, 511.3, 342.1, -0.04, 0.01, 0.001, -0.0005],
+    "OPENCV_FISHEYE": [900.0, 905.0, 511.3, 342.1, 0.02, -0.01, 0.003, -0.001],
+    "FULL_OPENCV": [900.0, 905.0, 511.3, 342.1, -0.04, 0.01, 0.001, -0.0005, 0.002, 0.0, 0.0, 0.0],
+}
+
+
+def make_camera(model: str) -> pycolmap.Camera:
+    return pycolmap.Camera(model=model, width=W, height=H, params=CAMERAS[model])
+
+
+def pose_errors(estimate: pycolmap.Rigid3d, truth: pycolmap.Rigid3d) -> tuple[float, float]:
+    """(camera-centre distance, rotation angle in degrees)."""
+    dR = estimate.rotation.matrix() @ truth.rotation.matrix().T
+    return float(np.linalg.norm(camera_center(estimate) - camera_center(truth))), rotation_angle_deg(dR)
+
+
+def scene(camera: pycolmap.Camera, n: int, rng: np.random.Generator):
+    """A known pose and n world points visible in the image: `[n x 2]` pixels, `[n x 3]` world."""
+    angle = np.radians(20.0)
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    cam_from_world = rigid(R, np.array([0.3, -0.2, 1.5]))
+    pixels = np.column_stack([rng.uniform(20, W - 20, n), rng.uniform(20, H - 20, n)])
+    rays = camera.cam_from_img(pixels)  # normalized coordinates, undistorted
+    depth = rng.uniform(4.0, 12.0, n)
+    points_cam = np.column_stack([rays * depth[:, None], depth])
+    points_world = (points_cam - cam_from_world.translation) @ cam_from_world.rotation.matrix()
+    return cam_from_world, points_world
+
+
+@pytest.mark.parametrize("model", sorted(CAMERAS))
+def test_exact_correspondences_recover_pose_for_every_model(model):
+    camera = make_camera(model)
+    rng = np.random.default_rng(1)
+    truth, X = scene(camera, 60, rng)
+    x, depth = project(camera, truth, X)
+    assert np.all(depth > 0)
+    est = estimate_pose(x, X, camera, PoseConfig(max_reproj_error=2.0))
+    assert est is not None and est.num_inliers == 60
+    dt, dr = pose_errors(est.cam_from_world, truth)
+    assert dt < 1e-6 and dr < 1e-6, (model, dt, dr)
+
+
+def test_outliers_and_noise():
+    camera = make_camera("SIMPLE_RADIAL")
+    rng = np.random.default_rng(0)
+    n = 400
+    truth, X = scene(camera, n, rng)
+    x, _ = project(camera, truth, X)
+    x = x + rng.normal(0, 1.0, x.shape)  # 1 px noise
+    outlier = rng.random(n) < 0.3
+    x[outlier] = np.column_stack([rng.uniform(0, W, outlier.sum()), rng.uniform(0, H, outlier.sum())])
+    est = estimate_pose(x, X, camera, PoseConfig(max_reproj_error=8.0))
+    assert est is not None
+    dt, dr = pose_errors(est.cam_from_world, truth)
+    # 1 px noise at f=900 over points 4-12 m away: millimetres and hundredths of a degree.
+    assert dt < 0.01 and dr < 0.05, (dt, dr)
+    assert est.inlier_mask.shape == (n,)
+    # Nearly every true inlier kept; outliers that land within 8 px of their projection are rare.
+    assert est.inlier_mask[~outlier].mean() > 0.99
+    assert est.inlier_mask[outlier].mean() < 0.02
+
+
+def test_pixel_convention_matches_pycolmap():
+    """PoseLib and pycolmap project a normalized point to the same pixel: keypoints in COLMAP's
+    convention (pixel centres at +0.5) go to PoseLib unchanged."""
+    rng = np.random.default_rng(2)
+    normalized = rng.uniform(-0.4, 0.4, (50, 2))
+    for model in CAMERAS:
+        camera = make_camera(model)
+        d = camera_to_poselib(camera)
+        pl = poselib.Camera(d["model"], d["params"], d["width"], d["height"])
+        rays = np.column_stack([normalized, np.ones(len(normalized))])
+        np.testing.assert_allclose(pl.project(normalized), camera.img_from_cam(rays), atol=1e-9)
+    # ... and a half-pixel shift of the keypoints would be visible in the pose.
+    camera = make_camera("PINHOLE")
+    truth, X = scene(camera, 80, rng)
+    x, _ = project(camera, truth, X)
+    shifted = estimate_pose(x - 0.5, X, camera, PoseConfig(max_reproj_error=2.0))
+    dt, _ = pose_errors(shifted.cam_from_world, truth)
+    assert dt > 1e-4
+
+
+def test_too_few_correspondences_give_none():
+    camera = make_camera("PINHOLE")
+    truth, X = scene(camera, 11, np.random.default_rng(3))
+    x, _ = project(camera, truth, X)
+    assert estimate_pose(x, X, camera, PoseConfig(min_inliers=12)) is None
+    assert estimate_pose(np.zeros((0, 2)), np.zeros((0, 3)), camera) is None
+    # Enough correspondences but nothing consistent: random pixels for the same 3D points.
+    truth, X = scene(camera, 40, np.random.default_rng(4))
+    x = np.random.default_rng(5).uniform(0, [W, H], (40, 2))
+    assert estimate_pose(x, X, camera, PoseConfig(max_reproj_error=1.0, min_inliers=12)) is None
+
+
+def test_bad_input():
+    camera = make_camera("PINHOLE")
+    with pytest.raises(ShapeError):
+        estimate_pose(np.zeros((20, 3)), np.zeros((20, 3)), camera)
+    with pytest.raises(ShapeError):
+        estimate_pose(np.zeros((20, 2)), np.zeros((19, 3)), camera)
+    x = np.zeros((20, 2))
+    x[3, 1] = np.nan
+    with pytest.raises(ShapeError, match="NaN"):
+        estimate_pose(x, np.ones((20, 3)), camera)
+    fov = pycolmap.Camera(model="FOV", width=W, height=H, params=[900.0, 900.0, 511.0, 342.0, 0.01])
+    with pytest.raises(UnknownNameError, match="FOV"):
+        estimate_pose(np.zeros((20, 2)), np.ones((20, 3)), fov)
+    assert "FOV" not in POSELIB_CAMERA_MODELS
+    with pytest.raises(ConfigError):
+        PoseConfig(max_reproj_error=0)
+    with pytest.raises(ConfigError):
+        PoseConfig(min_inliers=2)

@@ -1,0 +1,208 @@
+"""Quick-look pictures: the in-frustum classifier behind the paper's Figure 2, the up axis of
+the map view, and every plot written as a valid PNG (on a real Strecha image and its cameras)."""
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fuseloc.pipeline import viz
+from fuseloc.pipeline.errors import FuseLocError, ShapeError
+from fuseloc.pipeline.evaluation import evaluate
+from fuseloc.pipeline.geometry import camera_center, project, rigid
+from fuseloc.pipeline.images import read_image
+from fuseloc.storage.colmap import add_posed_image
+
+
+def _strecha_camera(path) -> tuple[pycolmap.Camera, pycolmap.Rigid3d]:
+    """Camera and cam_from_world from a Strecha .camera file (README: R camera-to-world, C)."""
+    rows = [np.array(line.split(), dtype=np.float64) for line in path.read_text().splitlines()[:9]]
+    K, R_c2w, C, (w, h) = np.stack(rows[0:3]), np.stack(rows[4:7]), rows[7], rows[8][:2]
+    cam = pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h),
+                          params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    return cam, rigid(R_c2w.T, -R_c2w.T @ C)
+
+
+@pytest.fixture(scope="module")
+def fountain(strecha_root):
+    scene = strecha_root / "fountain-P11"
+    cams = {f.name.removesuffix(".camera"): _strecha_camera(f)
+            for f in sorted((scene / "gt_dense_cameras").glob("*.camera"))}
+    return scene, cams
+
+
+def _backproject(camera, cam_from_world, pixels, depth) -> np.ndarray:
+    """World points seen at `pixels` `[N x 2]` at camera-frame depth `depth` `[N]`."""
+    rays = np.c_[camera.cam_from_img(np.asarray(pixels, dtype=np.float64)), np.ones(len(pixels))]
+    pc = rays * np.asarray(depth, dtype=np.float64)[:, None]
+    R, t = cam_from_world.rotation.matrix(), cam_from_world.translation
+    return (pc - t) @ R  # x_w = R^T (x_c - t)
+
+
+def _png_ok(path) -> bool:
+    return path.is_file() and path.stat().st_size > 1000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_in_frustum_behind_outside_inside(fountain):
+    _, cams = fountain
+    cam, pose = cams["0004.jpg"]
+    W, H = cam.width, cam.height
+    inside_px = [[0.5, 0.5], [W / 2, H / 2], [W - 1, H - 1], [10.0, H - 10.0]]
+    outside_px = [[-20.0, H / 2], [W + 30.0, 100.0], [W / 2, -1.0], [W / 2, H + 400.0]]
+    pts_in = _backproject(cam, pose, inside_px, [3.0, 8.0, 12.0, 20.0])
+    pts_out = _backproject(cam, pose, outside_px, [5.0] * 4)
+    pts_behind = _backproject(cam, pose, inside_px, [-3.0, -8.0, -12.0, -20.0])  # same pixels, behind
+    pts = np.vstack([pts_in, pts_out, pts_behind])
+    got = viz.in_frustum(cam, pose, pts)
+    assert got.tolist() == [True] * 4 + [False] * 8
+    # max_depth cuts the far ones only.
+    assert viz.in_frustum(cam, pose, pts_in, max_depth=10.0).tolist() == [True, True, False, False]
+    assert viz.in_frustum(cam, pose, np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(ShapeError, match="points3D"):
+        viz.in_frustum(cam, pose, np.zeros((4, 2)))
+
+
+def test_in_frustum_rejects_points_folded_in_by_distortion():
+    """With strong barrel distortion a point 56 degrees off axis projects back into the image;
+    it is outside the field of view all the same."""
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=640, height=480, params=[400.0, 320.0, 240.0, -0.5])
+    pose = rigid(np.eye(3), np.zeros(3))
+    folded = np.array([[1.5, 0.0, 1.0]])  # normalized r = 1.5: r (1 + k r^2) = -0.19
+    central = np.array([[0.1, 0.05, 1.0]])
+    pix, _ = project(cam, pose, folded)
+    assert 0 <= pix[0, 0] <= 640 and 0 <= pix[0, 1] <= 480  # the naive test would say inside
+    assert viz.in_frustum(cam, pose, np.vstack([folded, central])).tolist() == [False, True]
+
+
+def test_border_placement_points_towards_the_point(fountain):
+    _, cams = fountain
+    cam, pose = cams["0004.jpg"]
+    pts = _backproject(cam, pose, [[-500.0, cam.height / 2], [cam.width / 2, cam.height + 900.0]], [5.0, 5.0])
+    b = viz._to_border(cam, pose, pts)
+    margin = 0.005 * cam.width
+    # On the edge, on the line from the principal point towards the (pinhole) projection.
+    cx, cy = cam.principal_point_x, cam.principal_point_y
+    assert b[0] == pytest.approx([margin, cy + cx / (cx + 500) * (cam.height / 2 - cy)], abs=1e-6)
+    row = cam.height - cy
+    assert b[1] == pytest.approx([cx + row / (row + 900) * (cam.width / 2 - cx), cam.height - margin], abs=1e-6)
+
+
+def test_plot_matched_points_figure2(tmp_path, fountain):
+    scene, cams = fountain
+    cam, pose = cams["0004.jpg"]
+    rng = np.random.default_rng(0)
+    px = rng.uniform([0, 0], [cam.width, cam.height], size=(60, 2))
+    inside = _backproject(cam, pose, px, rng.uniform(4, 15, 60))
+    # Wrong matches elsewhere in the map: beside and behind the camera.
+    outside = _backproject(cam, pose, rng.uniform([-3000, -2000], [6000, 4000], size=(40, 2)) * [1, 1],
+                           rng.uniform(4, 15, 40))
+    outside = outside[~viz.in_frustum(cam, pose, outside)]
+    behind = _backproject(cam, pose, px[:10], -np.ones(10) * 5)
+    pts = np.vstack([inside, outside, behind])
+    image = read_image(scene / "images" / "0004.jpg")
+    out = viz.plot_matched_points(image, cam, pose, pts, tmp_path / "fig2.png")
+    assert out == tmp_path / "fig2.png" and _png_ok(out)
+    # The paper's version: each match drawn at the query keypoint it came from.
+    kp = rng.uniform([0, 0], [cam.width, cam.height], size=(len(pts), 2))
+    assert _png_ok(viz.plot_matched_points(image, cam, pose, pts, tmp_path / "fig2_kp.png", keypoints=kp, max_depth=12))
+    with pytest.raises(ShapeError, match="camera is 3072 x 2048"):
+        viz.plot_matched_points(image[::2, ::2], cam, pose, pts, tmp_path / "x.png")
+
+
+def test_plot_keypoints(tmp_path, fountain):
+    from skimage.feature import corner_harris, corner_peaks
+
+    scene, _ = fountain
+    image = read_image(scene / "images" / "0000.jpg")
+    gray = image[::8, ::8].mean(axis=2) / 255.0
+    peaks = corner_peaks(corner_harris(gray), min_distance=5, num_peaks=500)
+    kp = (peaks[:, ::-1] + 0.5) * 8  # (row, col) at 1/8 scale -> COLMAP (x, y) in full pixels
+    assert len(kp) > 100
+    out = viz.plot_keypoints(scene / "images" / "0000.jpg", kp, tmp_path / "kp.png", scores=np.linspace(0, 1, len(kp)))
+    assert out == tmp_path / "kp.png" and _png_ok(out)
+    with pytest.raises(ShapeError, match="keypoints"):
+        viz.plot_keypoints(image, kp[:, :1], tmp_path / "bad.png")
+
+
+def _ring(up: np.ndarray, n: int = 12, look_down: bool = False) -> list[pycolmap.Rigid3d]:
+    """Upright cameras on a circle in the plane orthogonal to `up`, looking at its centre
+    (or straight down at the ground)."""
+    e1 = np.cross(up, [0.3, 0.4, 0.5]); e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    poses = []
+    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
+        c = 10 * (np.cos(a) * e1 + np.sin(a) * e2)
+        z = -up if look_down else -c / np.linalg.norm(c)
+        y = -e2 if look_down else -up  # image 'down'
+        x = np.cross(y, z)
+        R = np.stack([x, y, z])  # rows: camera axes in world
+        poses.append(rigid(R, -R @ c))
+    return poses
+
+
+def test_topdown_up_axis():
+    up = Rotation.from_rotvec([0.4, -0.7, 0.2]).apply([0.0, 0.0, 1.0])
+    for look_down in (False, True):
+        basis = viz.topdown_axes(_ring(up, look_down=look_down))
+        assert basis[2] @ up == pytest.approx(1.0, abs=1e-9)  # least variance, sign from the cameras
+        assert np.linalg.det(basis) == pytest.approx(1.0)  # right-handed: seen from above, not mirrored
+    # Cameras along one street (two small variances): fall back to the cameras' own up.
+    line = [rigid(p.rotation.matrix(), -p.rotation.matrix() @ (camera_center(_ring(up)[0]) + s * np.cross(up, [1, 0, 0])))
+            for p, s in zip([_ring(up)[0]] * 6, range(6))]
+    assert viz.topdown_axes(line)[2] @ up == pytest.approx(1.0, abs=1e-6)
+    given = np.array([0.0, 1.0, 0.0])
+    assert viz.topdown_axes(_ring(up), up=given)[2] == pytest.approx(given)
+
+
+def _fountain_model(cams, names) -> pycolmap.Reconstruction:
+    """The database cameras, plus points on the region all of them look at (from the real
+    poses: pixels of each image back-projected to the depth where the optical axes meet)."""
+    rec = pycolmap.Reconstruction()
+    rng = np.random.default_rng(1)
+    for n in names:
+        add_posed_image(rec, n, *cams[n])
+    # Least-squares meeting point of the optical axes.
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for n in names:
+        c, d = camera_center(cams[n][1]), cams[n][1].rotation.matrix()[2]
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c
+    target = np.linalg.solve(A, b)
+    for n in names:
+        cam, pose = cams[n]
+        depth = np.linalg.norm(target - camera_center(pose))
+        px = rng.uniform([0, 0], [cam.width, cam.height], size=(300, 2))
+        for xyz in _backproject(cam, pose, px, depth * rng.uniform(0.9, 1.1, 300)):
+            rec.add_point3D(xyz, pycolmap.Track(), rng.integers(0, 255, 3).astype(np.uint8))
+    return rec
+
+
+def test_map_and_query_plots(tmp_path, fountain):
+    _, cams = fountain
+    names = sorted(cams)
+    db = [n for i, n in enumerate(names) if i % 3 != 1]
+    queries = [n for i, n in enumerate(names) if i % 3 == 1]
+    rec = _fountain_model(cams, db)
+    assert _png_ok(viz.plot_map_topdown(rec, tmp_path / "map.png"))
+    basis = viz.topdown_axes([cams[n][1] for n in db])
+    cam_up = np.mean([-cams[n][1].rotation.matrix()[1] for n in db], axis=0)
+    assert basis[2] @ cam_up / np.linalg.norm(cam_up) > 0.9  # upright photographs: up is up
+
+    gt = {n: cams[n][1] for n in queries}
+    est = {queries[0]: gt[queries[0]], queries[1]: rigid(gt[queries[1]].rotation.matrix(),
+                                                         gt[queries[1]].translation + [0.3, 0, 0])}
+    ev = evaluate(est, gt)
+    assert _png_ok(viz.plot_query_map(ev, gt, tmp_path / "queries.png", model=rec))
+    assert _png_ok(viz.plot_query_map(ev, gt, tmp_path / "queries_nomodel.png"))
+    with pytest.raises(FuseLocError, match="no ground-truth pose"):
+        viz.plot_query_map(ev, {queries[0]: gt[queries[0]]}, tmp_path / "x.png")
+    with pytest.raises(FuseLocError, match="no posed images and no points"):
+        viz.plot_map_topdown(pycolmap.Reconstruction(), tmp_path / "x.png")
+
+    local_only = evaluate({queries[0]: rigid(gt[queries[0]].rotation.matrix(), gt[queries[0]].translation + [2, 0, 0])}, gt)
+    out = viz.plot_error_cdf({"fuseloc": ev, "local-only": local_only, "hloc": evaluate(gt, gt)}, tmp_path / "cdf.png")
+    assert _png_ok(out)
+    with pytest.raises(FuseLocError, match="no evaluations"):
+        viz.plot_error_cdf({}, tmp_path / "x.png")
