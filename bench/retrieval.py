@@ -3,8 +3,9 @@
 Strecha: the three scenes in one database; in each scene images with i % 3 == 1 are queries,
 the rest the database. A retrieved database image is *correct* for a query if it is from the
 query's scene and among the query's 3 nearest database cameras by centre distance, counting
-only cameras whose optical axis is within 45 degrees of the query's (`true_neighbours`).
-Recall@k: share of queries with a correct image among the top k.
+only cameras whose optical axis is within 45 degrees of the query's (`pose_neighbours`).
+Recall@k: share of queries with a correct image among the top k. "strict": only the single
+nearest such camera counts.
 
     .venv/bin/python bench/retrieval.py --presets gem-aliked vlad-aliked-64 --image-max 1024
 """
@@ -20,71 +21,53 @@ import numpy as np
 from PIL import Image
 
 from fuseloc.pipeline.global_features.registry import get_global_extractor, global_config
-from fuseloc.pipeline.global_features.retrieval import nearest_database_images
-from fuseloc.pipeline.images import read_image
+from fuseloc.pipeline.global_features.retrieval import nearest_database_images, pose_neighbours, recall_at_k
+from fuseloc.storage.strecha import scene_cameras
 
 ROOT = Path(__file__).resolve().parents[1]
 STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
 
 
-def read_strecha_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A Strecha `.camera` file -> (R camera-to-world [3 x 3], centre [3])."""
-    rows = [list(map(float, l.split())) for l in path.read_text().splitlines() if l.strip()]
-    return np.array(rows[4:7]), np.array(rows[7])
-
-
 def strecha_set(root: Path, image_max: int):
     """-> (images, names, scene ids, centres [N x 3], viewing directions [N x 3], is_query [N])."""
     images, names, scene, centres, axes, query = [], [], [], [], [], []
     for s, sc in enumerate(SCENES):
-        for p in sorted((root / sc / "images").glob("*.jpg")):
-            i = int(p.stem)
-            R, C = read_strecha_camera(root / sc / "gt_dense_cameras" / f"{p.name}.camera")
-            im = Image.fromarray(read_image(p))
-            im.thumbnail((image_max, image_max), Image.BILINEAR)
+        for i, (name, cam) in enumerate(scene_cameras(root / sc)):
+            im = Image.open(root / sc / "images" / name)
+            im.draft("RGB", (image_max, image_max))  # JPEG DCT scaling: fast decode at 1/2..1/8
+            im = im.convert("RGB")
+            im.thumbnail((image_max, image_max), Image.Resampling.BILINEAR)
             images.append(np.asarray(im))
-            names.append(f"{sc}/{p.name}")
+            names.append(f"{sc}/{name}")
             scene.append(s)
-            centres.append(C)
-            axes.append(R[:, 2])  # camera z axis in world frame
+            centres.append(cam.C)
+            axes.append(cam.R[:, 2])  # camera z axis in the world frame (R is camera-to-world)
             query.append(i % 3 == 1)
     return images, names, np.array(scene), np.array(centres), np.array(axes), np.array(query)
 
 
-def true_neighbours(q, db, scene, centres, axes, n: int = 3, max_angle: float = 45.0) -> set[int]:
-    """Database indices counted as correct for query `q` (see the module docstring)."""
-    cand = [j for j in db if scene[j] == scene[q]
-            and np.degrees(np.arccos(np.clip(axes[j] @ axes[q], -1, 1))) < max_angle]
-    cand.sort(key=lambda j: np.linalg.norm(centres[j] - centres[q]))
-    return set(cand[:n])
-
-
-def recall(ranked: np.ndarray, correct: list[set[int]], ks=(1, 5)) -> dict[int, float]:
-    return {k: float(np.mean([len(set(r[:k]) & c) > 0 for r, c in zip(ranked, correct)])) for k in ks}
-
-
 def evaluate(preset: str, images, db, qs, correct, resize_max: int | None, local_cache: dict):
     cfg = global_config(preset) if resize_max is None else global_config(preset, resize_max=resize_max)
-    ex = get_global_extractor(cfg)
     t0 = time.perf_counter()
-    local = None
+    ex = get_global_extractor(cfg)
+    local, t_local = None, 0.0
     if cfg.name == "vlad":
         key = (cfg.local, cfg.local_max_keypoints, cfg.resize_max)
         if key not in local_cache:
-            local_cache[key] = [ex._local(im, None) for im in images]
-        local = local_cache[key]
+            local_cache[key] = ([ex.local_features(im) for im in images], (time.perf_counter() - t0) / len(images))
+        local, t_local = local_cache[key]
+        t0 = time.perf_counter()
         ex.fit(local=[local[j] for j in db])
     else:
         ex.fit([images[j] for j in db])
     t_fit = time.perf_counter() - t0
     t0 = time.perf_counter()
     descs = np.stack([ex.extract(im, None if local is None else local[i]) for i, im in enumerate(images)])
-    t_ext = (time.perf_counter() - t0) / len(images)
+    t_ext = (time.perf_counter() - t0) / len(images) + t_local
     idx, _ = nearest_database_images(descs[qs], descs[db], k=5)
     ranked = np.asarray(db)[idx]
-    r = recall(ranked, correct)
-    return r, ex.dim, t_fit, t_ext
+    return recall_at_k(ranked, correct[0]), recall_at_k(ranked, correct[1]), ex.dim, t_fit, t_ext
 
 
 def main(argv=None) -> int:
@@ -99,15 +82,15 @@ def main(argv=None) -> int:
     images, names, scene, centres, axes, query = strecha_set(args.root, args.image_max)
     db = [i for i in range(len(images)) if not query[i]]
     qs = [i for i in range(len(images)) if query[i]]
-    correct = [true_neighbours(q, db, scene, centres, axes) for q in qs]
+    correct = (pose_neighbours(centres, axes, scene, qs, db, n=3), pose_neighbours(centres, axes, scene, qs, db, n=1))
     print(f"Strecha: {len(db)} database, {len(qs)} queries, image max side {args.image_max}, "
           f"network resize_max {args.resize_max or 'preset'}")
-    print("| preset | dim | R@1 | R@5 | fit s | extract s/img |")
-    print("|---|---|---|---|---|---|")
+    print("| preset | dim | R@1 | R@5 | R@1 strict | R@5 strict | load+fit s | extract s/img (VLAD: + local features) |")
+    print("|---|---|---|---|---|---|---|---|")
     cache: dict = {}
     for p in args.presets:
-        r, dim, tf, te = evaluate(p, images, db, qs, correct, args.resize_max, cache)
-        print(f"| {p} | {dim} | {r[1]:.3f} | {r[5]:.3f} | {tf:.1f} | {te:.2f} |", flush=True)
+        r, rs, dim, tf, te = evaluate(p, images, db, qs, correct, args.resize_max, cache)
+        print(f"| {p} | {dim} | {r[1]:.3f} | {r[5]:.3f} | {rs[1]:.3f} | {rs[5]:.3f} | {tf:.1f} | {te:.2f} |", flush=True)
     return 0
 
 

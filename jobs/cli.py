@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "jobs.map_cli",
     "jobs.evaluate_cli",
     "jobs.dataset_cli",
+    "jobs.scene_cli",
 ]
 
 

@@ -199,7 +199,7 @@ class Evaluation:
             "median_rotation_error_deg": _encode(self.median_rotation_error_deg),
             "median_translation_error_localized_m": _encode(self.median_translation_error_localized_m),
             "median_rotation_error_localized_deg": _encode(self.median_rotation_error_localized_deg),
-            "record_stats": self.record_stats,
+            "record_stats": {k: {m: _encode(v) for m, v in d.items()} for k, d in self.record_stats.items()},
             "queries": [
                 {"name": n, "localized": bool(ok), "translation_error_m": _encode(float(t)),
                  "rotation_error_deg": _encode(float(r))}
@@ -219,7 +219,7 @@ class Evaluation:
                 rotation_errors_deg=np.array([_decode(e["rotation_error_deg"]) for e in q], dtype=np.float64),
                 localized=np.array([bool(e["localized"]) for e in q], dtype=bool),
                 thresholds=_check_thresholds((th["translation_m"], th["rotation_deg"]) for th in d["thresholds"]),
-                record_stats={k: dict(v) for k, v in d.get("record_stats", {}).items()},
+                record_stats={k: {m: _decode(x) for m, x in v.items()} for k, v in d.get("record_stats", {}).items()},
             )
         except (KeyError, TypeError, ValueError) as e:
             raise FuseLocError(f"not an evaluation summary: {type(e).__name__}: {e}") from None
@@ -315,6 +315,10 @@ def evaluate(
         if unknown:
             raise FuseLocError(f"{len(unknown)} record(s) for queries not in the ground truth: {_names_list(unknown)}")
 
+    no_gt = [n for n, p in ground_truth.items() if p is None]
+    if no_gt:
+        raise FuseLocError(f"ground truth has no pose (None) for {_names_list(no_gt)}")
+
     names = tuple(sorted(ground_truth))
     t_err = np.full(len(names), np.inf)
     r_err = np.full(len(names), np.inf)
@@ -324,6 +328,9 @@ def evaluate(
         if est is None:
             continue
         t_err[i], r_err[i] = pose_error(est, ground_truth[name])
+        if not (math.isfinite(t_err[i]) and math.isfinite(r_err[i])):
+            # A NaN/inf pose is a bug upstream, not a failure to hide: it would read as "localized".
+            raise FuseLocError(f"estimate or ground truth for {name!r} is not finite")
         localized[i] = True
     missing = len(names) - len(estimates)
     if missing:

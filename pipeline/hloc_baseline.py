@@ -49,6 +49,8 @@ class HierarchicalLocalizer:
     LocalFeatures` of the database images; db_global `[M x G]` with db_names `[M]` (images of
     the reconstruction); matcher: `.match(f_query, f_db) -> [K x 2]`."""
 
+    variant = VARIANT
+
     def __init__(self, reconstruction: pycolmap.Reconstruction, feature_store, db_global: np.ndarray,
                  db_names, local_extractor=None, global_extractor=None, matcher=None,
                  config: HierarchicalConfig = HierarchicalConfig()):
@@ -69,20 +71,21 @@ class HierarchicalLocalizer:
         self.reconstruction, self.feature_store, self.db_global = reconstruction, feature_store, db_global
         self.local_extractor, self.global_extractor, self.matcher = local_extractor, global_extractor, matcher
         self.config = config
-        self._point3D_ids: dict[int, np.ndarray] = {}
+        self._lifts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    variant = VARIANT
-
-    def point3D_ids(self, image_id: int) -> np.ndarray:
-        """`[num_points2D]` int64: the 3D point each keypoint of a database image observes, -1 none."""
-        if image_id not in self._point3D_ids:
+    def lift(self, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """For each keypoint of a database image: (point3D id `[num_points2D]` int64, -1 where it
+        observes none; xyz `[num_points2D x 3]`, NaN there). Cached per image."""
+        if image_id not in self._lifts:
             image = self.reconstruction.image(image_id)
             ids = np.full(image.num_points2D(), -1, dtype=np.int64)
+            xyz = np.full((image.num_points2D(), 3), np.nan)
             for idx, p in enumerate(image.points2D):
                 if p.has_point3D():
                     ids[idx] = p.point3D_id
-            self._point3D_ids[image_id] = ids
-        return self._point3D_ids[image_id]
+                    xyz[idx] = self.reconstruction.point3D(p.point3D_id).xyz
+            self._lifts[image_id] = ids, xyz
+        return self._lifts[image_id]
 
     def localize(self, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
         """Image `[H x W x 3]` uint8 RGB -> LocalizationResult (extraction timed too)."""
@@ -99,25 +102,23 @@ class HierarchicalLocalizer:
         result.timings = {"extract": t_local, "global": t_global, **result.timings}
         return result
 
-    def correspondences(self, local: LocalFeatures, retrieved: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        """(query keypoint rows `[K]`, point3D ids `[K]`) from matching the query to the
-        retrieved database images (indices into db_names)."""
-        rows, points = [], []
+    def correspondences(self, local: LocalFeatures, retrieved: list[int]):
+        """(query keypoint rows `[K]`, point3D ids `[K]`, xyz `[K x 3]`) from matching the query
+        to the retrieved database images (indices into db_names)."""
+        rows, ids, xyz = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros((0, 3))]
         for j in retrieved:
-            name, image_id = self.db_names[j], self.image_ids[j]
+            name = self.db_names[j]
             db_features = self.feature_store.get(name)
-            ids = self.point3D_ids(image_id)
-            if len(db_features) != len(ids):
+            point_ids, points = self.lift(self.image_ids[j])
+            if len(db_features) != len(point_ids):
                 raise ShapeError(f"database image {name}: {len(db_features)} stored keypoints but the map "
-                                 f"has {len(ids)} 2D points: features and map do not belong together")
+                                 f"has {len(point_ids)} 2D points: features and map do not belong together")
             matches = np.asarray(self.matcher.match(local, db_features), dtype=np.int64).reshape(-1, 2)
-            lifted = ids[matches[:, 1]]
-            has_3d = lifted >= 0
+            has_3d = point_ids[matches[:, 1]] >= 0
             rows.append(matches[has_3d, 0])
-            points.append(lifted[has_3d])
-        if not rows:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(rows), np.concatenate(points)
+            ids.append(point_ids[matches[has_3d, 1]])
+            xyz.append(points[matches[has_3d, 1]])
+        return np.concatenate(rows), np.concatenate(ids), np.concatenate(xyz)
 
     def localize_features(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
                           name: str) -> LocalizationResult:
@@ -137,9 +138,9 @@ class HierarchicalLocalizer:
             return failure(name, VARIANT, "no keypoints in the query image", timings=timings, info=info)
 
         t = time.perf_counter()
-        rows, point_ids = self.correspondences(local, retrieved)
+        rows, point_ids, xyz = self.correspondences(local, retrieved)
         timings["match"] = time.perf_counter() - t
-        xyz = np.array([self.reconstruction.point3D(int(p)).xyz for p in point_ids], dtype=np.float64).reshape(-1, 3)
+        info["num_3d_points"] = len(np.unique(point_ids))
         t = time.perf_counter()
         estimate = estimate_pose(local.keypoints[rows], xyz, camera, self.config.pose)
         timings["pose"] = time.perf_counter() - t

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import FormatError, MissingDependencyError, ShapeError, UnknownNameError
+from .errors import FormatError, ShapeError, UnknownNameError
 from .features.base import LocalFeatures
 from .features.weights import ShippedWeights, load_checkpoint, resolve_weights
 
@@ -180,11 +180,12 @@ class LightGlueMatcher(Matcher):
     def _feature_name(self, f0: LocalFeatures, f1: LocalFeatures) -> str:
         if self.config.features is not None:
             return self.config.features
-        names = {f0.meta.get("feature"), f1.meta.get("feature")}
-        if len(names) != 1 or None in names or "" in names:
-            raise MissingDependencyError(
-                f"LightGlue needs to know which extractor made the features (got {sorted(map(str, names))}); "
-                "set MatcherConfig.features"
+        names = {f0.meta.get("feature") or "", f1.meta.get("feature") or ""}
+        if len(names) != 1 or "" in names:
+            raise UnknownNameError(
+                "LightGlue feature (features carry no single extractor name; set MatcherConfig.features)",
+                "/".join(sorted(names)),
+                LIGHTGLUE_WEIGHTS,
             )
         return names.pop()
 

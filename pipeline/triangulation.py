@@ -27,6 +27,7 @@ import logging
 import shutil
 import time
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,8 @@ from .features.base import FeatureConfig, LocalFeatures
 from .pairs import pairs_from_covisibility
 
 logger = logging.getLogger(__name__)
+
+_FEATURE_CACHE = 64  # images whose features stay loaded while matching
 
 
 @dataclass(frozen=True)
@@ -231,6 +234,18 @@ def filter_points(reconstruction: pycolmap.Reconstruction, max_reproj_error_px: 
     return before - reconstruction.num_points3D()
 
 
+def _unique_pairs(pairs) -> list[tuple[str, str]]:
+    """Pairs in order, duplicates (either order) dropped; a self-pair is an error."""
+    seen, out = set(), []
+    for name0, name1 in pairs:
+        if name0 == name1:
+            raise FuseLocError(f"image paired with itself: {name0!r}")
+        if frozenset((name0, name1)) not in seen:
+            seen.add(frozenset((name0, name1)))
+            out.append((name0, name1))
+    return out
+
+
 def _load_reference(reference_model) -> pycolmap.Reconstruction:
     from ..storage.colmap import read_model
 
@@ -287,7 +302,7 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
     elif isinstance(pairs, (str, Path)):
         pair_list = read_pairs(pairs, known_names=images)
     else:
-        pair_list = list(pairs)
+        pair_list = _unique_pairs(pairs)
         unknown = sorted({n for p in pair_list for n in p} - images.keys())
         if unknown:
             raise FuseLocError(f"{len(unknown)} paired images are not in the reference model, e.g. {unknown[0]!r}")
@@ -298,14 +313,16 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
     matcher = get_matcher(matcher_config)
     db = _create_database(paths.database, reference)
     n_matches = n_inliers = n_pairs_used = 0
+    # Descriptors of a large map do not fit in memory: keep keypoints only, and a small cache of
+    # features for matching (pairs come grouped by their first image).
+    features = lru_cache(maxsize=_FEATURE_CACHE)(store.get)
+    keypoints: dict[str, np.ndarray] = {}
     try:
-        features = {}
         for name in tqdm(names, desc="keypoints -> database", unit="image"):
-            f = store.get(name)
-            features[name] = f
-            db.write_keypoints(images[name].image_id, np.ascontiguousarray(f.keypoints, dtype=np.float32))
+            keypoints[name] = np.ascontiguousarray(store.get(name).keypoints, dtype=np.float32)
+            db.write_keypoints(images[name].image_id, keypoints[name])
         for name0, name1 in tqdm(pair_list, desc=f"match ({matcher_config.name}) + verify", unit="pair"):
-            f0, f1 = features[name0], features[name1]
+            f0, f1 = features(name0), features(name1)
             matches = np.asarray(matcher.match(f0, f1), dtype=np.int64).reshape(-1, 2)
             inliers = verify_matches(f0, f1, matches, images[name0], images[name1], max_epipolar_px)
             n_matches += len(matches)
@@ -329,7 +346,7 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
                             config.min_tri_angle_deg, config.min_track_length)
     if removed:
         logger.info("final filter removed %d points", removed)
-    _check_observations_are_keypoints(rec, features)
+    _check_observations_are_keypoints(rec, keypoints)
 
     shutil.rmtree(tmp_model)
     tmp_model.mkdir()
@@ -355,10 +372,10 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
     return paths.model
 
 
-def _check_observations_are_keypoints(rec: pycolmap.Reconstruction, features: dict[str, LocalFeatures]) -> None:
+def _check_observations_are_keypoints(rec: pycolmap.Reconstruction, keypoints: dict[str, np.ndarray]) -> None:
     """Guard the invariant the codebook relies on: points2D are the stored keypoints, in order."""
     for image in rec.images.values():
-        kp = features[image.name].keypoints
+        kp = keypoints[image.name]
         xy = np.array([p.xy for p in image.points2D]).reshape(-1, 2)
         if xy.shape != kp.shape or (len(kp) and np.abs(xy - kp).max() > 1e-3):
             raise FuseLocError(f"triangulated image {image.name!r}: points2D do not match the stored keypoints")

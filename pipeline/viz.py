@@ -79,7 +79,7 @@ def _cdf_axis(ax, evaluations, attr: str, marks: Sequence[float], unit: str, flo
     at the left edge so the axis stays readable."""
     errors = {label: getattr(e, attr) for label, e in evaluations.items()}
     finite = np.concatenate([x[np.isfinite(x)] for x in errors.values()])
-    lo = max(floor, min([*marks, *finite[finite > 0]]) / 2)
+    lo = max(floor, min([*marks, *finite]) / 2)
     hi = max([*marks, *finite]) * 2
     for (label, x), e in zip(errors.items(), evaluations.values()):
         ok = np.sort(np.clip(x[np.isfinite(x)], lo, None))
@@ -92,7 +92,7 @@ def _cdf_axis(ax, evaluations, attr: str, marks: Sequence[float], unit: str, flo
         ax.text(m, 0.98, f"{m:g}{unit} ", transform=ax.get_xaxis_transform(), va="top", ha="right",
                 rotation=90, fontsize=8, color="0.3")
     ax.set_xscale("log")
-    ax.set_xlim(lo, hi)
+    ax.set_xlim(lo / 1.5, hi)  # a margin, so a step at the left edge (exact poses) shows
     ax.set_ylim(0, 100)
     ax.grid(True, which="major", alpha=0.3)
     ax.set_ylabel("queries with smaller error [%]")
@@ -106,13 +106,14 @@ def plot_error_cdf(evaluations: Mapping[str, Evaluation], path: str | Path, titl
     if not evaluations:
         raise FuseLocError("plot_error_cdf: no evaluations to plot")
     thresholds = sorted({th for e in evaluations.values() for th in e.thresholds})
-    fig = Figure(figsize=(11, 4.5), dpi=100, layout="constrained")
+    fig = Figure(figsize=(11, 5), dpi=100, layout="constrained")
     ax_t, ax_r = fig.subplots(1, 2)
     _cdf_axis(ax_t, evaluations, "translation_errors_m", sorted({t for t, _ in thresholds}), " m", 1e-4)
     _cdf_axis(ax_r, evaluations, "rotation_errors_deg", sorted({r for _, r in thresholds}), "°", 1e-3)
     ax_t.set_xlabel("translation error (camera centre distance) [m]")
     ax_r.set_xlabel("rotation error [deg]")
-    ax_t.legend(loc="upper left", fontsize=8)
+    fig.legend(*ax_t.get_legend_handles_labels(), loc="outside lower center", ncol=min(3, len(evaluations)),
+               fontsize=8)
     first = next(iter(evaluations.values()))
     labels = ", ".join(threshold_label(t, r) for t, r in first.thresholds)
     fig.suptitle(title or f"Cumulative pose error over {first.num_queries} queries "
@@ -182,9 +183,12 @@ def _robust_limits(ax, xy: np.ndarray, must_show: np.ndarray):
     b = np.concatenate(parts)
     lo, hi = b.min(0), b.max(0)
     pad = 0.05 * max(hi - lo) + 1e-9
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal", adjustable="datalim")  # fill the figure, keep metres square
+    # Replace the data limits (not fixed view limits, which 'datalim' would have to override):
+    # the view then grows along one axis to fill the figure with square metres.
+    ax.ignore_existing_data_limits = True
+    ax.update_datalim([lo - pad, hi + pad])
+    ax.autoscale_view(tight=True)
+    ax.set_aspect("equal", adjustable="datalim")
 
 
 def _model_arrays(reconstruction: pycolmap.Reconstruction):

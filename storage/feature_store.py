@@ -37,7 +37,7 @@ class MissingFeaturesError(FuseLocError, KeyError):
 
 def _check_name(name: str) -> PurePosixPath:
     path = PurePosixPath(name)
-    if not name or path.is_absolute() or any(part in ("", ".", "..") for part in path.parts) or "\\" in name:
+    if not name or path.is_absolute() or "\\" in name or any(p in ("", ".", "..") for p in name.split("/")):
         raise InvalidImageNameError(f"invalid image name {name!r}: use a relative path without '.' or '..'")
     return path
 

@@ -51,10 +51,9 @@ logger = logging.getLogger(__name__)
 
 PIXEL_OFFSET = 0.5  # COLMAP pixel = Strecha pixel + 0.5 (see the module docstring)
 SITE_SPACING_M = 1000.0
-# Scenes photographed at the same site with ground truth in one world frame. Scenes not listed
-# are their own site.
-STRECHA_SITES = {"fountain-P11": "eth-fountain", "entry-P10": "eth-fountain", "castle-P19": "castle",
-                 "castle-P30": "castle", "Herz-Jesus-P8": "herz-jesus", "Herz-Jesus-P25": "herz-jesus"}
+# Scenes whose ground truth shares one world frame (stated by the data's README); every other
+# scene is its own site. Extend only with verified facts.
+STRECHA_SITES = {"fountain-P11": "fountain-entry", "entry-P10": "fountain-entry"}
 _ROTATION_TOLERANCE = 1e-4  # the files are orthonormal to ~1e-6; 1e-4 still catches a wrong matrix
 
 

@@ -26,3 +26,25 @@ def strecha_root() -> Path:
 def strecha_image(strecha_root) -> Path:
     """One real photograph (3072 x 2048)."""
     return strecha_root / "fountain-P11" / "images" / "0000.jpg"
+
+
+@pytest.fixture(scope="session")
+def ray_session(tmp_path_factory):
+    """One real local Ray cluster for the whole test run (start-up costs ~4 s and ~2 GB).
+
+    Its temp files (and the auth token Ray would write under ~/.ray) stay in the test's temp dir.
+    """
+    import ray
+
+    tmp = tmp_path_factory.mktemp("ray")
+    os.environ["RAY_TMPDIR"] = str(tmp)
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        _temp_dir=str(tmp),
+        log_to_driver=False,
+        object_store_memory=1 << 30,
+        runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}},
+    )
+    yield ray
+    ray.shutdown()

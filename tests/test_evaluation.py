@@ -17,6 +17,7 @@ from fuseloc.pipeline.evaluation import (DEFAULT_THRESHOLDS, Evaluation, estimat
 from fuseloc.pipeline.geometry import camera_center, rigid
 from fuseloc.pipeline.results import LocalizationResult
 from fuseloc.storage.poses import write_poses
+from fuseloc.storage.strecha import scene_cameras
 from fuseloc.storage.records import read_records, write_records
 
 AXIS = np.array([2.0, -1.0, 3.0]) / np.linalg.norm([2.0, -1.0, 3.0])
@@ -135,6 +136,10 @@ def test_unknown_names_and_bad_inputs_are_errors():
         evaluate(est, gt, thresholds=[(0.25, -2.0)])
     with pytest.raises(FuseLocError, match="pair"):
         evaluate(est, gt, thresholds=[(0.25,)])
+    with pytest.raises(FuseLocError, match="not finite"):
+        evaluate({"q0.jpg": pycolmap.Rigid3d(pycolmap.Rotation3d(), [np.nan, 0, 0])}, gt)
+    with pytest.raises(FuseLocError, match="no pose.*'q1.jpg'"):
+        evaluate(est, {**gt, "q1.jpg": None})
     rec = [LocalizationResult("q0.jpg", None), LocalizationResult("q0.jpg", None)]
     with pytest.raises(FuseLocError, match="more than once: 'q0.jpg'"):
         estimates_from_records(rec)
@@ -206,22 +211,12 @@ def test_parquet_records_round_trip(tmp_path):
         read_records(tmp_path / "missing.parquet")
 
 
-def _strecha_poses(scene_dir) -> dict[str, pycolmap.Rigid3d]:
-    """Ground-truth cam_from_world of a Strecha scene (README: R camera-to-world, C centre)."""
-    poses = {}
-    for f in sorted((scene_dir / "gt_dense_cameras").glob("*.camera")):
-        rows = np.loadtxt(f, max_rows=8)  # K, distortion, R, C (line 9, the size, has 2 values)
-        R_c2w, C = rows[4:7], rows[7]
-        poses[f.name.removesuffix(".camera")] = rigid(R_c2w.T, -R_c2w.T @ C)
-    return poses
-
-
 def _is_png(path) -> bool:
     return path.is_file() and path.stat().st_size > 1000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_cli_evaluate_end_to_end(tmp_path, strecha_root, capsys):
-    poses = _strecha_poses(strecha_root / "fountain-P11")
+    poses = {name: c.cam_from_world() for name, c in scene_cameras(strecha_root / "fountain-P11")}
     gt = {n: p for i, (n, p) in enumerate(sorted(poses.items())) if i % 3 == 1}  # the README's query split
     names = sorted(gt)
     assert len(names) == 4
@@ -246,6 +241,7 @@ def test_cli_evaluate_end_to_end(tmp_path, strecha_root, capsys):
     assert summary["median_translation_error_m"] == "inf"
     assert summary["median_translation_error_localized_m"] == pytest.approx(0.16, rel=1e-6)
     assert summary["record_stats"]["num_matches"]["mean"] == pytest.approx(101.0)
+    assert summary["model"] is None
     assert summary["plots"] == {"error_cdf": str(out / "error_cdf.png"), "query_map": str(out / "query_map.png")}
     assert _is_png(out / "error_cdf.png") and _is_png(out / "query_map.png")
 
@@ -259,3 +255,7 @@ def test_cli_evaluate_end_to_end(tmp_path, strecha_root, capsys):
     write_poses({**est, "9999.jpg": gt[names[0]]}, tmp_path / "bad.txt")
     assert main(["evaluate", str(tmp_path / "bad.txt"), str(tmp_path / "gt.txt"), "--no-plots"]) == 2
     assert "'9999.jpg'" in capsys.readouterr().err
+    # A map model that is not there fails before anything is written.
+    assert main(["evaluate", str(tmp_path / "results.txt"), str(tmp_path / "gt.txt"), "--model",
+                 str(tmp_path / "nomodel"), "--out", str(tmp_path / "never")]) == 2
+    assert "nomodel" in capsys.readouterr().err and not (tmp_path / "never").exists()

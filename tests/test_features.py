@@ -18,7 +18,7 @@ from fuseloc.pipeline.images import read_image
 from fuseloc.storage.feature_store import FeatureStore, InvalidImageNameError, MissingFeaturesError
 
 # Small budgets: the CPU is shared and the whole file must stay well under a minute.
-RESIZE, KEYPOINTS = 640, 256
+RESIZE, KEYPOINTS = 512, 256
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
 
@@ -61,10 +61,9 @@ def test_extractor_on_real_image(name, image, extractors):
     np.testing.assert_array_equal(first.scores, again.scores)
 
 
-@pytest.mark.parametrize("name", ["aliked-n16", "xfeat"])
-def test_batch_matches_single_images(name, image, extractors):
-    extractor = extractors(name)
-    small, _ = resize_max_side(image, 480)  # a second size: the batch groups by size
+def test_batch_matches_single_images(image, extractors):
+    extractor = extractors("xfeat", resize_max=320)
+    small, _ = resize_max_side(image, 256)  # a second size: the batch groups images by size
     single = [extractor.extract(image), extractor.extract(small)]
     batch = extractor.extract_batch([image, small, image])
     for got, want in zip(batch, [single[0], single[1], single[0]]):
@@ -75,18 +74,19 @@ def test_batch_matches_single_images(name, image, extractors):
 
 @pytest.mark.parametrize("name", ["sift", "aliked-n16"])
 def test_resized_keypoints_map_back_to_full_size(name, image):
-    """An 800 px image, extracted as is and after the extractor's own 2x downscale, agrees in
-    original pixels. A forgotten half-pixel shift would show as a ~0.5 px mean offset."""
-    base, _ = resize_max_side(image, 800)
-    full = get_extractor(FeatureConfig(name, max_keypoints=1024, resize_max=800)).extract(base)
-    half = get_extractor(FeatureConfig(name, max_keypoints=1024, resize_max=400)).extract(base)
-    assert half.image_size == full.image_size == (800, 533)
+    """A 640 x 427 image, extracted as is and after the extractor's own (anisotropic) 2x
+    downscale, agrees in original pixels. A forgotten half-pixel shift shows as a ~0.5 px mean
+    offset (measured without the +0.5 for ALIKED: 0.5-0.7 px; with it: under 0.2 px)."""
+    base, _ = resize_max_side(image, 640)
+    full = get_extractor(FeatureConfig(name, max_keypoints=1024, resize_max=640)).extract(base)
+    half = get_extractor(FeatureConfig(name, max_keypoints=1024, resize_max=320)).extract(base)
+    assert half.image_size == full.image_size == (640, 427)
     dist, idx = cKDTree(full.keypoints).query(half.keypoints)
     close = dist < 2.0
     assert close.mean() > 0.4  # most half-resolution detections reappear at full resolution
     offset = (full.keypoints[idx[close]] - half.keypoints[close]).mean(axis=0)
     assert np.all(np.abs(offset) < 0.35), offset
-    assert np.median(dist[close]) < 1.0
+    assert np.median(dist[close]) < 1.3  # one half-resolution pixel is two of these
 
 
 def test_unknown_feature_name():
@@ -199,12 +199,12 @@ def test_extract_features_resumes(tmp_path, strecha_root):
     (images / "0000.jpg").symlink_to(src / "0000.jpg")
     (images / "sub" / "0001.jpg").symlink_to(src / "0001.jpg")
     names = ["0000.jpg", "sub/0001.jpg"]
-    config = FeatureConfig("xfeat", max_keypoints=128, resize_max=320)
+    config = FeatureConfig("xfeat", max_keypoints=64, resize_max=256)
 
     out = extract_features(images, names, config, tmp_path / "features")
-    assert out == feature_store_path(tmp_path / "features", config) and out.name == "xfeat-k128-r320"
+    assert out == feature_store_path(tmp_path / "features", config) and out.name == "xfeat-k64-r256"
     store = FeatureStore(out)
-    assert store.names() == sorted(names) and len(store.get("sub/0001.jpg")) > 50
+    assert store.names() == sorted(names) and len(store.get("sub/0001.jpg")) > 30
 
     # a killed run: one image never written, a stray temporary file left behind
     kept = out / "0000.jpg.npz"

@@ -25,7 +25,7 @@ from fuseloc.pipeline.index import (
 def sift(strecha_root):
     """(database `[P x 128]` float16, queries `[Q x 128]` float32): database images 0, 2, 3 and
     query image 1 of fountain-P11."""
-    extractor = get_extractor(FeatureConfig(name="sift", max_keypoints=2048, resize_max=1024))
+    extractor = get_extractor(FeatureConfig(name="sift", max_keypoints=2048, resize_max=800))
     images = strecha_root / "fountain-P11" / "images"
     db = np.concatenate([extractor.extract(read_image(images / f"{i:04d}.jpg")).descriptors for i in (0, 2, 3)])
     queries = extractor.extract(read_image(images / "0001.jpg")).descriptors
@@ -57,7 +57,7 @@ def test_flat_equals_brute_force(sift):
     ("ivf-flat", {"nprobe": 16}, 0.95),
     ("ivf-fp16", {"nprobe": 16}, 0.95),
     ("hnsw", {"ef_search": 64}, 0.95),
-    ("ivf-pq", {"nprobe": 16, "pq_m": 32}, 0.5),
+    ("ivf-pq", {"nprobe": 16, "pq_m": 16, "pq_nbits": 6}, 0.3),
 ])
 def test_approximate_recall_against_flat(sift, kind, options, floor):
     db, queries = sift

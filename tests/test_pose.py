@@ -8,7 +8,8 @@ import pycolmap
 import pytest
 
 from fuseloc.pipeline.errors import ConfigError, ShapeError, UnknownNameError
-from fuseloc.pipeline.geometry import camera_center, project, rigid, rotation_angle_deg
+from fuseloc.pipeline.evaluation import pose_error
+from fuseloc.pipeline.geometry import project, rigid
 from fuseloc.pipeline.pose import (
     POSELIB_CAMERA_MODELS,
     PoseConfig,
@@ -33,12 +34,6 @@ def make_camera(model: str) -> pycolmap.Camera:
     return pycolmap.Camera(model=model, width=W, height=H, params=CAMERAS[model])
 
 
-def pose_errors(estimate: pycolmap.Rigid3d, truth: pycolmap.Rigid3d) -> tuple[float, float]:
-    """(camera-centre distance, rotation angle in degrees)."""
-    dR = estimate.rotation.matrix() @ truth.rotation.matrix().T
-    return float(np.linalg.norm(camera_center(estimate) - camera_center(truth))), rotation_angle_deg(dR)
-
-
 def scene(camera: pycolmap.Camera, n: int, rng: np.random.Generator):
     """A known pose and n world points visible in the image: `[n x 2]` pixels, `[n x 3]` world."""
     angle = np.radians(20.0)
@@ -61,7 +56,7 @@ def test_exact_correspondences_recover_pose_for_every_model(model):
     assert np.all(depth > 0)
     est = estimate_pose(x, X, camera, PoseConfig(max_reproj_error=2.0))
     assert est is not None and est.num_inliers == 60
-    dt, dr = pose_errors(est.cam_from_world, truth)
+    dt, dr = pose_error(est.cam_from_world, truth)
     assert dt < 1e-6 and dr < 1e-6, (model, dt, dr)
 
 
@@ -76,7 +71,7 @@ def test_outliers_and_noise():
     x[outlier] = np.column_stack([rng.uniform(0, W, outlier.sum()), rng.uniform(0, H, outlier.sum())])
     est = estimate_pose(x, X, camera, PoseConfig(max_reproj_error=8.0))
     assert est is not None
-    dt, dr = pose_errors(est.cam_from_world, truth)
+    dt, dr = pose_error(est.cam_from_world, truth)
     # 1 px noise at f=900 over points 4-12 m away: millimetres and hundredths of a degree.
     assert dt < 0.01 and dr < 0.05, (dt, dr)
     assert est.inlier_mask.shape == (n,)
@@ -101,7 +96,7 @@ def test_pixel_convention_matches_pycolmap():
     truth, X = scene(camera, 80, rng)
     x, _ = project(camera, truth, X)
     shifted = estimate_pose(x - 0.5, X, camera, PoseConfig(max_reproj_error=2.0))
-    dt, _ = pose_errors(shifted.cam_from_world, truth)
+    dt, _ = pose_error(shifted.cam_from_world, truth)
     assert dt > 1e-4
 
 

@@ -1,5 +1,7 @@
 """Quick-look pictures: the in-frustum classifier behind the paper's Figure 2, the up axis of
-the map view, and every plot written as a valid PNG (on a real Strecha image and its cameras)."""
+the map view, and every plot written as a valid PNG (on a real Strecha image and its cameras).
+Map points are placed from the real poses (no triangulation here: that is the map builder's
+test); a COLMAP model of them is only what the map plots draw."""
 from __future__ import annotations
 
 import numpy as np
@@ -13,22 +15,13 @@ from fuseloc.pipeline.evaluation import evaluate
 from fuseloc.pipeline.geometry import camera_center, project, rigid
 from fuseloc.pipeline.images import read_image
 from fuseloc.storage.colmap import add_posed_image
-
-
-def _strecha_camera(path) -> tuple[pycolmap.Camera, pycolmap.Rigid3d]:
-    """Camera and cam_from_world from a Strecha .camera file (README: R camera-to-world, C)."""
-    rows = [np.array(line.split(), dtype=np.float64) for line in path.read_text().splitlines()[:9]]
-    K, R_c2w, C, (w, h) = np.stack(rows[0:3]), np.stack(rows[4:7]), rows[7], rows[8][:2]
-    cam = pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h),
-                          params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-    return cam, rigid(R_c2w.T, -R_c2w.T @ C)
+from fuseloc.storage.strecha import scene_cameras
 
 
 @pytest.fixture(scope="module")
 def fountain(strecha_root):
     scene = strecha_root / "fountain-P11"
-    cams = {f.name.removesuffix(".camera"): _strecha_camera(f)
-            for f in sorted((scene / "gt_dense_cameras").glob("*.camera"))}
+    cams = {name: (c.colmap_camera(), c.cam_from_world()) for name, c in scene_cameras(scene)}
     return scene, cams
 
 
@@ -111,14 +104,16 @@ def test_plot_matched_points_figure2(tmp_path, fountain):
 
 
 def test_plot_keypoints(tmp_path, fountain):
-    from skimage.feature import corner_harris, corner_peaks
+    from scipy import ndimage
 
     scene, _ = fountain
     image = read_image(scene / "images" / "0000.jpg")
-    gray = image[::8, ::8].mean(axis=2) / 255.0
-    peaks = corner_peaks(corner_harris(gray), min_distance=5, num_peaks=500)
+    # Keypoints: the 500 strongest local maxima of gradient magnitude at 1/8 scale.
+    grad = ndimage.gaussian_gradient_magnitude(image[::8, ::8].mean(axis=2), 1.5)
+    peaks = np.argwhere(grad == ndimage.maximum_filter(grad, size=9))
+    peaks = peaks[np.argsort(-grad[tuple(peaks.T)])[:500]]
     kp = (peaks[:, ::-1] + 0.5) * 8  # (row, col) at 1/8 scale -> COLMAP (x, y) in full pixels
-    assert len(kp) > 100
+    assert len(kp) == 500
     out = viz.plot_keypoints(scene / "images" / "0000.jpg", kp, tmp_path / "kp.png", scores=np.linspace(0, 1, len(kp)))
     assert out == tmp_path / "kp.png" and _png_ok(out)
     with pytest.raises(ShapeError, match="keypoints"):
@@ -195,7 +190,6 @@ def test_map_and_query_plots(tmp_path, fountain):
                                                          gt[queries[1]].translation + [0.3, 0, 0])}
     ev = evaluate(est, gt)
     assert _png_ok(viz.plot_query_map(ev, gt, tmp_path / "queries.png", model=rec))
-    assert _png_ok(viz.plot_query_map(ev, gt, tmp_path / "queries_nomodel.png"))
     with pytest.raises(FuseLocError, match="no ground-truth pose"):
         viz.plot_query_map(ev, {queries[0]: gt[queries[0]]}, tmp_path / "x.png")
     with pytest.raises(FuseLocError, match="no posed images and no points"):

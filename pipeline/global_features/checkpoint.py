@@ -42,7 +42,7 @@ def _torch_modules():
             self.block1, self.block2, self.block3 = a.block1, a.block2, a.block3
             self.block4 = a.block4 if layer == "block4" else None
             self.pool2, self.pool4 = a.pool2, a.pool4
-            self.channels = a.block3.conv2.out_channels if layer == "block3" else a.block4.conv2.out_channels
+            self.channels = (a.block3 if layer == "block3" else a.block4).downsample.out_channels
 
         def forward(self, x):
             h, w = (x.shape[-2] // 32) * 32, (x.shape[-1] // 32) * 32

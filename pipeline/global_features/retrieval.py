@@ -27,3 +27,25 @@ def nearest_database_images(query_descs: np.ndarray, db_descs: np.ndarray, k: in
     index.add(db)
     sims, idx = index.search(q, min(k, len(db)))
     return idx.astype(np.int64), sims.astype(np.float32)
+
+
+def pose_neighbours(centres: np.ndarray, axes: np.ndarray, groups: np.ndarray, queries, database,
+                    n: int = 3, max_angle_deg: float = 45.0) -> list[set[int]]:
+    """Ground truth for retrieval: for each query, the database images that count as correct.
+
+    centres `[N x 3]` camera centres, axes `[N x 3]` unit viewing directions (camera z axis in
+    the world), groups `[N]` scene/site ids. Correct: same group, viewing direction within
+    `max_angle_deg` of the query's, and among the `n` closest such cameras by centre distance.
+    """
+    out = []
+    for q in queries:
+        cand = [j for j in database if groups[j] == groups[q]
+                and np.degrees(np.arccos(np.clip(axes[j] @ axes[q], -1.0, 1.0))) < max_angle_deg]
+        cand.sort(key=lambda j: float(np.linalg.norm(centres[j] - centres[q])))
+        out.append(set(cand[:n]))
+    return out
+
+
+def recall_at_k(ranked: np.ndarray, correct: list[set[int]], ks=(1, 5)) -> dict[int, float]:
+    """Share of queries with a correct image among their top k. ranked `[Q x >=k]` database ids."""
+    return {k: float(np.mean([len(set(map(int, r[:k])) & c) > 0 for r, c in zip(ranked, correct)])) for k in ks}

@@ -81,7 +81,8 @@ class VLADExtractor(GlobalExtractor):
         return FeatureConfig(name=c.local, max_keypoints=c.local_max_keypoints,
                              resize_max=c.resize_max, device=c.device)
 
-    def _local(self, image: np.ndarray, local: LocalFeatures | None) -> LocalFeatures:
+    def local_features(self, image: np.ndarray, local: LocalFeatures | None = None) -> LocalFeatures:
+        """`local` if given, else the local features of `image` by `config.local`."""
         if local is not None:
             return local
         check_image(image)
@@ -94,14 +95,14 @@ class VLADExtractor(GlobalExtractor):
     def extract(self, image: np.ndarray, local: LocalFeatures | None = None) -> np.ndarray:
         if self.centroids is None:
             raise NotFittedError("vlad needs fit(database images or their local features) or from_state(...) first")
-        return finish(vlad(self._local(image, local).descriptors, self.centroids), self.dim)
+        return finish(vlad(self.local_features(image, local).descriptors, self.centroids), self.dim)
 
     def fit(self, images: Iterable[np.ndarray] = (), local: Iterable[LocalFeatures] | None = None) -> "VLADExtractor":
         """Fit the vocabulary on the database's local descriptors (given, or computed from `images`).
 
         At most `config.max_train_descriptors` descriptors, sampled with `config.seed`.
         """
-        feats = list(local) if local is not None else [self._local(im, None) for im in tqdm(images, desc="VLAD local features", leave=False)]
+        feats = list(local) if local is not None else [self.local_features(im, None) for im in tqdm(images, desc="VLAD local features", leave=False)]
         if not feats:
             raise ShapeError("VLAD fit: no database images or local features given")
         desc = np.concatenate([f.descriptors for f in feats]).astype(np.float32)

@@ -33,18 +33,18 @@ from .presets import ScenePreset, get_preset
 from .render import (
     CONDITIONS,
     DATABASE_CONDITION,
-    MATERIAL_SIZE,
+    build_texture,
     Condition,
     Intrinsics,
     SceneAssets,
     render_view,
 )
-from .textures import MipTexture, make_facade, make_material
+from .textures import MipTexture
 from .trajectories import Pose, database_poses, query_poses
 
 log = logging.getLogger(__name__)
 
-PNG_OPTIONS = {"compress_level": 6, "optimize": False}  # fixed: same pixels -> same bytes
+PNG_OPTIONS = {"compress_level": 1, "optimize": False}  # fixed (same pixels -> same bytes); fast
 
 
 def depth_path(out_dir: str | Path, image_name: str) -> Path:
@@ -68,10 +68,8 @@ _WORKER_ASSETS: dict[str, SceneAssets] = {}
 
 
 def _build_texture(args) -> MipTexture:
-    kind, seed, a, b, tpm, landmark = args
-    if kind == "facade":
-        return MipTexture.build(make_facade(seed, a, b, tpm, landmark), wrap=False)
-    return MipTexture.build(make_material(seed, kind, MATERIAL_SIZE, tpm), wrap=True)
+    layout, i = args
+    return build_texture(layout, i)
 
 
 def _assets(cache: str, layout: CityLayout) -> SceneAssets:
@@ -97,22 +95,11 @@ def _render_task(args) -> str:
     return pose.name
 
 
-def _texture_jobs(layout: CityLayout) -> list[tuple]:
-    tpm = layout.texels_per_m
-    jobs = [("facade", d.seed, d.width, d.height, tpm, d.landmark) for d in layout.designs]
-    n = len(layout.material_seeds)
-    jobs += [("roof" if i == n - 1 else "wall", s, 0, 0, tpm, None) for i, s in enumerate(layout.material_seeds)]
-    return jobs
-
-
-def _pool_map(fn, items, workers: int, desc: str):
+def _map(ex, fn, items, desc: str) -> list:
     from tqdm import tqdm
 
-    if workers <= 1:
-        return [fn(x) for x in tqdm(items, desc=desc, disable=None)]
-    # spawn: safe when the caller already runs threads (torch, Ray); results do not depend on it
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
-        return list(tqdm(ex.map(fn, items, chunksize=1), total=len(items), desc=desc, disable=None))
+    it = map(fn, items) if ex is None else ex.map(fn, items, chunksize=1)
+    return list(tqdm(it, total=len(items), desc=desc, disable=None))
 
 
 def default_workers() -> int:
@@ -147,23 +134,33 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
              p.name, seed, layout.num_quads, len(layout.designs), len(db), len(queries), len(conditions))
 
     tmp = Path(tempfile.mkdtemp(prefix="fuseloc-scene-"))
+    # spawn, not fork: safe when the caller already runs threads (torch, Ray)
+    ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
     try:
-        textures = _pool_map(_build_texture, _texture_jobs(layout), workers, "textures")
-        cache = tmp / "textures.pkl"
-        with open(cache, "wb") as f:
-            pickle.dump(textures, f, protocol=pickle.HIGHEST_PROTOCOL)
-        del textures
+        if ex is None:  # in this process: textures are built lazily, as views need them
+            key = "<in-process>"
+            _WORKER_ASSETS.clear()
+            _WORKER_ASSETS[key] = SceneAssets(layout)
+        else:  # workers build the textures once, in parallel; every worker then loads them
+            n_tex = len(layout.designs) + len(layout.material_seeds)
+            textures = _map(ex, _build_texture, [(layout, i) for i in range(n_tex)], "textures")
+            key = str(tmp / "textures.pkl")
+            with open(key, "wb") as f:
+                pickle.dump(textures, f, protocol=pickle.HIGHEST_PROTOCOL)
+            del textures
         tasks = []
         for i, pose in enumerate(db):
-            tasks.append((str(cache), layout, intr, pose, [DATABASE_CONDITION],
+            tasks.append((key, layout, intr, pose, [DATABASE_CONDITION],
                           {DATABASE_CONDITION.name: str(out / "images" / pose.name)},
                           str(depth_path(out, pose.name)), [seed, 3, i], p.far))
         for i, pose in enumerate(queries):
             outputs = {c.name: str(out / "images" / "query" / c.name / pose.name) for c in conditions}
-            tasks.append((str(cache), layout, intr, pose, conditions, outputs,
+            tasks.append((key, layout, intr, pose, conditions, outputs,
                           str(depth_path(out, f"query/{pose.name}")), [seed, 4, i], p.far))
-        _pool_map(_render_task, tasks, workers, f"render {p.name}")
+        _map(ex, _render_task, tasks, f"render {p.name}")
     finally:
+        if ex is not None:
+            ex.shutdown()
         shutil.rmtree(tmp, ignore_errors=True)
         _WORKER_ASSETS.clear()
 

@@ -88,16 +88,10 @@ class SceneAssets:
     """A layout with its textures built: what a render worker holds. Deterministic for a layout."""
 
     def __init__(self, layout: CityLayout, textures: list[MipTexture] | None = None):
-        """`textures`: one per design, then one per material (built here when None)."""
+        """`textures`: one per design, then one per material; None builds each on first use
+        (a single view needs only the textures it sees)."""
         self.layout = layout
-        if textures is None:
-            tpm = layout.texels_per_m
-            textures = [MipTexture.build(make_facade(d.seed, d.width, d.height, tpm, d.landmark), wrap=False)
-                        for d in layout.designs]
-            for i, s in enumerate(layout.material_seeds):
-                kind = "roof" if i == len(layout.material_seeds) - 1 else "wall"
-                textures.append(MipTexture.build(make_material(s, kind, MATERIAL_SIZE, tpm), wrap=True))
-        self.textures = textures
+        self._textures = list(textures) if textures is not None else [None] * (len(layout.designs) + len(layout.material_seeds))
         self.noise = ValueNoise(layout.seed + 7)
         # per-quad light: sky ambient + sun on the quad's normal (no cast shadows)
         n = np.zeros((layout.num_quads, 3))
@@ -113,6 +107,24 @@ class SceneAssets:
                 corners[q, c, a] = hi[q, a] if sa else lo[q, a]
                 corners[q, c, b] = hi[q, b] if sb else lo[q, b]
         self.corners = corners
+
+
+    def texture(self, i: int) -> MipTexture:
+        if self._textures[i] is None:
+            self._textures[i] = build_texture(self.layout, i)
+        return self._textures[i]
+
+
+def build_texture(layout: CityLayout, i: int) -> MipTexture:
+    """Texture `i` of a layout: designs first (clamped), then tileable materials (the last is
+    the roof). Deterministic: seeded by the layout."""
+    tpm = layout.texels_per_m
+    if i < len(layout.designs):
+        d = layout.designs[i]
+        return MipTexture.build(make_facade(d.seed, d.width, d.height, tpm, d.landmark), wrap=False)
+    k = i - len(layout.designs)
+    kind = "roof" if k == len(layout.material_seeds) - 1 else "wall"
+    return MipTexture.build(make_material(layout.material_seeds[k], kind, MATERIAL_SIZE, tpm), wrap=True)
 
 
 def pixel_rays(intr: Intrinsics, R: np.ndarray) -> np.ndarray:
@@ -297,21 +309,23 @@ def shade(assets: SceneAssets, intr: Intrinsics, R, t, depth, surf, d, far):
         k = np.arange(len(qq))
         tpm = L.texels_per_m
         ua, va = L.u_axis[qq], L.v_axis[qq]
-        U = L.u_sign[qq] * (X[wq][k, ua] - L.u_ref[qq]) * tpm + L.tex_origin[qq, 0]
-        V = L.v_sign[qq] * (X[wq][k, va] - L.v_ref[qq]) * tpm + L.tex_origin[qq, 1]
-        dUu, dVu = L.u_sign[qq] * Xu[wq][k, ua] * tpm, L.v_sign[qq] * Xu[wq][k, va] * tpm
-        dUv, dVv = L.u_sign[qq] * Xv[wq][k, ua] * tpm, L.v_sign[qq] * Xv[wq][k, va] * tpm
+        us, vs = L.u_sign[qq] * tpm, L.v_sign[qq] * tpm
+        Xw, Xuw, Xvw = X[wq], Xu[wq], Xv[wq]
+        U = us * (Xw[k, ua] - L.u_ref[qq]) + L.tex_origin[qq, 0]
+        V = vs * (Xw[k, va] - L.v_ref[qq]) + L.tex_origin[qq, 1]
+        dUu, dVu = us * Xuw[k, ua], vs * Xuw[k, va]
+        dUv, dVv = us * Xvw[k, ua], vs * Xvw[k, va]
         fpt = np.maximum(np.hypot(dUu, dVu), np.hypot(dUv, dVv))
         lod = np.log2(np.maximum(fpt, 1e-6))
         tex = L.texture[qq]
         rgba = np.empty((len(qq), 4), np.float32)
         for ti in np.unique(tex):
             m = tex == ti
-            rgba[m] = assets.textures[ti].sample(U[m], V[m], lod[m])
+            rgba[m] = assets.texture(int(ti)).sample(U[m], V[m], lod[m])
         albedo[wq] = rgba[:, :3]
         emis[wq] = rgba[:, 3]
         # contact shadow at the foot of walls (no cast shadows otherwise)
-        zf = X[wq][:, 2]
+        zf = Xw[:, 2]
         occl = np.where(L.kind[qq] == ROOF, 1.0, 1.0 - 0.3 * np.exp(-zf / 0.6))
         light[wq] = assets.quad_light[qq] * occl
 

@@ -11,9 +11,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
+
+from ..errors import MissingDependencyError
 
 log = logging.getLogger(__name__)
 
@@ -22,19 +25,23 @@ COLOUR_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "hubble_deep_field"
 GRAY_PHOTOS = ("brick", "camera", "coins", "grass", "gravel", "moon", "page", "text")
 
 
+# files inside skimage/data, read with PIL directly (skimage.io's imageio import is slow)
+_PHOTO_FILES = {"colorwheel": "color.png", "motorcycle": "motorcycle_left.png", "rocket": "rocket.jpg",
+                "hubble_deep_field": "hubble_deep_field.jpg", "retina": "retina.jpg"}
+
+
 @lru_cache(maxsize=None)
 def photo(name: str) -> np.ndarray:
     """A bundled scikit-image photograph as `[H x W x 3]` float32 in [0, 1]."""
-    from skimage import data
+    from PIL import Image
+    import skimage.data
 
-    if name == "motorcycle":
-        im = data.stereo_motorcycle()[0]
-    else:
-        im = getattr(data, name)()
-    im = np.asarray(im, dtype=np.float32) / 255.0
-    if im.ndim == 2:
-        im = np.repeat(im[..., None], 3, axis=2)
-    return np.ascontiguousarray(im[..., :3])
+    path = Path(skimage.data.__file__).parent / _PHOTO_FILES.get(name, f"{name}.png")
+    if not path.is_file():
+        raise MissingDependencyError(f"scikit-image's bundled image {path.name} is missing (reinstall scikit-image)")
+    with Image.open(path) as im:
+        im = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    return np.ascontiguousarray(im)
 
 
 def all_colour_photos() -> tuple[str, ...]:
@@ -47,7 +54,7 @@ def all_colour_photos() -> tuple[str, ...]:
 
 def smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float, wrap: bool = False) -> np.ndarray:
     """Gaussian-filtered white noise with unit standard deviation, `[H x W]` float32."""
-    n = rng.standard_normal(shape).astype(np.float32)
+    n = rng.standard_normal(shape, dtype=np.float32)
     if sigma > 0:
         n = ndimage.gaussian_filter(n, sigma, mode="wrap" if wrap else "reflect")
     s = n.std()
@@ -56,10 +63,9 @@ def smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float,
 
 def lowfreq_noise(rng: np.random.Generator, shape: tuple[int, int], cell: float) -> np.ndarray:
     """Smooth noise with features of about `cell` texels, cheap for large cells: `[H x W]`."""
-    gh, gw = max(2, int(np.ceil(shape[0] / cell)) + 2), max(2, int(np.ceil(shape[1] / cell)) + 2)
-    g = rng.standard_normal((gh, gw)).astype(np.float32)
-    out = ndimage.zoom(g, (shape[0] / (gh - 2), shape[1] / (gw - 2)), order=1, mode="nearest")
-    return out[: shape[0], : shape[1]]
+    gh, gw = max(2, int(np.ceil(shape[0] / cell)) + 1), max(2, int(np.ceil(shape[1] / cell)) + 1)
+    g = rng.standard_normal((gh, gw, 1), dtype=np.float32)
+    return resize(g, shape)[..., 0]
 
 
 def resize(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -211,10 +217,7 @@ def wall_material(rng: np.random.Generator, shape: tuple[int, int], tpm: float, 
         lum = 1.0 - 0.18 * (board > 0.88) - 0.06 * board + 0.05 * fine + 0.05 * mid
         lum = np.broadcast_to(lum, shape)
     weather = 1.0 + 0.07 * lowfreq_noise(rng, shape, 2.5 * tpm)
-    streaks = smooth_noise(rng, (max(2, H // 16), W), 1.0)
-    streaks = ndimage.zoom(streaks, (H / streaks.shape[0], 1), order=1)[:H]
-    if streaks.shape[0] < H:
-        streaks = np.pad(streaks, ((0, H - streaks.shape[0]), (0, 0)), mode="edge")
+    streaks = resize(smooth_noise(rng, (max(2, H // 16), W), 1.0)[..., None], shape)[..., 0]
     lum = lum * weather * (1.0 - 0.04 * np.clip(streaks, -2, 2))
     return np.clip(lum[..., None] * colour, 0, 1).astype(np.float32)
 

@@ -1,0 +1,120 @@
+"""Names, paths, errors and checksums of the codebook store format (docs/codebook-format.md).
+
+    <root>/fuseloc-store.json          {"format": "fuseloc-codebook-store", "format_version": 1}
+    <root>/data/<staging_id>/          one Zarr v3 group per version (arrays + attributes)
+    <root>/staging/<staging_id>/       writer.json + done/<chunk>.json while a version is staged
+    <root>/versions/<version>.json     the published manifest; its existence is publication
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import secrets
+import time
+from typing import Any
+
+import numpy as np
+
+from ...pipeline.errors import FormatError, FuseLocError
+
+STORE_FORMAT = "fuseloc-codebook-store"
+VERSION_FORMAT = "fuseloc-codebook-zarr"
+FORMAT_VERSION = 1
+STORE_FILE = "fuseloc-store.json"
+DATA, STAGING, VERSIONS = "data", "staging", "versions"
+DEFAULT_CHUNK_POINTS = 65536
+CHECKSUM = "blake2b-128"
+
+# Per-point arrays, all chunked along points only: name -> (dtype, has a second axis of size D).
+POINT_ARRAYS: dict[str, tuple[np.dtype, bool]] = {
+    "point_ids": (np.dtype(np.int64), False),
+    "xyz": (np.dtype(np.float64), False),  # [P x 3]
+    "sums": (np.dtype(np.float32), True),
+    "counts": (np.dtype(np.int32), False),
+    "descriptors": (np.dtype(np.float16), True),
+}
+TRANSFORM = "transform"
+
+
+class CodebookStoreError(FuseLocError):
+    """Base of the store's errors."""
+
+
+class VersionNotFound(CodebookStoreError, KeyError):
+    """No published version of that id in the store."""
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return self.args[0]
+
+
+class EmptyStoreError(VersionNotFound):
+    """The store has no published version at all (open(None) / latest on an empty store)."""
+
+
+class StagingNotFound(CodebookStoreError, KeyError):
+    """No staged (unpublished) version of that id: published, aborted or never begun."""
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+class MisalignedRangeError(CodebookStoreError, ValueError):
+    """A write that does not cover whole chunks (zarr would lose concurrent updates silently)."""
+
+
+class IncompleteVersionError(CodebookStoreError):
+    """publish() with point ranges that were never written."""
+
+
+class CorruptVersionError(FormatError):
+    """A published version's data does not match its recorded checksums or attributes."""
+
+
+def version_name(n: int) -> str:
+    """Published version ids sort in publication order: v000001, v000002, ..."""
+    return f"v{n:06d}"
+
+
+def version_number(name: str) -> int | None:
+    if len(name) >= 2 and name[0] == "v" and name[1:].isdigit():
+        return int(name[1:])
+    return None
+
+
+def new_staging_id() -> str:
+    return time.strftime("s%Y%m%dT%H%M%SZ-", time.gmtime()) + secrets.token_hex(4)
+
+
+def utc_now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def to_json(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, indent=1).encode()
+
+
+def from_json(data: bytes, where: str) -> dict:
+    try:
+        value = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FormatError(where, None, f"not valid JSON ({e})") from e
+    if not isinstance(value, dict):
+        raise FormatError(where, None, "expected a JSON object")
+    return value
+
+
+def chunk_checksum(point_ids, xyz, sums, counts, descriptors) -> str:
+    """Hex digest of one chunk's rows of every per-point array, in POINT_ARRAYS order.
+
+    Written by the writer into the chunk's marker and the version's attributes, recomputed by
+    `CodebookReader.verify` (a reader can prove it got the complete, self-consistent version)."""
+    h = hashlib.blake2b(digest_size=16)
+    for name, arr in zip(POINT_ARRAYS, (point_ids, xyz, sums, counts, descriptors)):
+        dtype = POINT_ARRAYS[name][0].newbyteorder("<")
+        h.update(np.ascontiguousarray(arr, dtype=dtype).tobytes())
+    return h.hexdigest()
+
+
+def chunk_key(index: int, two_d: bool) -> str:
+    """Zarr v3 default chunk key (separator '/') of chunk `index` along points."""
+    return f"c/{index}/0" if two_d else f"c/{index}"
