@@ -35,19 +35,12 @@ ROOT = Path(__file__).resolve().parents[1]
 STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
 
-VARIANTS: list[tuple[str, IndexConfig]] = [
-    ("ivf-flat nprobe=4", IndexConfig(kind="ivf-flat", nprobe=4)),
-    ("ivf-flat nprobe=8", IndexConfig(kind="ivf-flat", nprobe=8)),
-    ("ivf-flat nprobe=16", IndexConfig(kind="ivf-flat", nprobe=16)),
-    ("ivf-flat nprobe=32", IndexConfig(kind="ivf-flat", nprobe=32)),
-    ("ivf-flat nprobe=64", IndexConfig(kind="ivf-flat", nprobe=64)),
-    ("ivf-fp16 nprobe=16", IndexConfig(kind="ivf-fp16", nprobe=16)),
-    ("ivf-fp16 nprobe=32", IndexConfig(kind="ivf-fp16", nprobe=32)),
-    ("hnsw M=32 ef=32", IndexConfig(kind="hnsw", hnsw_m=32, ef_search=32)),
-    ("hnsw M=32 ef=64", IndexConfig(kind="hnsw", hnsw_m=32, ef_search=64)),
-    ("hnsw M=32 ef=128", IndexConfig(kind="hnsw", hnsw_m=32, ef_search=128)),
-    ("ivf-pq m=32 nprobe=16", IndexConfig(kind="ivf-pq", pq_m=32, nprobe=16)),
-    ("ivf-pq m=64 nprobe=16", IndexConfig(kind="ivf-pq", pq_m=64, nprobe=16)),
+# One build per structure; the search parameters are swept on the built index.
+VARIANTS: list[tuple[str, IndexConfig, str, list[int]]] = [
+    ("ivf-flat", IndexConfig(kind="ivf-flat"), "nprobe", [4, 8, 16, 32, 64]),
+    ("ivf-fp16", IndexConfig(kind="ivf-fp16"), "nprobe", [16, 32]),
+    ("hnsw M=32", IndexConfig(kind="hnsw", hnsw_m=32), "ef_search", [32, 64, 128]),
+    ("ivf-pq m=32", IndexConfig(kind="ivf-pq", pq_m=32), "nprobe", [16, 32]),
 ]
 
 
@@ -105,19 +98,21 @@ def main(argv=None) -> int:
     flat_build = time.perf_counter() - t
     (d_exact, i_exact), flat_ms = timed_search(flat, queries, 2)
     rows = [("flat (exact)", flat_build, flat_ms, 1.0, 1.0)]
-    for name, config in VARIANTS:
+    for name, config, param, values in VARIANTS:
         if args.only and not any(s in name for s in args.only.split(",")):
             continue
         config = IndexConfig(**{**config.__dict__, "num_threads": args.threads})
         t = time.perf_counter()
         index = build_index(database16, config)
         build = time.perf_counter() - t
-        (d, i), ms = timed_search(index, queries, 2)
-        # A hit: the same point, or one at the same exact distance (duplicate descriptors).
-        hit1 = (i[:, 0] == i_exact[:, 0]) | np.isclose(d[:, 0], d_exact[:, 0], rtol=1e-4, atol=1e-6)
-        hit2 = hit1 & ((i[:, 1] == i_exact[:, 1]) | np.isclose(d[:, 1], d_exact[:, 1], rtol=1e-4, atol=1e-6))
-        rows.append((name, build, ms, hit1.mean(), hit2.mean()))
-        print(f"  {name}: done", flush=True)
+        for value in values:
+            index.set_search_parameters(**{param: value})
+            (d, i), ms = timed_search(index, queries, 2)
+            # A hit: the same point, or one at the same exact distance (duplicate descriptors).
+            hit1 = (i[:, 0] == i_exact[:, 0]) | np.isclose(d[:, 0], d_exact[:, 0], rtol=1e-4, atol=1e-6)
+            hit2 = hit1 & ((i[:, 1] == i_exact[:, 1]) | np.isclose(d[:, 1], d_exact[:, 1], rtol=1e-4, atol=1e-6))
+            rows.append((f"{name} {param}={value}", build, ms, hit1.mean(), hit2.mean()))
+        print(f"  {name}: built in {build:.1f} s", flush=True)
 
     print(f"\n| index | build s | search ms / 1k queries | speed-up | recall@1 | also top-2 |")
     print("|---|---|---|---|---|---|")

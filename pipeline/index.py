@@ -138,6 +138,16 @@ class DescriptorIndex:
     def __repr__(self) -> str:
         return f"DescriptorIndex(kind={self.kind!r}, device={self.device!r}, size={self.size}, dim={self.dim})"
 
+    def set_search_parameters(self, nprobe: int | None = None, ef_search: int | None = None) -> None:
+        """Change the speed/recall trade-off without rebuilding: IVF cells visited (`nprobe`),
+        HNSW beam width (`ef_search`); ignored by kinds that lack the parameter."""
+        faiss = _faiss()
+        space = faiss.GpuParameterSpace() if self.device == "cuda" else faiss.ParameterSpace()
+        if nprobe is not None and self.kind.startswith("ivf"):
+            space.set_index_parameter(self._index, "nprobe", int(nprobe))
+        if ef_search is not None and self.kind == "hnsw":
+            space.set_index_parameter(self._index, "efSearch", int(ef_search))
+
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         queries = np.asarray(queries)
         if queries.ndim != 2 or queries.shape[1] != self.dim:

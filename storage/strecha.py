@@ -6,20 +6,25 @@ A world point X projects to x ~ K R^T (X - C), so cam_from_world = (R^T, -R^T C)
 are orthonormal only to ~1e-6, so they go through `pipeline.geometry.rigid` (projection to SO(3)).
 
 Pixel convention (decided here, used by every Strecha import): COLMAP puts the centre of the
-top-left pixel at (0.5, 0.5); the Strecha K puts it at (0, 0). The COLMAP cameras written here
-therefore have cx = K[0, 2] + 0.5 and cy = K[1, 2] + 0.5 (`PIXEL_OFFSET`).
-Why: the principal point (1520.69, 1006.81) is ~16 px from the image centre, so the centre
-cannot tell a 0.5 px difference. openMVG, which redistributes the data and reads these files
-unchanged, works in integer-centre pixel coordinates, but that only says how one tool uses them.
-So it was measured: COLMAP-convention SIFT keypoints (pycolmap, full resolution), mutual nearest
-neighbours with a ratio test, were scored against the ground-truth epipolar geometry (Sampson
-distance of the <2 px matches, all pairs of several images per scene) while adding a common
-offset d to the principal point. The best d per scene was (+0.6, +0.6) px on entry-P10,
-(+0.4, +0.5) on Herz-Jesus-P25 and (+0.6, -0.5) on fountain-P11 (images 0,2,3,5,6; see
-the report of issue 2 for the script): the x offset is +0.5 +- 0.1 on all three, y on two of
-three. The evidence is weak (a common principal-point shift moves the RMS epipolar error by
-~1-2 %, because nearly rectified pairs cannot see it), but it agrees with openMVG's convention,
-so +0.5 it is; `pixel_offset=0.0` imports K as it is.
+top-left pixel at (0.5, 0.5); we take the Strecha K to put it at (0, 0), so the COLMAP cameras
+written here have cx = K[0, 2] + 0.5 and cy = K[1, 2] + 0.5 (`PIXEL_OFFSET`; `pixel_offset=0.0`
+imports K unchanged). Why:
+- The image centre cannot decide it: the principal point (1520.69, 1006.81) is ~16 px from the
+  centre of the 3072 x 2048 images under either convention.
+- One K serves all three scenes, i.e. it comes from one lab calibration; the calibration tools of
+  the time (Bouguet's toolbox, OpenCV) report K with the top-left pixel centre at (0, 0), and so
+  does openMVG, which redistributes the files and reads K unchanged with integer pixel centres.
+- The data do not contradict it, but cannot prove it either. Measured: pycolmap SIFT keypoints
+  (COLMAP convention, full resolution; mutual nearest neighbours, ratio 0.8) scored by their
+  Sampson distance to the ground-truth epipolar geometry (matches < 2 px, all image pairs) while
+  a common offset d was added to the principal point. Best d: entry-P10 (+0.4, +0.5) px (all 10
+  images, 48k matches; mean squared Sampson error 0.263 at d=0 vs 0.259 at d=+0.5),
+  Herz-Jesus-P25 (+0.4, +0.5) (images 0,2,3,5; 3.9k matches), but fountain-P11 (+0.1, -0.2)
+  (all 11 images, 57k matches; 0.226 at d=0 vs 0.232 at d=+0.5). fountain-P11 and entry-P10
+  share the camera and its K, so their disagreement is ground-truth pose noise (a 0.5 px common
+  shift moves the residual by only ~2 %: near-rectified pairs cannot see it), not a convention.
+Either way the choice moves pixels by 0.5 px at most, the order of the ground truth's own pose
+noise measured above (median epipolar residual of correct matches: ~0.2 px).
 
 Query split (project convention, data README): in each scene, images whose index i satisfies
 i % 3 == 1 are queries, the rest form the map. Images are not copied: the manifest's images

@@ -19,7 +19,16 @@ from fuseloc.storage.feature_store import FeatureStore, InvalidImageNameError, M
 
 # Small budgets: the CPU is shared and the whole file must stay well under a minute.
 RESIZE, KEYPOINTS = 512, 256
-torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """One intra-op thread: on the shared 2-core CI machine, two threads spin against the other
+    jobs (measured: XFeat 0.11 s CPU per image with one thread, 0.99 s with two under load)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -112,8 +112,12 @@ def fountain(strecha_root):
 
 
 def codebook_for(fountain, lambda_: float):
-    return build_codebook_from(fountain["rec"], fountain["features"], fountain["globals"],
-                               FusionConfig(lambda_=lambda_), progress=False)
+    """The map's codebook for one lambda (built once per module)."""
+    cache = fountain.setdefault("codebooks", {})
+    if lambda_ not in cache:
+        cache[lambda_] = build_codebook_from(fountain["rec"], fountain["features"], fountain["globals"],
+                                             FusionConfig(lambda_=lambda_), progress=False)
+    return cache[lambda_]
 
 
 def assert_accurate(result, truth):

@@ -10,7 +10,6 @@ from fuseloc.pipeline.features import FeatureConfig, LocalFeatures, get_extracto
 from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.matchers import LIGHTGLUE_WEIGHTS, LightGlueMatcher, MatcherConfig, get_matcher
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
 PAIR = ("0000", "0001")
 
 
@@ -37,6 +36,16 @@ def sampson_error(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
     Fx0, Ftx1 = h0 @ F.T, h1 @ F
     num = np.sum(h1 * Fx0, axis=1) ** 2
     return np.sqrt(num / (Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """One intra-op thread: on the shared 2-core CI machine, two threads spin against the other
+    jobs (measured: XFeat 0.11 s CPU per image with one thread, 0.99 s with two under load)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

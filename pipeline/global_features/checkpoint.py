@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import FormatError, FuseLocError
 from ..features.base import LocalFeatures
+from ..features.weights import load_checkpoint as load_weights_file
 from .backbones import image_to_tensor
 from .base import GlobalConfig, GlobalExtractor, check_image, finish
 
@@ -101,15 +102,10 @@ def load_checkpoint(model, path: str | Path) -> None:
 
     Raises FormatError naming the missing keys, unexpected keys and shape mismatches.
     """
-    import torch
-
     path = Path(path)
     if not path.is_file():
         raise FuseLocError(f"checkpoint {path}: no such file")
-    try:
-        state = _unwrap(torch.load(path, map_location="cpu", weights_only=True), path)
-    except (RuntimeError, EOFError, ValueError) as e:  # not a torch file, truncated, or pickled objects
-        raise FormatError(path, None, f"not a loadable state dict: {e}") from None
+    state = _unwrap(load_weights_file(path), path)
     want = model.state_dict()
     missing = sorted(set(want) - set(state))
     unexpected = sorted(set(state) - set(want))

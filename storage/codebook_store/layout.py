@@ -25,13 +25,13 @@ DATA, STAGING, VERSIONS = "data", "staging", "versions"
 DEFAULT_CHUNK_POINTS = 65536
 CHECKSUM = "blake2b-128"
 
-# Per-point arrays, all chunked along points only: name -> (dtype, has a second axis of size D).
-POINT_ARRAYS: dict[str, tuple[np.dtype, bool]] = {
-    "point_ids": (np.dtype(np.int64), False),
-    "xyz": (np.dtype(np.float64), False),  # [P x 3]
-    "sums": (np.dtype(np.float32), True),
-    "counts": (np.dtype(np.int32), False),
-    "descriptors": (np.dtype(np.float16), True),
+# Per-point arrays, all chunked along points only: name -> (dtype, second axis: None, 3 or "D").
+POINT_ARRAYS: dict[str, tuple[np.dtype, int | str | None]] = {
+    "point_ids": (np.dtype(np.int64), None),
+    "xyz": (np.dtype(np.float64), 3),
+    "sums": (np.dtype(np.float32), "D"),
+    "counts": (np.dtype(np.int32), None),
+    "descriptors": (np.dtype(np.float16), "D"),
 }
 TRANSFORM = "transform"
 
@@ -115,6 +115,6 @@ def chunk_checksum(point_ids, xyz, sums, counts, descriptors) -> str:
     return h.hexdigest()
 
 
-def chunk_key(index: int, two_d: bool) -> str:
-    """Zarr v3 default chunk key (separator '/') of chunk `index` along points."""
-    return f"c/{index}/0" if two_d else f"c/{index}"
+def chunk_key(name: str, index: int) -> str:
+    """Zarr v3 default chunk key (separator '/') of per-point array `name`'s chunk `index`."""
+    return f"c/{index}" if POINT_ARRAYS[name][1] is None else f"c/{index}/0"

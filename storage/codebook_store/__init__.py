@@ -1,0 +1,11 @@
+"""The versioned, chunked Zarr codebook store: `CodebookStore` (see store.py and
+docs/codebook-format.md)."""
+from .layout import (DEFAULT_CHUNK_POINTS, CodebookStoreError, CorruptVersionError, EmptyStoreError,
+                     IncompleteVersionError, MisalignedRangeError, StagingNotFound, VersionNotFound)
+from .reader import CodebookReader, PointRange
+from .store import CodebookStore
+from .writer import VersionWriter, finalise_means
+
+__all__ = ["CodebookStore", "CodebookReader", "VersionWriter", "PointRange", "finalise_means",
+           "DEFAULT_CHUNK_POINTS", "CodebookStoreError", "VersionNotFound", "EmptyStoreError", "StagingNotFound",
+           "MisalignedRangeError", "IncompleteVersionError", "CorruptVersionError"]
