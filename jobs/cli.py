@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "jobs.evaluate_cli",
     "jobs.dataset_cli",
     "jobs.scene_cli",
+    "jobs.pipeline_cli",
 ]
 
 

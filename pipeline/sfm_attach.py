@@ -141,7 +141,7 @@ def attach_features_to_model(images_root: str | Path, sfm_model, feature_config:
     stats = model_stats(out)
     (root / "map.json").write_text(json.dumps({
         "feature": asdict(feature_config), "radius_px": radius_px, "min_track_length": min_track_length,
-        "features": str(feature_root), "observations_before": n_obs_before, "observations_after": n_obs_after,
+        "features": str(Path(feature_root).resolve()), "observations_before": n_obs_before, "observations_after": n_obs_after,
         "points_before": sfm.num_points3D(), "stats": stats}, indent=2, default=str))
     logger.info("model %s: %s", model_dir, stats)
     return model_dir

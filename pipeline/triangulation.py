@@ -222,14 +222,15 @@ def _pipeline_options(config: TriangulationConfig, scale: float) -> pycolmap.Inc
 
 def filter_points(reconstruction: pycolmap.Reconstruction, max_reproj_error_px: float | None,
                   min_tri_angle_deg: float, min_track_length: int) -> int:
-    """In place: drop observations reprojecting worse than `max_reproj_error_px` (None: keep)
-    and points with a small triangulation angle or a short track. Returns points removed."""
+    """In place: drop observations reprojecting worse than `max_reproj_error_px` (None: keep
+    them), then points with a triangulation angle below `min_tri_angle_deg` or fewer than
+    `min_track_length` observations. Returns the number of points removed."""
     before = reconstruction.num_points3D()
     manager = pycolmap.ObservationManager(reconstruction)
     if max_reproj_error_px is not None:
-        manager.filter_all_points3D(max_reproj_error_px, min_tri_angle_deg)
-    for point3D_id in [pid for pid, p in reconstruction.points3D.items() if p.track.length() < min_track_length]:
-        reconstruction.delete_point3D(point3D_id)
+        manager.filter_points3D_with_large_reprojection_error(max_reproj_error_px, set(reconstruction.point3D_ids()))
+    manager.filter_points3D_with_small_triangulation_angle(min_tri_angle_deg, set(reconstruction.point3D_ids()))
+    manager.filter_points3D_with_short_tracks(min_track_length)
     reconstruction.update_point_3d_errors()
     return before - reconstruction.num_points3D()
 
@@ -360,7 +361,7 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
         "matcher": asdict(matcher_config) if hasattr(matcher_config, "__dataclass_fields__") else str(matcher_config),
         "triangulation": asdict(config),
         "resize_factor": scale,
-        "features": str(feature_root),
+        "features": str(Path(feature_root).resolve()),
         "pairs": len(pair_list),
         "matches": n_matches,
         "verified_matches": n_inliers,

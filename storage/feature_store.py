@@ -7,6 +7,8 @@ Files are read with `allow_pickle=False`, so a file can carry data only, never c
 is written to a temporary name in the same folder and moved into place with `os.replace`, so a
 killed run leaves complete files or none: presence means complete, which is what lets
 `extract_features` resume. The folder name records provenance (`FeatureConfig.tag`).
+Only these arrays are kept: extra `LocalFeatures.meta` entries (SIFT's scales and orientations)
+are not stored.
 """
 from __future__ import annotations
 

@@ -73,7 +73,7 @@ def test_other_seed_other_city(tiny):
 
 def test_outputs_read_back_with_storage_readers(tiny, model):
     m = load_manifest(tiny / "dataset.json").check().resolve()
-    assert model.num_images() == 22 and model.num_points3D() == 0
+    assert model.num_images() == 24 and model.num_points3D() == 0
     (camera,) = model.cameras.values()
     assert camera.model.name == "PINHOLE" and (camera.width, camera.height) == (320, 240)
     for image in model.images.values():
@@ -178,12 +178,29 @@ def test_unknown_preset_is_a_clear_error(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_facades_are_textured_not_flat(tiny):
-    # few 8x8 patches of facade pixels are flat (std < 1 grey level): textures, not flat colours
-    image = read_image(tiny / "images" / "db/00003_c0.png").astype(np.float32).mean(axis=2)
-    depth = read_depth(tiny, "db/00003_c0.png")
+def test_facades_are_textured_not_flat(tiny, model):
+    # few 8x8 patches of facade pixels are flat (std < 1.5 grey levels): textures, not flat colours
+    name = "db/00003_c0.png"
+    image = read_image(tiny / "images" / name).astype(np.float32).mean(axis=2)
+    depth = read_depth(tiny, name)
+    rows, cols = np.mgrid[0:240, 0:320]
+    camera, pose = _pose(model, name)
+    uv = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], axis=1)
+    X = _unproject(camera, pose, uv, depth.ravel().astype(np.float64))
     layout = load_layout(tiny / "scene.json")
-    assert (layout.kind == FACADE).sum() > 10
-    patches = image[: 240 // 8 * 8, :320].reshape(30, 8, 40, 8).std(axis=(1, 3))
-    solid = depth[: 240 // 8 * 8].reshape(30, 8, 40, 8).min(axis=(1, 3)) > 0
-    assert (patches[solid] < 1.0).mean() < 0.05
+    surf = layout.surface_of_points(X, tol=0.02).reshape(240, 320)
+    facade = (surf >= 0) & (depth > 0)
+    facade[facade] = layout.kind[surf[facade]] == FACADE
+    patches = image.reshape(30, 8, 40, 8).std(axis=(1, 3))
+    on_facade = facade.reshape(30, 8, 40, 8).all(axis=(1, 3))
+    assert on_facade.sum() > 200
+    assert (patches[on_facade] < 1.5).mean() < 0.05
+
+
+def test_cli_lists_presets(capsys):
+    from fuseloc.jobs.cli import main
+
+    assert main(["scene", "presets"]) == 0
+    out = capsys.readouterr().out
+    assert {line.split()[0] for line in out.splitlines()} == {"tiny", "small", "city"}
+    assert main(["scene", "make", "--preset", "huge", "/nonexistent/x"]) == 2

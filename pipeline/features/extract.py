@@ -38,6 +38,14 @@ def extract_features(
     if not todo:
         return store.root
     extractor = get_extractor(config)  # the model loads once for the whole list
-    for name in tqdm(todo, desc=f"features {config.name}", unit="img", disable=len(todo) < 2):
-        store.put(name, extractor.extract(read_image(Path(images_root) / name)))
+    # Networks take a few images per call (an accelerator gains, a CPU barely cares); every image
+    # is stored as soon as its batch is done, so an interruption loses one batch at most.
+    step = max(1, getattr(extractor, "batch_size", 1))
+    with tqdm(total=len(todo), desc=f"features {config.name}", unit="img", disable=len(todo) < 2) as progress:
+        for start in range(0, len(todo), step):
+            names = todo[start : start + step]
+            images = [read_image(Path(images_root) / name) for name in names]
+            for name, features in zip(names, extractor.extract_batch(images)):
+                store.put(name, features)
+            progress.update(len(names))
     return store.root

@@ -96,8 +96,8 @@ class SceneAssets:
         # per-quad light: sky ambient + sun on the quad's normal (no cast shadows)
         n = np.zeros((layout.num_quads, 3))
         n[np.arange(layout.num_quads), layout.axis] = layout.sign
-        self.quad_light = (0.55 + 0.55 * np.clip(n @ layout.sun_dir, 0, None)).astype(np.float32)
-        self.ground_light = np.float32(0.55 + 0.55 * max(0.0, layout.sun_dir[2]))
+        self.quad_light = (0.65 + 0.5 * np.clip(n @ layout.sun_dir, 0, None)).astype(np.float32)
+        self.ground_light = np.float32(0.65 + 0.5 * max(0.0, layout.sun_dir[2]))
         # quad corners for culling: [Q x 4 x 3], in cyclic order
         lo, hi = layout.lo, layout.hi
         corners = np.repeat(lo[:, None, :], 4, axis=1).copy()

@@ -21,7 +21,8 @@ from ..errors import MissingDependencyError
 log = logging.getLogger(__name__)
 
 # skimage.data images shipped inside the wheel (no pooch download); checked against 0.26.
-COLOUR_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "hubble_deep_field", "retina", "colorwheel")
+# (hubble_deep_field and colorwheel are bundled too, but mostly black: flat where they are used)
+COLOUR_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "retina")
 GRAY_PHOTOS = ("brick", "camera", "coins", "grass", "gravel", "moon", "page", "text")
 
 
@@ -242,8 +243,9 @@ def _window_content(rng: np.random.Generator, h: int, w: int, lit: bool):
     sky = np.array([0.42, 0.50, 0.58], np.float32) * (1.1 - 0.5 * yy)
     interior = photo_crop(rng, str(rng.choice(all_colour_photos())), (h, w), (0.15, 0.5))
     interior = ndimage.gaussian_filter(interior, (0.8, 0.8, 0))
-    mix = rng.uniform(0.25, 0.6)
-    rgb = (1 - mix) * sky + mix * 0.6 * interior
+    mix = rng.uniform(0.35, 0.7)
+    # interior seen through the glass, plus a faint blurred reflection of the street
+    rgb = (1 - mix) * sky + mix * 0.8 * interior + 0.06 * smooth_noise(rng, (h, w), 2.0)[..., None]
     # diagonal reflection streak, at a random position per window
     xx = np.linspace(0, 1, w, dtype=np.float32)[None, :, None]
     phase = rng.uniform(-0.5, 1.0)
@@ -387,6 +389,8 @@ def _ground_floor(rng, rgb, emis, y_top, y_bot, W, tpm, trim, frame, lit_rate):
         sign_col = np.array(rng.uniform(0.1, 0.9, 3), np.float32)
         sy0 = y_top + 0.15 * tpm
         _box(rgb, sy0, sy0 + sign_h, 0.2 * tpm, W - 0.2 * tpm, sign_col)
+        y0s, y1s = int(sy0), int(sy0 + sign_h)
+        rgb[y0s:y1s] *= 1.0 + 0.08 * smooth_noise(rng, (y1s - y0s, W), 1.5)[..., None]
         txt = photo_crop(rng, str(rng.choice(["text", "page"])), (int(sign_h * 0.8), int(min(W - 0.6 * tpm, rng.uniform(2.5, 6) * tpm))), (0.5, 1.0))
         ink = txt[..., :1] < 0.5
         ty, tx = int(sy0 + sign_h * 0.1), int(rng.uniform(0.3 * tpm, max(0.31 * tpm, W - txt.shape[1] - 0.3 * tpm)))

@@ -36,6 +36,14 @@ def look(center, yaw: float, pitch: float = 0.0, roll: float = 0.0) -> tuple[np.
     return R, -R @ np.asarray(center, np.float64)
 
 
+def faces_city(layout: CityLayout, center: np.ndarray, yaw: float, reach: float = 12.0) -> bool:
+    """Whether a camera looks into the city rather than out over the open land beyond the outer
+    streets: the point `reach` m ahead must lie within the city's extent."""
+    ex, ey = layout.extent
+    p = np.asarray(center[:2]) + reach * np.array([np.cos(yaw), np.sin(yaw)])
+    return bool(0 < p[0] < ex and 0 < p[1] < ey)
+
+
 def street_lines(layout: CityLayout, which: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """Centre lines of the streets as (start, end) points, driven in alternating directions.
     which: "all" or "middle" (one street along x through the middle of the city)."""
@@ -75,6 +83,8 @@ def database_poses(layout: CityLayout, preset: ScenePreset) -> list[Pose]:
             p = a + fwd * (off + k * preset.db_step) + right * lane
             c = np.array([p[0], p[1], preset.db_height])
             for ci, yaw in enumerate(preset.db_yaws):
+                if not faces_city(layout, c, yaw0 + np.radians(yaw)):
+                    continue  # nothing but open land to see
                 R, t = look(c, yaw0 + np.radians(yaw), np.radians(preset.db_pitch_deg))
                 poses.append(Pose(f"db/{pos_i:05d}_c{ci}.png", R, t))
             pos_i += 1
@@ -91,7 +101,7 @@ def query_poses(layout: CityLayout, preset: ScenePreset, seed: int) -> list[Pose
     lane = (layout.street_width - 2 * layout.sidewalk_width) / 4
     half = layout.street_width / 2 - 0.5
     poses = []
-    for i in range(preset.num_query_poses):
+    while len(poses) < preset.num_query_poses:
         li = int(rng.choice(len(lines), p=lengths / lengths.sum()))
         a, b = lines[li]
         fwd = (b - a) / lengths[li]
@@ -101,6 +111,9 @@ def query_poses(layout: CityLayout, preset: ScenePreset, seed: int) -> list[Pose
         p = a + fwd * along + right * lateral
         c = np.array([p[0], p[1], rng.uniform(1.4, 1.8)])
         yaw = np.arctan2(fwd[1], fwd[0]) + np.radians(float(rng.choice(preset.db_yaws)) + rng.uniform(-25, 25))
-        R, t = look(c, yaw, np.radians(rng.uniform(-3, 8)), np.radians(rng.uniform(-3, 3)))
-        poses.append(Pose(f"q{i:04d}.png", R, t))
+        pitch, roll = np.radians(rng.uniform(-3, 8)), np.radians(rng.uniform(-3, 3))
+        if not faces_city(layout, c, yaw):
+            continue
+        R, t = look(c, yaw, pitch, roll)
+        poses.append(Pose(f"q{len(poses):04d}.png", R, t))
     return poses

@@ -3,9 +3,9 @@ docs/codebook-format.md)."""
 from .layout import (DEFAULT_CHUNK_POINTS, CodebookStoreError, CorruptVersionError, EmptyStoreError,
                      IncompleteVersionError, MisalignedRangeError, StagingNotFound, VersionNotFound)
 from .reader import CodebookReader, PointRange
-from .store import CodebookStore
+from .store import CodebookStore, export_codebook, import_codebook
 from .writer import VersionWriter, finalise_means
 
-__all__ = ["CodebookStore", "CodebookReader", "VersionWriter", "PointRange", "finalise_means",
+__all__ = ["CodebookStore", "import_codebook", "export_codebook", "CodebookReader", "VersionWriter", "PointRange", "finalise_means",
            "DEFAULT_CHUNK_POINTS", "CodebookStoreError", "VersionNotFound", "EmptyStoreError", "StagingNotFound",
            "MisalignedRangeError", "IncompleteVersionError", "CorruptVersionError"]

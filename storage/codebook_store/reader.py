@@ -9,7 +9,7 @@ import numpy as np
 import zarr
 
 from ...pipeline.codebook import Codebook
-from .layout import (FORMAT_VERSION, POINT_ARRAYS, TRANSFORM, VERSION_FORMAT, CorruptVersionError,
+from .layout import (CHECKSUM, FORMAT_VERSION, POINT_ARRAYS, TRANSFORM, VERSION_FORMAT, CorruptVersionError,
                      chunk_checksum)
 
 logger = logging.getLogger(__name__)
@@ -83,7 +83,8 @@ class CodebookReader:
         self.meta = dict(attrs["meta"])
         for name in (*POINT_ARRAYS, "db_global"):
             setattr(self, name, group[name])
-        self.db_names = np.asarray(group["db_names"][...], dtype=str)
+        # zarr returns numpy's variable-width StringDType; the Codebook wants fixed-width str
+        self.db_names = np.array(group["db_names"][...].tolist(), dtype=str)
 
     def __repr__(self) -> str:
         return f"CodebookReader({self.version!r}, num_points={self.num_points}, dim={self.dim}, where={self.where!r})"
@@ -122,6 +123,9 @@ class CodebookReader:
         version once). Raises CorruptVersionError naming the first bad chunk; returns self."""
         chunks = self.attrs.get("chunks", [])
         ranges = self.chunk_ranges()
+        if self.attrs.get("checksum_algorithm") != CHECKSUM:
+            raise CorruptVersionError(self.where, None, f"unknown checksum algorithm "
+                                                        f"{self.attrs.get('checksum_algorithm')!r} (expected {CHECKSUM!r})")
         if len(chunks) != len(ranges):
             raise CorruptVersionError(self.where, None, f"{len(chunks)} chunk records for {len(ranges)} chunks")
         for k, part in enumerate(self.iter_chunks(tuple(POINT_ARRAYS))):

@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import calendar
 import json
 import logging
 import time
@@ -202,7 +203,7 @@ class CodebookStore:
         c = parent.chunk_points
         shared = 0
         for k, (start, stop) in enumerate(writer.chunk_ranges()):
-            if stop > parent.num_points or (stop < parent.num_points and stop % c):
+            if stop != min(start + c, parent.num_points):
                 continue  # this chunk's extent differs from the parent's: it must be written
             for name in POINT_ARRAYS:
                 key = chunk_key(name, k)
@@ -277,7 +278,7 @@ class CodebookStore:
         if stale_staging_s is not None:
             for s in self.staging():
                 record = self.resume(s).record
-                age = time.time() - time.mktime(time.strptime(record["created"], "%Y-%m-%dT%H:%M:%SZ")) + time.timezone
+                age = time.time() - calendar.timegm(time.strptime(record["created"], "%Y-%m-%dT%H:%M:%SZ"))
                 if age > stale_staging_s:
                     logger.info("gc: aborting stale staging %s (%.0f s old)", s, age)
                     self.resume(s).abort()
@@ -320,10 +321,31 @@ def _write_transform(group: zarr.Group, parts: Mapping[str, Mapping[str, np.ndar
             if arr.dtype.kind == "U":
                 strings[key] = arr.tolist()
             elif arr.dtype.kind in "biuf":
-                a = part.create_array(key, shape=arr.shape, chunks=tuple(max(1, s) for s in arr.shape) or None,
+                a = part.create_array(key, shape=arr.shape, chunks=tuple(max(1, s) for s in arr.shape),
                                       dtype=arr.dtype, compressors=COMPRESSOR, fill_value=0)
                 a[...] = arr
             else:
                 raise ShapeError(f"transform {part_name}/{key}: cannot store dtype {arr.dtype}")
         if strings:
             part.attrs["strings"] = strings
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def import_codebook(codebook_path: str | Path, store_url: str | Path, *, chunk_points: int | None = None,
+                    parent: str | None = None) -> str:
+    """hloc-style stage: a reference `.npz` codebook (storage.codebook_file) -> a new published
+    version in the store at `store_url`. Returns the version id."""
+    from ..codebook_file import load_codebook  # noqa: PLC0415
+
+    return CodebookStore(store_url).write_codebook(load_codebook(codebook_path), chunk_points=chunk_points,
+                                                   parent=parent)
+
+
+def export_codebook(store_url: str | Path, out_path: str | Path, version: str | None = None) -> Path:
+    """hloc-style stage: one version (None: the latest) -> a reference `.npz` codebook. Returns
+    `out_path`."""
+    from ..codebook_file import save_codebook  # noqa: PLC0415
+
+    return save_codebook(CodebookStore(store_url).open(version).to_codebook(), out_path)

@@ -16,7 +16,7 @@ import zarr
 
 from ...pipeline.errors import ShapeError
 from ...pipeline.shapes import check_shape
-from .layout import (POINT_ARRAYS, STAGING, VERSIONS, CodebookStoreError, IncompleteVersionError,
+from .layout import (CHECKSUM, POINT_ARRAYS, STAGING, VERSIONS, CodebookStoreError, IncompleteVersionError,
                      MisalignedRangeError, chunk_checksum, chunk_key, from_json, to_json, utc_now,
                      version_name, version_number)
 from .reader import PointRange, read_point_range
@@ -93,6 +93,12 @@ class VersionWriter:
                     records[int(name[:-5])] = from_json(data, f"{self._root.url}/{self._marker(int(name[:-5]))}")
         return records
 
+    def _is_shared(self, k: int) -> bool:
+        if self.parent is None:
+            return False
+        data = self._root.read_bytes(self._marker(k))
+        return data is not None and bool(from_json(data, f"{self._root.url}/{self._marker(k)}").get("shared"))
+
     def completed_ranges(self) -> list[tuple[int, int]]:
         """Ranges whose marker exists: written (or, in an update, shared with the parent)."""
         done = self._chunk_records()
@@ -142,9 +148,12 @@ class VersionWriter:
         descriptors = finalise_means(sums, counts)
 
         chunks = range(start // self.chunk_points, (stop - 1) // self.chunk_points + 1)
-        shared = {k for k, rec in self._chunk_records().items() if rec.get("shared")}
         for k in chunks:
-            if k in shared:  # copy-on-write: never write through a link into the parent's file
+            shared = self._is_shared(k)
+            # A rewritten chunk is not done until its new marker exists: a crash in between
+            # must leave it missing, not "done" with half old, half new (or unlinked) files.
+            self._root.remove_file(self._marker(k))
+            if shared:  # copy-on-write: never write through a link into the parent's file
                 for name in POINT_ARRAYS:
                     self._root.unshare(f"{self.data_path}/{name}/{chunk_key(name, k)}")
         group = self.group
@@ -206,7 +215,7 @@ class VersionWriter:
             version = version_name(max(existing, default=0) + 1)
             published = utc_now()
             group.attrs.update({"version": version, "published": published, "meta": meta,
-                                "num_observations": num_obs, "chunks": table})
+                                "num_observations": num_obs, "checksum_algorithm": CHECKSUM, "chunks": table})
             manifest = {"format": "fuseloc-codebook-store-version", "version": version, "data": self.data_path,
                         "parent": self.parent, "num_points": self.num_points, "dim": self.dim,
                         "created": self.record["created"], "published": published}

@@ -1,0 +1,461 @@
+"""Single-process stage functions of the end-to-end pipeline (hloc style: paths in, path out).
+
+    feature_root = extract_local(manifest, feature_config, out / "features", names="db")
+    db_globals   = extract_global(manifest, global_config, out, names="db", feature_dir=out / "features")
+    codebook     = build_codebook_stage(model, feature_config, out / "features", db_globals, fusion, out)
+    results      = localize_queries(manifest, codebook, LocalizerConfig("heavy"), out / "heavy")
+    summary      = run_pipeline(manifest, "fuseloc-heavy", out)          # all of the above + evaluation
+
+Output names record provenance: `global-vlad64-aliked-n16-k1024-r1024-db.npz`,
+`codebook-aliked-n16-k1024-r1024+vlad64-aliked-n16-k1024-r1024+fuse-l0.5-random-0.npz`,
+`results-heavy.txt` beside `records-heavy.parquet`. Every stage reuses an output that already
+exists (delete it, or pass `overwrite=True`, to recompute), so sweeping fusion configurations
+costs a codebook build and a localization each: features and global descriptors are computed once.
+
+The codebook records where its local features came from (`meta["local_features"]`: the
+FeatureConfig, the feature store and the COLMAP model whose points2D index it) and its global
+descriptor (`meta["global_descriptor"]`: the GlobalConfig), so `localize_queries` extracts the
+query side with exactly the database's extractors from the codebook alone.
+
+Configurations are the project's typed dataclasses; `PIPELINE_PRESETS` names complete ones
+(feature, global, fusion, localizer) for the CLI (`fuseloc run --preset NAME`) and the demo.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..pipeline.codebook import CodebookError
+from ..pipeline.errors import ConfigError, FuseLocError, UnknownNameError
+from ..pipeline.features.base import FeatureConfig
+from ..pipeline.fusion import FusionConfig, TruncationConfig
+from ..pipeline.global_features.base import GlobalConfig
+from ..pipeline.hloc_baseline import HierarchicalConfig
+from ..pipeline.localize import LocalizerConfig
+from ..pipeline.matchers import MatcherConfig
+from ..pipeline.pose import PoseConfig
+from ..pipeline.triangulation import TriangulationConfig
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("fuseloc", "hloc")
+IMAGE_SETS = ("db", "queries")
+FEATURES_DIR = "features"
+
+
+# ----------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything one end-to-end run needs. `method` "fuseloc" localizes with `localizer`
+    (light/heavy; vanilla is fusion lambda = 1), "hloc" with `hloc` (top-k retrieval + 2D-2D
+    `matcher` + PnP; it still builds the codebook file for the database global descriptors).
+    `matcher` also builds the map's tracks when the model has no points (`triangulation`)."""
+
+    feature: FeatureConfig = field(default_factory=lambda: FeatureConfig("aliked-n16", max_keypoints=1024, resize_max=1024))
+    global_descriptor: GlobalConfig = field(default_factory=lambda: vlad_for(FeatureConfig("aliked-n16", 1024, 1024)))
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    method: str = "fuseloc"
+    hloc: HierarchicalConfig = field(default_factory=HierarchicalConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise UnknownNameError("localization method", self.method, METHODS)
+
+    @property
+    def label(self) -> str:
+        return localization_label(self.method, self.localizer, self.hloc, self.matcher)
+
+    def with_feature(self, **changes) -> "PipelineConfig":
+        """The same run with other local features; the VLAD global descriptor follows them
+        (it aggregates the very same local descriptors, so they are extracted once)."""
+        feature = replace(self.feature, **changes)
+        g = self.global_descriptor
+        if g.name == "vlad":
+            g = vlad_for(feature, g.num_clusters)
+        return replace(self, feature=feature, global_descriptor=g)
+
+
+def localization_label(method: str, localizer: LocalizerConfig, hloc: HierarchicalConfig,
+                       matcher: MatcherConfig) -> str:
+    """Short name of a localization for output files: `light`, `heavy-ratio0.9`, `hloc-top10-mnn`."""
+    if method == "hloc":
+        return f"hloc-top{hloc.num_retrieved}-{matcher.name}"
+    return localizer.variant + (f"-ratio{localizer.ratio:g}" if localizer.ratio is not None else "")
+
+
+def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
+    """VLAD over exactly `feature`'s local descriptors (same extractor, budget and size)."""
+    return GlobalConfig(name="vlad", num_clusters=num_clusters, local=feature.name,
+                        local_max_keypoints=feature.max_keypoints, resize_max=feature.resize_max,
+                        device=feature.device)
+
+
+def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc") -> PipelineConfig:
+    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant), method=method)
+
+
+_UNIT = dict(global_scale="unit")
+#: Named end-to-end configurations: (feature, global, fusion, localizer) in one table. The
+#: paper's formula is `fuseloc-*`; `*-unit` rescales the truncated global to unit norm (see
+#: DESIGN.md: the paper's formula gives the global part a weight of ~sqrt(D/G) only).
+PIPELINE_PRESETS: dict[str, PipelineConfig] = {
+    "fuseloc-light": _preset("light", FusionConfig(lambda_=0.5)),
+    "fuseloc-heavy": _preset("heavy", FusionConfig(lambda_=0.5)),
+    "fuseloc-light-unit": _preset("light", FusionConfig(lambda_=0.5, **_UNIT)),
+    "fuseloc-heavy-unit": _preset("heavy", FusionConfig(lambda_=0.5, **_UNIT)),
+    "vanilla": _preset("light", FusionConfig(lambda_=1.0)),
+    "hloc": _preset("light", FusionConfig(lambda_=1.0), method="hloc"),
+}
+
+
+def pipeline_preset(name: str) -> PipelineConfig:
+    if name not in PIPELINE_PRESETS:
+        raise UnknownNameError("pipeline preset", name, PIPELINE_PRESETS)
+    return PIPELINE_PRESETS[name]
+
+
+def global_tag(config: GlobalConfig) -> str:
+    """Provenance string of a global descriptor: `vlad64-aliked-n16-k1024-r1024`, `gem-aliked-n16-block4-p3`."""
+    c = config
+    if c.name == "vlad":
+        return f"vlad{c.num_clusters}-" + FeatureConfig(c.local, c.local_max_keypoints, c.resize_max).tag
+    size = f"-{c.resize[0]}x{c.resize[1]}" if c.resize else (f"-r{c.resize_max}" if c.resize_max else "-rfull")
+    if c.name == "gem":
+        tag = f"gem-{c.backbone}-{c.layer}-p{c.gem_p:g}"
+        tag += (f"-pyr{c.pyramid}" if c.pyramid else "") + (f"-pca{c.pca_dim}" if c.pca_dim else "")
+        return tag + size
+    if c.name == "hub":
+        return f"hub-{Path(str(c.hub_repo)).name}-{c.hub_entry}" + size
+    return f"{c.name}-{c.backbone}-{c.num_clusters}-{Path(str(c.weights)).stem}" + size
+
+
+def _tuples(x):
+    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+def config_from_dict(cls, d: dict):
+    """A frozen config dataclass from `asdict` output read back from JSON (lists -> tuples)."""
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise FuseLocError(f"{cls.__name__}: unknown field(s) {unknown}")
+    return cls(**{k: _tuples(v) for k, v in d.items()})
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def _manifest(manifest):
+    from ..storage.manifest import DatasetManifest, load_manifest
+
+    m = manifest if isinstance(manifest, DatasetManifest) else load_manifest(manifest)
+    return m.check().resolve()
+
+
+def image_names(manifest, names: str | Sequence[str]) -> list[str]:
+    """"db": the map model's image names (sorted); "queries": the query list's; or a list."""
+    if not isinstance(names, str):
+        return list(names)
+    if names not in IMAGE_SETS:
+        raise UnknownNameError("image set", names, IMAGE_SETS)
+    m = _manifest(manifest)
+    if names == "db":
+        from ..storage.colmap import read_model
+
+        return sorted(im.name for im in read_model(m.model).images.values())
+    if m.queries is None:
+        raise FuseLocError(f"dataset {m.name} ({m.source}) has no query list")
+    from ..storage.queries import read_query_list
+
+    return [q.name for q in read_query_list(m.queries)]
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def extract_local(manifest, feature_config: FeatureConfig, feature_dir: str | Path,
+                  names: str | Sequence[str] = "db") -> Path:
+    """Local features of the database ("db") or query ("queries") images into the store
+    `feature_dir / feature_config.tag` (resumable); returns the store folder."""
+    from ..pipeline.features.extract import extract_features
+
+    m = _manifest(manifest)
+    return extract_features(m.images, image_names(m, names), feature_config, feature_dir)
+
+
+def global_path(out_dir: str | Path, config: GlobalConfig, names: str) -> Path:
+    return Path(out_dir) / f"global-{global_tag(config)}-{names}.npz"
+
+
+def extract_global(manifest, global_config: GlobalConfig, out_dir: str | Path, names: str = "db",
+                   feature_dir: str | Path | None = None, state: dict | None = None,
+                   overwrite: bool = False) -> Path:
+    """Global descriptors of the database or query images -> `out_dir/global-{tag}-{names}.npz`.
+
+    For "db", a method that is fitted on the database (VLAD vocabulary, PCA) is fitted here on
+    the database images and its state is stored in the file. For "queries" the fitted state is
+    `state` (e.g. a codebook's `global_state`), else read from the database file in `out_dir`
+    (computed first when missing). VLAD aggregates the local features of its `local` config,
+    extracted into (or read from) `feature_dir` (default `out_dir/features`).
+    """
+    from ..pipeline.global_features.registry import get_global_extractor
+    from ..pipeline.images import read_image
+    from ..storage.codebook_file import read_global_descriptors, write_global_descriptors
+    from ..storage.feature_store import FeatureStore
+
+    if names not in IMAGE_SETS:
+        raise UnknownNameError("image set", names, IMAGE_SETS)
+    path = global_path(out_dir, global_config, names)
+    if path.is_file() and not overwrite:
+        logger.info("global descriptors: reusing %s", path)
+        return path
+    m = _manifest(manifest)
+    todo = image_names(m, names)
+    feature_dir = Path(feature_dir) if feature_dir is not None else Path(out_dir) / FEATURES_DIR
+    extractor = get_global_extractor(global_config)
+    local_store = None
+    if global_config.name == "vlad":
+        local_store = FeatureStore(extract_local(m, extractor.local_config, feature_dir, todo))
+
+    def local_of(name):
+        return None if local_store is None else local_store.get(name)
+
+    if names == "db" and extractor.needs_fit:
+        if local_store is not None:  # the vocabulary needs the descriptors only, not the pixels
+            extractor.fit(local=[local_store.get(n) for n in todo])
+        else:
+            extractor.fit(images=(read_image(m.images / n) for n in todo))
+    elif extractor.needs_fit:
+        if state is None:
+            state = read_global_descriptors(extract_global(m, global_config, out_dir, "db", feature_dir)).state
+        extractor.load_state(state)
+    descs = []
+    for name in tqdm(todo, desc=f"global {global_tag(global_config)} ({names})", unit="img", disable=len(todo) < 2):
+        local = local_of(name)
+        # VLAD needs no pixels when the local features are there
+        image = None if local is not None else read_image(m.images / name)
+        descs.append(extractor.extract(image, local))
+    meta = {"name": global_config.name, "tag": global_tag(global_config), "config": asdict(global_config),
+            "images": names}
+    path = write_global_descriptors(path, todo, np.stack(descs), meta=meta, state=extractor.state())
+    logger.info("global descriptors: %d x %d -> %s", len(todo), extractor.dim, path)
+    return path
+
+
+def codebook_path(out_dir: str | Path, feature_config: FeatureConfig, global_descriptor_tag: str,
+                  fusion_config: FusionConfig) -> Path:
+    return Path(out_dir) / f"codebook-{feature_config.tag}+{global_descriptor_tag}+{fusion_config.tag}.npz"
+
+
+def build_codebook_stage(model_path: str | Path, feature_config: FeatureConfig, feature_dir: str | Path,
+                         global_descriptors: str | Path, fusion_config: FusionConfig, out_dir: str | Path,
+                         overwrite: bool = False) -> Path:
+    """COLMAP model + its local features (`feature_dir / feature_config.tag`, the store whose
+    keypoints the model's points2D are) + database global descriptors -> the fused codebook
+    `out_dir/codebook-{feature}+{global}+{fusion}.npz` (`pipeline.codebook.build_codebook`).
+    Raises CodebookError for a model without 3D points."""
+    from ..pipeline.codebook import build_codebook
+    from ..pipeline.features.extract import feature_store_path
+    from ..storage.codebook_file import read_global_descriptors
+    from ..storage.colmap import read_model
+
+    gmeta = read_global_descriptors(global_descriptors).meta
+    path = codebook_path(out_dir, feature_config, gmeta.get("tag", Path(global_descriptors).stem), fusion_config)
+    if path.is_file() and not overwrite:
+        logger.info("codebook: reusing %s", path)
+        return path
+    if read_model(model_path).num_points3D() == 0:
+        raise CodebookError(f"map model {model_path} has no 3D points: triangulate it first "
+                            "(`fuseloc map triangulate`, or `fuseloc run` with triangulation on)")
+    store = feature_store_path(feature_dir, feature_config)
+    local_meta = {"name": feature_config.name, "tag": feature_config.tag, "config": asdict(feature_config),
+                  "store": str(Path(store).resolve()), "model": str(Path(model_path).resolve())}
+    t = time.perf_counter()
+    out = build_codebook(model_path, store, global_descriptors, fusion_config, path, local_meta=local_meta)
+    logger.info("codebook %s built in %.1f s", out.name, time.perf_counter() - t)
+    return out
+
+
+def _localizer(codebook, method: str, localizer_config, hloc_config, matcher_config, model_path, feature_store):
+    """The localizer object of `method` over a loaded codebook."""
+    if method == "fuseloc":
+        from ..pipeline.localize import Localizer
+
+        return Localizer(codebook, config=localizer_config)
+    from ..pipeline.hloc_baseline import HierarchicalLocalizer
+    from ..pipeline.matchers import get_matcher
+    from ..storage.colmap import read_model
+    from ..storage.feature_store import FeatureStore
+
+    return HierarchicalLocalizer(read_model(model_path), FeatureStore(feature_store), codebook.db_global,
+                                 codebook.db_image_names, matcher=get_matcher(matcher_config), config=hloc_config)
+
+
+def localize_queries(manifest, codebook_path: str | Path, localizer_config: LocalizerConfig | None,
+                     out_dir: str | Path, method: str = "fuseloc", *, feature_dir: str | Path | None = None,
+                     global_dir: str | Path | None = None, hloc_config: HierarchicalConfig | None = None,
+                     matcher_config: MatcherConfig | None = None, label: str | None = None) -> Path:
+    """Localize the manifest's queries against a codebook; returns the results file
+    `out_dir/results-{label}.txt` (benchmark format: `name qw qx qy qz tx ty tz`, unlocalized
+    queries left out) and writes `out_dir/records-{label}.parquet` (`storage.records`) beside it.
+
+    The query features are extracted (or reused) with the extractors the codebook records:
+    local into `feature_dir` (default: the codebook's folder `features/`), global into
+    `global_dir` (default: the codebook's folder) with the codebook's fitted state.
+    method "hloc" uses the codebook's database global descriptors and the model and feature
+    store it records (`hloc_config`, `matcher_config`). Per-query timings exclude extraction:
+    `timings["localize"]` is the wall time of matching + pose alone.
+    """
+    from ..storage.codebook_file import load_codebook, read_global_descriptors
+    from ..storage.feature_store import FeatureStore
+    from ..storage.poses import write_poses
+    from ..storage.queries import read_query_list
+    from ..storage.records import write_records
+
+    if method not in METHODS:
+        raise UnknownNameError("localization method", method, METHODS)
+    localizer_config = localizer_config or LocalizerConfig()
+    hloc_config = hloc_config or HierarchicalConfig()
+    matcher_config = matcher_config or MatcherConfig()
+    m = _manifest(manifest)
+    if m.queries is None:
+        raise FuseLocError(f"dataset {m.name} ({m.source}) has no query list")
+    codebook_path = Path(codebook_path)
+    codebook = load_codebook(codebook_path)
+    local_meta, global_meta = codebook.meta.get("local_features", {}), codebook.meta.get("global_descriptor", {})
+    if "config" not in local_meta or "config" not in global_meta:
+        raise FuseLocError(f"codebook {codebook_path} does not record its feature and global configurations "
+                           "(build it with build_codebook_stage / `fuseloc codebook build`)")
+    feature_config = config_from_dict(FeatureConfig, local_meta["config"])
+    global_config = config_from_dict(GlobalConfig, global_meta["config"])
+    feature_dir = Path(feature_dir) if feature_dir is not None else codebook_path.parent / FEATURES_DIR
+    global_dir = Path(global_dir) if global_dir is not None else codebook_path.parent
+
+    queries = read_query_list(m.queries)
+    names = [q.name for q in queries]
+    store = FeatureStore(extract_local(m, feature_config, feature_dir, names))
+    qglobal = read_global_descriptors(extract_global(m, global_config, global_dir, "queries", feature_dir,
+                                                     state=codebook.global_state)).as_dict()
+    localizer = _localizer(codebook, method, localizer_config, hloc_config, matcher_config,
+                           local_meta.get("model"), local_meta.get("store"))
+    label = label or localization_label(method, localizer_config, hloc_config, matcher_config)
+    results = []
+    for q in tqdm(queries, desc=f"localize ({label})", unit="query", disable=len(queries) < 2):
+        local = store.get(q.name)
+        if q.name not in qglobal:
+            raise FuseLocError(f"no global descriptor for query {q.name}")
+        t = time.perf_counter()
+        r = localizer.localize_features(local, qglobal[q.name], q.camera, q.name)
+        r.timings["localize"] = time.perf_counter() - t
+        results.append(r)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results_path = write_poses({r.name: r.cam_from_world for r in results}, out_dir / f"results-{label}.txt")
+    write_records(results, records_path(results_path))
+    seconds = sum(r.timings["localize"] for r in results)
+    logger.info("%s: %d/%d queries localized, %.2f queries/s (extraction excluded) -> %s", label,
+                sum(r.localized for r in results), len(results), len(results) / max(seconds, 1e-9), results_path)
+    return results_path
+
+
+def records_path(results_path: str | Path) -> Path:
+    """`results-X.txt` -> `records-X.parquet` beside it."""
+    p = Path(results_path)
+    return p.with_name("records-" + p.stem.removeprefix("results-") + ".parquet")
+
+
+# ----------------------------------------------------------------------------- the whole chain
+
+
+def map_model(manifest, config: PipelineConfig, out_dir: str | Path, triangulate: bool = True) -> Path:
+    """The map's COLMAP model with points2D = the stored keypoints of `config.feature`: the
+    manifest's model when it already has 3D points (its tracks must index our features; the
+    codebook builder checks the keypoint positions), else triangulated from the known poses
+    into `out_dir/map-{feature}-{matcher}/model` (reused when present). With
+    `triangulate=False` a model without points is an error (CodebookError)."""
+    from ..pipeline.triangulation import MapPaths, run_name, triangulate_map
+    from ..storage.colmap import read_model
+
+    m = _manifest(manifest)
+    if read_model(m.model).num_points3D() > 0:
+        return m.model
+    if not triangulate:
+        raise CodebookError(f"the map model {m.model} has no 3D points and triangulation is disabled: "
+                            "nothing to build a codebook from")
+    paths = MapPaths(Path(out_dir) / run_name(config.feature, config.matcher))
+    if paths.info.is_file() and (paths.model / "points3D.bin").is_file():
+        logger.info("map: reusing %s", paths.model)
+        return paths.model
+    return triangulate_map(m.images, m.model, config.feature, config.matcher, out_dir,
+                           config=config.triangulation, feature_dir=Path(out_dir) / FEATURES_DIR)
+
+
+def run_pipeline(manifest, config: PipelineConfig | str, out_dir: str | Path, triangulate: bool = True,
+                 run_dir: str | Path | None = None, plots: bool = True) -> Path:
+    """The whole chain: map (triangulated when the model has no points), database global
+    descriptors, codebook, query localization and, when the manifest has ground truth,
+    evaluation. Caches (features, map, global descriptors, codebooks) live in `out_dir` and are
+    shared by every configuration run there; results go to `run_dir` (default
+    `out_dir/<localization label>-<fusion tag>`). Returns the summary.json (or, without ground
+    truth, the results file)."""
+    from .evaluate_cli import evaluate_files
+
+    if isinstance(config, str):
+        config = pipeline_preset(config)
+    m = _manifest(manifest)
+    out_dir = Path(out_dir)
+    features = out_dir / FEATURES_DIR
+    t0 = time.perf_counter()
+    model = map_model(m, config, out_dir, triangulate)
+    extract_local(m, config.feature, features, "db")
+    db_globals = extract_global(m, config.global_descriptor, out_dir, "db", features)
+    codebook = build_codebook_stage(model, config.feature, features, db_globals, config.fusion, out_dir)
+    run_dir = Path(run_dir) if run_dir is not None else out_dir / f"{config.label}-{config.fusion.tag}"
+    results = localize_queries(m, codebook, config.localizer, run_dir, config.method, feature_dir=features,
+                               global_dir=out_dir, hloc_config=config.hloc, matcher_config=config.matcher,
+                               label=config.label)
+    (run_dir / "config.json").write_text(json.dumps({"manifest": str(m.source), "codebook": str(codebook),
+                                                     "model": str(model), "config": asdict(config)},
+                                                    indent=2, default=str) + "\n")
+    logger.info("pipeline %s: %.1f s", config.label, time.perf_counter() - t0)
+    if m.ground_truth is None:
+        logger.warning("dataset %s has no ground truth: results not evaluated", m.name)
+        return results
+    return evaluate_files(results, m.ground_truth, run_dir, records_path=records_path(results),
+                          model_path=model if plots else None, label=f"{config.label} {config.fusion.tag}",
+                          plots=plots)
+
+
+def fusion_config(base: FusionConfig, lambda_: float | None = None, truncation: str | None = None,
+                  normalize: str | None = None, global_scale: str | None = None) -> FusionConfig:
+    """`base` with the given fields replaced (None: keep); for CLI overrides."""
+    changes = {}
+    if lambda_ is not None:
+        changes["lambda_"] = lambda_
+    if truncation is not None:
+        changes["truncation"] = TruncationConfig(name=truncation)
+    if normalize is not None:
+        changes["normalize"] = normalize
+    if global_scale is not None:
+        changes["global_scale"] = global_scale
+    return replace(base, **changes)
+
+
+def pose_config(base: PoseConfig, max_reproj_error: float | None) -> PoseConfig:
+    if max_reproj_error is None:
+        return base
+    if not max_reproj_error > 0:
+        raise ConfigError(f"pose threshold must be > 0 px, got {max_reproj_error}")
+    return replace(base, max_reproj_error=max_reproj_error)

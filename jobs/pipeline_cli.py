@@ -1,0 +1,215 @@
+"""`fuseloc global extract | codebook build | localize | run | demo`: the end-to-end pipeline.
+
+    fuseloc run data/fountain/dataset.json --preset fuseloc-heavy --out runs/fountain
+    fuseloc run data/fountain/dataset.json --preset vanilla --out runs/fountain    # reuses the caches
+    fuseloc global extract data/fountain/dataset.json --preset vlad-aliked-64 --names db --out runs/fountain
+    fuseloc codebook build data/fountain/dataset.json --model runs/fountain/map-.../model \\
+        --global runs/fountain/global-...-db.npz --fusion paper --lambda 0.3 --out runs/fountain
+    fuseloc localize data/fountain/dataset.json runs/fountain/codebook-....npz --variant heavy --out runs/fountain/heavy
+    fuseloc demo [OUT]
+
+Presets of `run` (`fuseloc run --list-presets`) map to (feature, global, fusion, localizer)
+configurations in one table, `jobs.localize_set.PIPELINE_PRESETS`; the flags override parts.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+logger = logging.getLogger(__name__)
+
+
+def _add_feature_args(p: argparse.ArgumentParser, defaults: bool) -> None:
+    """Local-feature overrides; with `defaults`, the flags are required-ish (codebook build)."""
+    p.add_argument("--feature", default="aliked-n16" if defaults else None,
+                   help="local feature (default: " + ("aliked-n16" if defaults else "the preset's") + ")")
+    p.add_argument("--max-keypoints", type=int, default=1024 if defaults else None,
+                   help="keypoint budget (default: " + ("1024" if defaults else "the preset's") + ")")
+    p.add_argument("--resize-max", type=int, default=1024 if defaults else None,
+                   help="longest side for detection, 0 = full size (default: " + ("1024" if defaults else "the preset's") + ")")
+
+
+def _add_fusion_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--lambda", dest="lambda_", type=float, default=None, help="weight of the local descriptor, [0, 1]")
+    p.add_argument("--truncation", default=None, help="random-K, first, center, last, gaussian-K, pca")
+    p.add_argument("--normalize", default=None, help="none, before, after, both")
+    p.add_argument("--global-scale", default=None, help="none (paper) or unit")
+
+
+def _feature_overrides(args) -> dict:
+    from ..pipeline.errors import ConfigError
+
+    out = {}
+    if args.feature is not None:
+        from ..pipeline.features.registry import feature_spec
+
+        feature_spec(args.feature)  # unknown names fail here, with the known ones listed
+        out["name"] = args.feature
+    if args.max_keypoints is not None:
+        if args.max_keypoints < 1:
+            raise ConfigError(f"--max-keypoints must be >= 1, got {args.max_keypoints}")
+        out["max_keypoints"] = args.max_keypoints
+    if args.resize_max is not None:
+        if args.resize_max < 0:
+            raise ConfigError(f"--resize-max must be >= 0, got {args.resize_max}")
+        out["resize_max"] = args.resize_max or None
+    return out
+
+
+def _fusion(base, args):
+    from .localize_set import fusion_config
+
+    return fusion_config(base, args.lambda_, args.truncation, args.normalize, args.global_scale)
+
+
+# ----------------------------------------------------------------------------- handlers
+
+
+def _global_extract(args) -> int:
+    from ..pipeline.features.base import FeatureConfig
+    from ..pipeline.global_features.registry import global_config
+    from .localize_set import extract_global, vlad_for
+
+    config = global_config(args.preset)
+    overrides = _feature_overrides(args)
+    if config.name == "vlad" and overrides:  # VLAD over the local features named by the flags
+        base = FeatureConfig(config.local, config.local_max_keypoints, config.resize_max)
+        config = vlad_for(FeatureConfig(**{**base.__dict__, **overrides}), config.num_clusters)
+    path = extract_global(args.manifest, config, args.out, names=args.names, feature_dir=args.feature_dir,
+                          overwrite=args.overwrite)
+    print(path)
+    return 0
+
+
+def _codebook_build(args) -> int:
+    from pathlib import Path
+
+    from ..pipeline.features.registry import default_config
+    from ..pipeline.fusion import fusion_preset
+    from .localize_set import FEATURES_DIR, build_codebook_stage
+
+    feature = default_config(**{"name": "aliked-n16", **_feature_overrides(args)})
+    feature_dir = Path(args.feature_dir) if args.feature_dir else Path(args.out) / FEATURES_DIR
+    fusion = _fusion(fusion_preset(args.fusion), args)
+    print(build_codebook_stage(args.model, feature, feature_dir, args.global_descriptors, fusion, args.out,
+                               overwrite=args.overwrite))
+    return 0
+
+
+def _localize(args) -> int:
+    from ..pipeline.hloc_baseline import HierarchicalConfig
+    from ..pipeline.localize import LocalizerConfig
+    from ..pipeline.matchers import MatcherConfig
+    from ..pipeline.pose import PoseConfig
+    from .localize_set import localize_queries, pose_config
+
+    pose = pose_config(PoseConfig(), args.pose_threshold)
+    method = "hloc" if args.variant == "hloc" else "fuseloc"
+    localizer = LocalizerConfig(variant="light" if method == "hloc" else args.variant, ratio=args.ratio, pose=pose)
+    hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=pose)
+    path = localize_queries(args.manifest, args.codebook, localizer, args.out, method, feature_dir=args.feature_dir,
+                            global_dir=args.global_dir, hloc_config=hloc, matcher_config=MatcherConfig(args.matcher))
+    print(path)
+    return 0
+
+
+def _run(args) -> int:
+    from dataclasses import replace
+
+    from .localize_set import PIPELINE_PRESETS, pipeline_preset, pose_config, run_pipeline
+
+    if args.list_presets:
+        for name, c in PIPELINE_PRESETS.items():
+            print(f"{name:<20} {c.method:<8} {c.label:<16} {c.feature.tag:<24} {c.fusion.tag}")
+        return 0
+    if args.manifest is None or args.out is None:
+        from ..pipeline.errors import ConfigError
+
+        raise ConfigError("fuseloc run needs MANIFEST and --out DIR")
+    config = pipeline_preset(args.preset)
+    overrides = _feature_overrides(args)
+    if overrides:
+        config = config.with_feature(**overrides)
+    if args.num_clusters is not None and config.global_descriptor.name == "vlad":
+        config = replace(config, global_descriptor=replace(config.global_descriptor, num_clusters=args.num_clusters))
+    pose = pose_config(config.localizer.pose, args.pose_threshold)
+    config = replace(config, fusion=_fusion(config.fusion, args),
+                     localizer=replace(config.localizer, pose=pose, ratio=args.ratio if args.ratio else config.localizer.ratio),
+                     hloc=replace(config.hloc, pose=pose))
+    print(run_pipeline(args.manifest, config, args.out, triangulate=not args.no_triangulate, plots=not args.no_plots))
+    return 0
+
+
+def _demo(args) -> int:
+    from .demo import run_demo
+
+    print(run_demo(args.out, scene=args.scene, seed=args.seed))
+    return 0
+
+
+# ----------------------------------------------------------------------------- parsers
+
+
+def register(subparsers) -> None:
+    g = subparsers.add_parser("global", help="global (place-recognition) descriptors of a dataset")
+    gsub = g.add_subparsers(dest="global_command", metavar="ACTION", required=True)
+    ge = gsub.add_parser("extract", help="database or query global descriptors -> global-TAG-SET.npz",
+                         description="For the database, a method fitted on it (VLAD vocabulary, PCA) is fitted "
+                                     "and its state stored; queries use the database file's state.")
+    ge.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
+    ge.add_argument("--preset", default="vlad-aliked-64", help="global descriptor preset (default: vlad-aliked-64)")
+    ge.add_argument("--names", default="db", choices=["db", "queries"], help="which images (default: db)")
+    ge.add_argument("--out", required=True, help="output folder")
+    ge.add_argument("--feature-dir", default=None, help="local features folder for VLAD (default: OUT/features)")
+    ge.add_argument("--overwrite", action="store_true", help="recompute even if the file exists")
+    _add_feature_args(ge, defaults=False)
+    ge.set_defaults(func=_global_extract)
+
+    c = subparsers.add_parser("codebook", help="fused codebooks")
+    csub = c.add_subparsers(dest="codebook_command", metavar="ACTION", required=True)
+    cb = csub.add_parser("build", help="COLMAP model + local features + database globals -> codebook-....npz")
+    cb.add_argument("--model", required=True, help="COLMAP model whose points2D are the stored keypoints")
+    cb.add_argument("--global", dest="global_descriptors", required=True, help="database global descriptors (.npz)")
+    cb.add_argument("--fusion", default="paper", help="fusion preset: paper, vanilla, unit-global, ... (default: paper)")
+    cb.add_argument("--out", required=True, help="output folder")
+    cb.add_argument("--feature-dir", default=None, help="local features folder (default: OUT/features)")
+    cb.add_argument("--overwrite", action="store_true", help="rebuild even if the file exists")
+    _add_feature_args(cb, defaults=True)
+    _add_fusion_args(cb)
+    cb.set_defaults(func=_codebook_build)
+
+    lo = subparsers.add_parser("localize", help="localize a dataset's queries against a codebook")
+    lo.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
+    lo.add_argument("codebook", help="codebook .npz (records its feature and global configurations)")
+    lo.add_argument("--variant", default="light", choices=["light", "heavy", "hloc"], help="(default: light)")
+    lo.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
+    lo.add_argument("--num-retrieved", type=int, default=10, help="hloc: database images matched (default: 10)")
+    lo.add_argument("--matcher", default="mnn", help="hloc: 2D-2D matcher, mnn or lightglue (default: mnn)")
+    lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 12)")
+    lo.add_argument("--feature-dir", default=None, help="query local features (default: the codebook's folder/features)")
+    lo.add_argument("--global-dir", default=None, help="query global descriptors (default: the codebook's folder)")
+    lo.add_argument("--out", required=True, help="output folder for results-*.txt and records-*.parquet")
+    lo.set_defaults(func=_localize)
+
+    r = subparsers.add_parser("run", help="the whole chain: map, globals, codebook, localize, evaluate",
+                              description="Triangulates the map when its model has no points, extracts the "
+                                          "database globals, builds the codebook, localizes the queries and "
+                                          "scores them. Caches in --out are shared by every preset run there.")
+    r.add_argument("manifest", nargs="?", help="dataset manifest (dataset.json, or its folder)")
+    r.add_argument("--preset", default="fuseloc-heavy", help="pipeline preset (default: fuseloc-heavy; --list-presets)")
+    r.add_argument("--out", default=None, help="output folder (caches + one subfolder per configuration)")
+    r.add_argument("--list-presets", action="store_true", help="print the presets and exit")
+    r.add_argument("--no-triangulate", action="store_true", help="fail instead of triangulating a model without points")
+    r.add_argument("--no-plots", action="store_true", help="write summary.json only")
+    r.add_argument("--num-clusters", type=int, default=None, help="VLAD vocabulary size (default: the preset's)")
+    r.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
+    r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px")
+    _add_feature_args(r, defaults=False)
+    _add_fusion_args(r)
+    r.set_defaults(func=_run)
+
+    d = subparsers.add_parser("demo", help="render the tiny city, build the map, compare light / heavy / vanilla")
+    d.add_argument("out", nargs="?", default="outputs/demo", help="output folder (default: outputs/demo)")
+    d.add_argument("--scene", default="tiny", help="scene preset (default: tiny)")
+    d.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
+    d.set_defaults(func=_demo)
