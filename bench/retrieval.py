@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from PIL import Image
 
 from fuseloc.pipeline.global_features.registry import get_global_extractor, global_config
@@ -76,7 +77,9 @@ def main(argv=None) -> int:
     ap.add_argument("--image-max", type=int, default=1024, help="images are first downscaled to this longest side")
     ap.add_argument("--resize-max", type=int, default=None, help="override the presets' network input size")
     ap.add_argument("--root", type=Path, default=STRECHA)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a shared CPU)")
     args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
 
     images, names, scene, centres, axes, query = strecha_set(args.root, args.image_max)
@@ -84,7 +87,7 @@ def main(argv=None) -> int:
     qs = [i for i in range(len(images)) if query[i]]
     correct = (pose_neighbours(centres, axes, scene, qs, db, n=3), pose_neighbours(centres, axes, scene, qs, db, n=1))
     print(f"Strecha: {len(db)} database, {len(qs)} queries, image max side {args.image_max}, "
-          f"network resize_max {args.resize_max or 'preset'}")
+          f"network resize_max {args.resize_max or 'preset'}, {args.threads} torch thread(s)")
     print("| preset | dim | R@1 | R@5 | R@1 strict | R@5 strict | load+fit s | extract s/img (VLAD: + local features) |")
     print("|---|---|---|---|---|---|---|---|")
     cache: dict = {}

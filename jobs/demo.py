@@ -43,6 +43,11 @@ def _figure_query(names: Sequence[str]) -> str:
     return (night or list(names))[0]
 
 
+#: SIFT at full size: on the 320 x 240 tiny city it gives ~2x the verified matches of ALIKED at
+#: a fraction of its CPU time (8.5k vs 3.8k over all pairs).
+DEMO_FEATURES = {"name": "sift", "max_keypoints": 2048, "resize_max": None}
+
+
 def run_demo(out_dir: str | Path = "outputs/demo", scene: str = "tiny", seed: int = 0,
              presets: Sequence[str] = DEMO_PRESETS, feature_overrides: dict | None = None) -> Path:
     """Run the demo into `out_dir`; returns the path of comparison.txt. `feature_overrides`
@@ -69,9 +74,7 @@ def run_demo(out_dir: str | Path = "outputs/demo", scene: str = "tiny", seed: in
 
     evaluations, runs = {}, {}
     for name in presets:
-        config = pipeline_preset(name)
-        if feature_overrides:
-            config = config.with_feature(**feature_overrides)
+        config = pipeline_preset(name).with_feature(**{**DEMO_FEATURES, **(feature_overrides or {})})
         summary = run_pipeline(m, config, out, run_dir=out / name, plots=False)
         evaluations[name] = Evaluation.from_dict(json.loads(Path(summary).read_text()))
         runs[name] = (config, json.loads((out / name / "config.json").read_text())["codebook"])

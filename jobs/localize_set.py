@@ -53,6 +53,14 @@ FEATURES_DIR = "features"
 # ----------------------------------------------------------------------------- configuration
 
 
+#: Map tracks for the pipeline: matches are verified against the known poses, so two-view
+#: tracks are trustworthy, and a sparse database (the city's) needs them: on the tiny city
+#: COLMAP's defaults (no two-view tracks, 15 inliers per pair) kept 208 points, these 1605.
+MAP_TRIANGULATION = TriangulationConfig(ignore_two_view_tracks=False, min_inliers=8)
+#: RANSAC-PnP at DESIGN.md's calibration of the direct matcher (8 px, original pixels).
+PIPELINE_POSE = PoseConfig(max_reproj_error=8.0)
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Everything one end-to-end run needs. `method` "fuseloc" localizes with `localizer`
@@ -67,7 +75,7 @@ class PipelineConfig:
     method: str = "fuseloc"
     hloc: HierarchicalConfig = field(default_factory=HierarchicalConfig)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
-    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    triangulation: TriangulationConfig = field(default_factory=lambda: MAP_TRIANGULATION)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -103,7 +111,8 @@ def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
 
 
 def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc") -> PipelineConfig:
-    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant), method=method)
+    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant, pose=PIPELINE_POSE),
+                          method=method, hloc=HierarchicalConfig(pose=PIPELINE_POSE))
 
 
 _UNIT = dict(global_scale="unit")

@@ -89,6 +89,7 @@ def _attach(args) -> int:
 def register(subparsers) -> None:
     parser = subparsers.add_parser("map", help="map geometry: triangulate known poses, attach features to SfM")
     sub = parser.add_subparsers(dest="map_command", metavar="ACTION", required=True)
+    from .build_cli import register_build; register_build(sub)  # noqa: E702  `map build` (jobs/build_cli.py)
 
     tri = sub.add_parser("triangulate", help="triangulate 3D points for a model of known poses",
                          description="Extract features, match covisible pairs, verify matches against the "

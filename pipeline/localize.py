@@ -137,6 +137,13 @@ class Localizer:
     def localize_features(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
                           name: str) -> LocalizationResult:
         """Precomputed query features: local `[N x D]` keypoints/descriptors, global `[G]`."""
+        return self.localize_fused([self.fuse_query(local, global_desc, camera, name)])[0]
+
+    def fuse_query(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
+                   name: str) -> "FusedQuery":
+        """Validate one query (ShapeError / FuseLocError on bad input) and fuse its descriptors:
+        the part before the codebook search, so that callers (the service's dynamic batches)
+        can search many queries at once with `localize_fused`."""
         variant, timings, info = self.config.variant, {}, {"index": self.index.kind}
         if local.dim != self.codebook.dim:
             raise ShapeError(f"query {name}: local descriptors have dimension {local.dim}, "
@@ -156,17 +163,53 @@ class Localizer:
             global_desc = self.codebook.db_global[j]
             timings["retrieval"] = time.perf_counter() - t
         info["num_keypoints"] = len(local)
-        if len(local) == 0:
-            return failure(name, variant, "no keypoints in the query image", timings=timings, info=info)
-
         t = time.perf_counter()
-        fused = self.fuser(local.descriptors, global_desc)
+        fused = self.fuser(local.descriptors, global_desc) if len(local) else None
         timings["fuse"] = time.perf_counter() - t
-        t = time.perf_counter()
-        rows, points = match_to_codebook(self.index, fused, self.config.ratio)
-        timings["search"] = time.perf_counter() - t
+        return FusedQuery(name, camera, local.keypoints, fused, timings, info)
 
+    def localize_fused(self, queries: "list[FusedQuery]") -> list[LocalizationResult]:
+        """Queries from `fuse_query` -> one LocalizationResult each. Their descriptors are
+        searched in ONE index call (the batch's search time is each query's "search" timing);
+        row by row this is the same search, so each result equals its query localized alone."""
+        variant = self.config.variant
+        todo = [q for q in queries if q.fused is not None and len(q.fused)]
+        matches: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         t = time.perf_counter()
-        estimate = estimate_pose(local.keypoints[rows], self.codebook.xyz[points], camera, self.config.pose)
-        timings["pose"] = time.perf_counter() - t
-        return pose_result(name, variant, estimate, len(rows), self.config.pose, timings, info)
+        if todo:
+            rows, points = match_to_codebook(self.index, np.concatenate([q.fused for q in todo]), self.config.ratio)
+            bounds = np.cumsum([0] + [len(q.fused) for q in todo])
+            for k, q in enumerate(todo):  # split the concatenated matches back per query
+                lo, hi = np.searchsorted(rows, bounds[k]), np.searchsorted(rows, bounds[k + 1])
+                matches[id(q)] = rows[lo:hi] - bounds[k], points[lo:hi]
+        t_search = time.perf_counter() - t
+        results = []
+        for q in queries:
+            timings, info = dict(q.timings), dict(q.info)
+            if id(q) not in matches:
+                results.append(failure(q.name, variant, "no keypoints in the query image", timings=timings, info=info))
+                continue
+            rows, points = matches[id(q)]
+            timings["search"] = t_search
+            if len(queries) > 1:
+                info["batch_size"] = len(queries)
+            t = time.perf_counter()
+            estimate = estimate_pose(q.keypoints[rows], self.codebook.xyz[points], q.camera, self.config.pose)
+            timings["pose"] = time.perf_counter() - t
+            results.append(pose_result(q.name, variant, estimate, len(rows), self.config.pose, timings, info))
+        return results
+
+
+@dataclass
+class FusedQuery:
+    """One validated query ready for the codebook search (`Localizer.fuse_query`).
+
+    keypoints `[N x 2]` (COLMAP pixels); fused `[N x D]` float32 fused descriptors (None when
+    the query has no keypoints); timings/info so far (retrieval, fusion)."""
+
+    name: str
+    camera: pycolmap.Camera
+    keypoints: np.ndarray
+    fused: np.ndarray | None
+    timings: dict
+    info: dict

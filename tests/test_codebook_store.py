@@ -319,6 +319,8 @@ def test_remove_and_gc(store):
     store.root.remove_tree(f"staging/{orphan.staging_id}")
     active = begin_for(store, make_codebook())
     assert store.gc(keep=1) == [versions[1]]
+    assert len(store.root.list("data")) == 3  # the orphan is too young to be sure it is one
+    assert store.gc(keep=1, orphan_age_s=-1) == []
     assert store.versions() == [versions[2]]
     assert sorted(store.root.list("data")) == sorted([store.manifest(versions[2])["data"].split("/")[1],
                                                       active.staging_id])

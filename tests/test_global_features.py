@@ -37,6 +37,16 @@ def load_small(path, size: int = SIZE) -> np.ndarray:
         return np.asarray(im)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Small CNN inputs on a CPU shared with other test runs: one thread is several times
+    faster in wall time than two that wait on each other; restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def strecha_set(strecha_root):
     """All three scenes: images, scene ids, centres `[N x 3]`, viewing axes `[N x 3]`, query mask."""
@@ -58,19 +68,8 @@ def gem():
 
 @pytest.fixture(scope="module")
 def gem_descs(strecha_set, gem):
-    """`[N x 128]` descriptors of the images of `strecha_set` (NaN rows: not computed), for the
-    first 9 images of each scene (27 images, 9 queries: the CPU is shared)."""
-    subset = retrieval_subset(strecha_set)
-    descs = np.full((len(strecha_set[0]), gem.dim), np.nan, np.float32)
-    for i in subset:
-        descs[i] = gem.extract(strecha_set[0][i])
-    return descs
-
-
-def retrieval_subset(strecha_set) -> np.ndarray:
-    scene = strecha_set[1]
-    first = np.array([np.sum(scene[:i] == scene[i]) for i in range(len(scene))])  # index in its scene
-    return np.flatnonzero(first < 9)
+    """`[N x 128]` descriptors of every image of `strecha_set`."""
+    return np.stack([gem.extract(im) for im in strecha_set[0]])
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +100,7 @@ def test_dense_gem_shape_norm_deterministic(strecha_set, preset, gem, gem_descs)
     assert ex.dim == (128 if preset.startswith("gem-aliked") else 64)
     if ex is gem:
         assert np.array_equal(g, gem_descs[0])
-        assert float(g @ gem_descs[retrieval_subset(strecha_set)[-1]]) < 0.999  # a different place gives a different descriptor
+        assert float(g @ gem_descs[-1]) < 0.999  # a different place gives a different descriptor
     else:
         assert np.array_equal(g, ex.extract(image))
 
@@ -164,12 +163,11 @@ def test_gem_pca_whitening_state(strecha_set, tmp_path):
 
 
 def test_retrieval_finds_a_pose_neighbour(strecha_set, gem_descs):
-    """Three scenes in one database (i % 3 == 1 queries): the top-1 database image is from
+    """All three scenes in one database (i % 3 == 1 queries): the top-1 database image is from
     the query's scene and among its 3 nearest cameras (viewing angle < 45 deg) for most queries."""
     images, scene, centres, axes, query = strecha_set
-    subset = retrieval_subset(strecha_set)
-    db = subset[~query[subset]]
-    qs = subset[query[subset]]
+    db = np.flatnonzero(~query)
+    qs = np.flatnonzero(query)
     descs = gem_descs
     idx, sims = nearest_database_images(descs[qs], descs[db], k=5)
     assert idx.shape == (len(qs), 5) and sims.shape == (len(qs), 5)
@@ -177,7 +175,7 @@ def test_retrieval_finds_a_pose_neighbour(strecha_set, gem_descs):
     ranked = db[idx]
     correct = pose_neighbours(centres, axes, scene, qs, db, n=3)
     r = recall_at_k(ranked, correct)
-    assert r[1] >= 0.7, r  # measured 1.0 at this size (bench/retrieval.py, all images: 1.0 at 640 px)
+    assert r[1] >= 0.8, r  # measured 0.93 (14 of 15) at this size; bench/retrieval.py: 1.0 at 640 px
     assert np.mean(scene[ranked[:, 0]] == scene[qs]) >= 0.9
 
 

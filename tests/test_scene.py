@@ -10,7 +10,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from fuseloc.pipeline.errors import UnknownNameError
+from fuseloc.pipeline.errors import FuseLocError, UnknownNameError
 from fuseloc.pipeline.geometry import project
 from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.scene import get_preset, load_layout, make_scene, read_depth
@@ -176,6 +176,9 @@ def test_unknown_preset_is_a_clear_error(tmp_path):
     with pytest.raises(UnknownNameError, match="scene preset 'huge'"):
         make_scene(tmp_path / "x", "huge")
     assert not (tmp_path / "x").exists()
+    (tmp_path / "notes.txt").write_text("not a scene")
+    with pytest.raises(FuseLocError, match="not empty"):
+        make_scene(tmp_path, "tiny")
 
 
 def test_facades_are_textured_not_flat(tiny, model):

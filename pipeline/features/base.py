@@ -1,6 +1,7 @@
 """The one interface every local feature extractor implements."""
 from __future__ import annotations
 
+import hashlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -29,7 +30,13 @@ class FeatureConfig:
     def tag(self) -> str:
         """Provenance string for output names, hloc-style: `aliked-n16-k2048-r1024`."""
         r = f"r{self.resize_max}" if self.resize_max else "rfull"
-        return f"{self.name}-k{self.max_keypoints}-{r}"
+        tag = f"{self.name}-k{self.max_keypoints}-{r}"
+        if self.detection_threshold is not None:
+            tag += f"-t{self.detection_threshold:g}"
+        if self.weights:
+            # user weights change every descriptor: a short digest of the path keeps stores apart
+            tag += "-w" + hashlib.sha1(str(self.weights).encode()).hexdigest()[:8]
+        return tag
 
 
 @dataclass

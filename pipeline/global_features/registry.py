@@ -26,6 +26,7 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     # offline, from the shipped local-feature weights
     "vlad-aliked-64": GlobalConfig(name="vlad", num_clusters=64, local="aliked-n16"),
     "vlad-aliked-16": GlobalConfig(name="vlad", num_clusters=16, local="aliked-n16"),
+    "vlad-sift-64": GlobalConfig(name="vlad", num_clusters=64, local="sift"),
     "gem-aliked": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4"),
     "gem-aliked-rmac": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4", pyramid=2),
     "gem-xfeat": GlobalConfig(name="gem", backbone="xfeat", layer="block5"),

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..errors import FuseLocError
 from .layout import CityLayout, build_city
 from .presets import ScenePreset, get_preset
 from .render import (
@@ -123,8 +124,7 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
     p = get_preset(preset)
     conditions = [CONDITIONS[c] for c in p.conditions]
     workers = default_workers() if workers is None else max(1, int(workers))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _prepare_output(Path(out_dir))
     t0 = time.perf_counter()
     layout = build_city(p, seed)
     intr = Intrinsics.from_fov(p.width, p.height, p.fov_deg)
@@ -185,6 +185,28 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
     path = save_manifest(manifest, out / "dataset.json")
     log.info("scene %s written to %s in %.1f s", p.name, out, time.perf_counter() - t0)
     return path
+
+
+OUTPUTS = ("images", "depth", "model", "queries.txt", "queries_gt.txt", "scene.json", "dataset.json")
+
+
+def _prepare_output(out: Path) -> Path:
+    """Create `out`, or clear an earlier scene there (so no stale image survives a smaller
+    preset); refuse a non-empty folder that is not a scene."""
+    if out.exists():
+        if not out.is_dir():
+            raise FuseLocError(f"scene output {out} exists and is not a folder")
+        entries = {p.name for p in out.iterdir()}
+        if entries and not (out / "scene.json").is_file():
+            raise FuseLocError(f"scene output {out} is not empty and holds no earlier scene; choose another folder")
+        for name in OUTPUTS:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def scene_description(layout: CityLayout, p: ScenePreset, intr: Intrinsics, conditions: list[Condition],

@@ -204,6 +204,54 @@ def render_geometry(assets: SceneAssets, intr: Intrinsics, R: np.ndarray, t: np.
     return depth, surf, d
 
 
+def cast_rays(assets: SceneAssets, C: np.ndarray, d: np.ndarray, quads, far: float):
+    """Ray-cast a list of rays `[N x 3]` from C against the ground and `quads` (ids).
+    Returns (z-depth `[N]`, inf for sky; surface `[N]`)."""
+    L = assets.layout
+    norm = np.linalg.norm(d, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d[:, 2] < 0, -C[2] / d[:, 2], np.inf)
+    q = np.where(s * norm < far, GROUND, SKY)
+    s = np.where(q == GROUND, s, np.inf)
+    eps = 1e-7
+    for k in quads:
+        a = L.axis[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sk = (L.coord[k] - C[a]) / d[:, a]
+        hit = (sk > 0) & (sk < s) & (sk * norm < far)
+        for b in range(3):
+            if b != a:
+                X = C[b] + sk * d[:, b]
+                hit &= (X >= L.lo[k, b] - eps) & (X <= L.hi[k, b] + eps)
+        s[hit], q[hit] = sk[hit], k
+    return s, q
+
+
+def antialias_edges(assets: SceneAssets, intr: Intrinsics, R, t, surf, day, night, far, quads) -> None:
+    """Replace the colour of pixels on silhouettes (surface changes to a 4-neighbour) by the mean of
+    4 rotated-grid sub-samples, in place, so building outlines are not jagged. Depth stays the
+    pixel centre's."""
+    edge = np.zeros(surf.shape, bool)
+    dx = surf[:, 1:] != surf[:, :-1]
+    dy = surf[1:, :] != surf[:-1, :]
+    edge[:, 1:] |= dx
+    edge[:, :-1] |= dx
+    edge[1:, :] |= dy
+    edge[:-1, :] |= dy
+    ys, xs = np.nonzero(edge)
+    if len(ys) == 0:
+        return
+    offsets = np.array([[-0.125, -0.375], [0.375, -0.125], [0.125, 0.375], [-0.375, 0.125]])
+    u = (xs[None, :] + 0.5 + offsets[:, :1] - intr.cx) / intr.fx
+    v = (ys[None, :] + 0.5 + offsets[:, 1:] - intr.cy) / intr.fy
+    d = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1) @ R
+    C = -R.T @ t
+    s, q = cast_rays(assets, C, d, quads, far)
+    dsub, nsub = shade_rays(assets, intr, R, t, s, q, d, far)
+    day[ys, xs] = dsub.reshape(4, -1, 3).mean(axis=0)
+    night[ys, xs] = nsub.reshape(4, -1, 3).mean(axis=0)
+
+
 def _footprint(s, d, du, dv, axis):
     """World-space derivatives of the hit point with respect to the pixel coordinates, on planes
     normal to `axis` (`[N]` per pixel): dX/du = s (d_u - d (n.d_u)/(n.d)). Returns two `[N x 3]`."""
@@ -273,13 +321,19 @@ def _sky(assets: SceneAssets, C, d, far):
 
 def shade(assets: SceneAssets, intr: Intrinsics, R, t, depth, surf, d, far):
     """Day and night radiance images `[H x W x 3]` float32 of a ray-cast view."""
+    H, W = depth.shape
+    day, night = shade_rays(assets, intr, R, t, depth.reshape(-1), surf.reshape(-1), d.reshape(-1, 3), far)
+    return day.reshape(H, W, 3), night.reshape(H, W, 3)
+
+
+def shade_rays(assets: SceneAssets, intr: Intrinsics, R, t, s_all, q_all, d_all, far):
+    """Day and night radiance `[N x 3]` of rays `d_all` `[N x 3]` that hit surfaces `q_all` `[N]`
+    at z-depth `s_all` `[N]`; texture filtering uses the footprint of one pixel."""
     L = assets.layout
     C = -R.T @ t
-    H, W = depth.shape
     du, dv = R[0] / intr.fx, R[1] / intr.fy  # world change of the ray per pixel step in u / v
-    day = np.zeros((H * W, 3), np.float32)
-    night = np.zeros((H * W, 3), np.float32)
-    s_all, q_all, d_all = depth.reshape(-1), surf.reshape(-1), d.reshape(-1, 3)
+    day = np.zeros((len(s_all), 3), np.float32)
+    night = np.zeros((len(s_all), 3), np.float32)
     hor_day, hor_night = np.array([0.80, 0.85, 0.90], np.float32), np.array([0.07, 0.065, 0.07], np.float32)
     ambient_night = np.array([0.05, 0.055, 0.07], np.float32)
     window_light = np.array([1.35, 1.05, 0.65], np.float32)
@@ -336,7 +390,7 @@ def shade(assets: SceneAssets, intr: Intrinsics, R, t, depth, surf, d, far):
     nightc = albedo * ambient_night + emis[:, None] * window_light * (0.35 + 0.65 * albedo)
     day[idx] = dayc * (1 - fog) + hor_day * fog
     night[idx] = nightc * (1 - fog) + hor_night * fog
-    return day.reshape(H, W, 3), night.reshape(H, W, 3)
+    return day, night
 
 
 def apply_condition(day: np.ndarray, night: np.ndarray, cond: Condition, rng: np.random.Generator) -> np.ndarray:
@@ -359,6 +413,8 @@ def render_view(assets: SceneAssets, intr: Intrinsics, R: np.ndarray, t: np.ndar
     Returns (depth `[H x W]` float32 z-depth, 0 where nothing within `far`; {name: uint8 image})."""
     depth, surf, d = render_geometry(assets, intr, R, t, far)
     day, night = shade(assets, intr, R, t, depth, surf, d, far)
+    quads = [w[0] for w in _visible_quads(assets, intr, R, t, -R.T @ t, far)]
+    antialias_edges(assets, intr, R, t, surf, day, night, far, quads)
     images = {}
     for i, c in enumerate(conditions):
         images[c.name] = apply_condition(day, night, c, np.random.default_rng([seed, i]))

@@ -405,12 +405,6 @@ def _ground_floor(rng, rgb, emis, y_top, y_bot, W, tpm, trim, frame, lit_rate):
         for i in range(n):
             x0, x1 = i * seg + 0.25 * tpm, (i + 1) * seg - 0.25 * tpm
             _box(rgb, wy0 - 0.08 * tpm, wy1 + 0.08 * tpm, x0 - 0.08 * tpm, x1 + 0.08 * tpm, frame * 0.6)
-            if i == n // 2:  # the door
-                door = np.array([0.25, 0.18, 0.12], np.float32) * rng.uniform(0.6, 1.6)
-                dx0 = (x0 + x1) / 2 - 0.55 * tpm
-                _box(rgb, wy0, y_bot, dx0, dx0 + 1.1 * tpm, door)
-                _box(rgb, wy0 + 0.2 * tpm, wy0 + 1.1 * tpm, dx0 + 0.2 * tpm, dx0 + 0.9 * tpm, door * 1.6)
-                continue
             glass, e = _window_content(rng, int(round(wy1 - wy0)), int(round(x1 - x0)), rng.random() < 0.8)
             if rng.random() < 0.7:  # poster in the display window
                 ph, pw = int(glass.shape[0] * rng.uniform(0.4, 0.75)), int(glass.shape[1] * rng.uniform(0.3, 0.6))
@@ -421,6 +415,13 @@ def _ground_floor(rng, rgb, emis, y_top, y_bot, W, tpm, trim, frame, lit_rate):
             hh, ww = min(glass.shape[0], rgb.shape[0] - y0i), min(glass.shape[1], W - x0i)
             rgb[y0i : y0i + hh, x0i : x0i + ww] = glass[:hh, :ww]
             emis[y0i : y0i + hh, x0i : x0i + ww] = e[:hh, :ww]
+            if i == n // 2:  # the shop door, in front of this display window
+                door = np.array([0.25, 0.18, 0.12], np.float32) * rng.uniform(0.6, 1.6)
+                dx0 = (x0 + x1) / 2 - 0.55 * tpm
+                _box(rgb, wy0 - 0.08 * tpm, y_bot, dx0 - 0.08 * tpm, dx0 + 1.18 * tpm, frame * 0.6)
+                _box(rgb, wy0, y_bot, dx0, dx0 + 1.1 * tpm, door)
+                _box(rgb, wy0 + 0.2 * tpm, wy0 + 1.1 * tpm, dx0 + 0.2 * tpm, dx0 + 0.9 * tpm, door * 1.6)
+                _box(emis, wy0 - 0.08 * tpm, y_bot, dx0 - 0.08 * tpm, dx0 + 1.18 * tpm, 0.0)
     else:
         n = max(1, int(W // (rng.uniform(2.5, 3.5) * tpm)))
         seg = W / n

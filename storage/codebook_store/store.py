@@ -264,31 +264,37 @@ class CodebookStore:
         self.root.remove_tree(data)
         logger.info("removed codebook version %s from %s", version, self.url)
 
-    def gc(self, keep: int = 1, *, stale_staging_s: float | None = None) -> list[str]:
-        """Keep the `keep` newest versions, remove the older ones, delete data folders that no
-        manifest or staging record references (left by crashes), and, with `stale_staging_s`,
-        abort staged versions whose record is older than that many seconds. Returns the removed
-        version ids."""
+    def gc(self, keep: int = 1, *, stale_staging_s: float | None = None, orphan_age_s: float = 3600.0) -> list[str]:
+        """Keep the `keep` newest versions and remove the older ones; delete data folders that no
+        manifest or staging record references (crash leftovers) once they are `orphan_age_s` old
+        (a `begin` in progress creates its data folder just before its staging record); with
+        `stale_staging_s`, abort staged versions begun more than that many seconds ago. Returns
+        the removed version ids."""
         if keep < 1:
             raise CodebookStoreError(f"gc(keep={keep}): at least the latest version must be kept")
-        versions = self.versions()
-        removed = versions[:-keep]
+        removed = self.versions()[:-keep]
         for v in removed:
             self.remove(v, force=True)
         if stale_staging_s is not None:
             for s in self.staging():
-                record = self.resume(s).record
-                age = time.time() - calendar.timegm(time.strptime(record["created"], "%Y-%m-%dT%H:%M:%SZ"))
-                if age > stale_staging_s:
-                    logger.info("gc: aborting stale staging %s (%.0f s old)", s, age)
+                if _age_s(s) > stale_staging_s:
+                    logger.info("gc: aborting stale staging %s", s)
                     self.resume(s).abort()
         referenced = {self.manifest(v)["data"] for v in self.versions()}
         referenced |= {f"{DATA}/{s}" for s in self.root.list(STAGING)}
         for name in self.root.list(DATA):
-            if f"{DATA}/{name}" not in referenced:
+            if f"{DATA}/{name}" not in referenced and _age_s(name) > orphan_age_s:
                 logger.info("gc: deleting unreferenced data %s/%s", DATA, name)
                 self.root.remove_tree(f"{DATA}/{name}")
         return removed
+
+
+def _age_s(staging_id: str) -> float:
+    """Seconds since the staging id's UTC timestamp (infinite for names without one)."""
+    try:
+        return time.time() - calendar.timegm(time.strptime(staging_id.split("-")[0], "s%Y%m%dT%H%M%SZ"))
+    except ValueError:
+        return float("inf")
 
 
 def _check_db(db_names, db_global) -> tuple[list[str], np.ndarray]:

@@ -49,11 +49,12 @@ class VersionWriter:
         self.chunk_points = int(record["chunk_points"])
         self.parent = record.get("parent")
         self._group: zarr.Group | None = None
+        self._parent_reader = None
 
-    # pickling: the handle travels, the open zarr group does not
+    # pickling: the handle travels, the open zarr group and parent reader do not
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_group"] = None
+        state["_group"] = state["_parent_reader"] = None
         return state
 
     def __repr__(self) -> str:
@@ -175,7 +176,9 @@ class VersionWriter:
         version, keeps a resumed update from adding its delta twice."""
         if self.parent is None:
             raise CodebookStoreError(f"staging {self.staging_id} has no parent version to read from")
-        parent = self.store.open(self.parent)
+        if self._parent_reader is None:
+            self._parent_reader = self.store.open(self.parent)
+        parent = self._parent_reader
         stop = min(stop, parent.num_points)
         if not 0 <= start < stop:
             raise CodebookStoreError(f"range ({start}, {stop}) holds no point of parent {self.parent} "
