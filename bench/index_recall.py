@@ -2,19 +2,37 @@
 descriptors: local features of every Strecha database image (i % 3 != 1, all three scenes) as
 the indexed set, and those of the query images (i % 3 == 1) as queries.
 
-    .venv/bin/python bench/index_recall.py --threads 2 [--feature sift] [--resize 1600]
-        [--max-keypoints 8192] [--queries 5000] [--cache /tmp/fuseloc-bench]
+    .venv/bin/python bench/index_recall.py --threads 2 [--feature sift] [--resize 1024]
+        [--max-keypoints 4096] [--queries 5000] [--cache /tmp/fuseloc-bench]
 
 recall@1: fraction of queries whose approximate nearest neighbour is the exact one (ties of
 equal distance count as hits). "also top-2": the exact first and second neighbours both found,
 which the ratio test needs. Times are per 1,000 queries. Descriptors are extracted once and
 cached (npz) under --cache.
 
-Measured (2 shared cores, --threads 2, SIFT r1600 k8192: 232,302 database x 5,000 query
-descriptors), on which `IndexConfig`'s defaults rest:
+Measured 2026-12-14 on the 2-core development machine while other jobs ran on it (load
+average 8-14: wall-clock times are inflated several-fold, ratios are what to read), --threads 2,
+SIFT r1024 k4096: 126,976 database x 5,000 query descriptors (float16 storage as in the codebook):
 
-see the table in the report of the run (docs/ or the lead's notes); the defaults chosen are
-ivf-flat with nlist = 4 sqrt(P) and nprobe = 16, flat up to 100,000 points.
+| index | build s | search ms / 1k queries | speed-up | recall@1 | also top-2 |
+|---|---|---|---|---|---|
+| flat (exact) | 0.5 | 4978 | 1.0x | 1.000 | 1.000 |
+| ivf-flat nprobe=4 | 75.2 | 89 | 56.1x | 0.824 | 0.689 |
+| ivf-flat nprobe=8 | 75.2 | 104 | 47.8x | 0.904 | 0.810 |
+| ivf-flat nprobe=16 | 75.2 | 229 | 21.8x | 0.955 | 0.902 |
+| ivf-flat nprobe=32 | 75.2 | 418 | 11.9x | 0.985 | 0.963 |
+| ivf-flat nprobe=64 | 75.2 | 892 | 5.6x | 0.995 | 0.989 |
+| ivf-fp16 nprobe=16 | 127.9 | 194 | 25.6x | 0.955 | 0.902 |
+| ivf-fp16 nprobe=32 | 127.9 | 370 | 13.5x | 0.985 | 0.963 |
+| hnsw M=32 ef_search=32 | 69.0 | 304 | 16.4x | 0.988 | 0.974 |
+| hnsw M=32 ef_search=64 | 69.0 | 690 | 7.2x | 0.997 | 0.994 |
+| hnsw M=32 ef_search=128 | 69.0 | 1042 | 4.8x | 0.999 | 0.998 |
+| ivf-pq m=32 nprobe=16 | 177.7 | 286 | 17.4x | 0.820 | 0.614 |
+| ivf-pq m=32 nprobe=32 | 177.7 | 558 | 8.9x | 0.836 | 0.638 |
+
+(nlist = 4 sqrt(P) = 1425.) Defaults chosen from it (`IndexConfig`): auto = flat up to 50,000
+points (no training, exact; flat search time grows linearly, ~5 s per 1k queries at 127k here),
+ivf-flat above with nprobe = 32; hnsw efSearch = 32.
 """
 from __future__ import annotations
 

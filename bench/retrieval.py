@@ -7,6 +7,12 @@ only cameras whose optical axis is within 45 degrees of the query's (`pose_neigh
 Recall@k: share of queries with a correct image among the top k. "strict": only the single
 nearest such camera counts.
 
+Rendered city (or any dataset folder with dataset.json: a COLMAP model of the database and
+ground-truth query poses): `--dataset DIR [--condition day]`; the whole city is one group, so
+correctness is by pose alone (same 3 nearest / 45 degree rule).
+
+    .venv/bin/python bench/retrieval.py --dataset /path/to/scene-small --condition day night
+
     .venv/bin/python bench/retrieval.py --presets gem-aliked vlad-aliked-64 --image-max 1024
 """
 from __future__ import annotations
@@ -48,8 +54,49 @@ def strecha_set(root: Path, image_max: int):
     return images, names, np.array(scene), np.array(centres), np.array(axes), np.array(query)
 
 
+def dataset_set(dataset: Path, condition: str | None, image_max: int):
+    """A FuseLoc dataset folder -> the same tuple as `strecha_set`, queries of one condition
+    (the part of the name after `query/`, e.g. `query/night/q0001.png`), or all."""
+    from fuseloc.pipeline.geometry import camera_center
+    from fuseloc.storage.colmap import read_model
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses
+
+    m = load_manifest(dataset / "dataset.json").resolve()
+    poses = [(img.name, img.cam_from_world(), False) for img in read_model(m.model).images.values()]
+    poses.sort()
+    gt = read_poses(m.ground_truth)
+    poses += [(n, p, True) for n, p in sorted(gt.items()) if condition is None or Path(n).parts[1] == condition]
+    images, names, centres, axes, query = [], [], [], [], []
+    for name, pose, is_query in poses:
+        im = Image.open(m.images / name).convert("RGB")
+        im.thumbnail((image_max, image_max), Image.Resampling.BILINEAR)
+        images.append(np.asarray(im))
+        names.append(name)
+        centres.append(camera_center(pose))
+        axes.append(pose.rotation.matrix()[2])  # camera z axis in the world frame
+        query.append(is_query)
+    return images, names, np.zeros(len(images), int), np.array(centres), np.array(axes), np.array(query)
+
+
+def parse_preset(spec: str, resize_max: int | None):
+    """`gem-aliked` or `gem-aliked:layer=dense,gem_p=4` -> GlobalConfig (values parsed as
+    Python literals where they are, else kept as strings)."""
+    import ast
+
+    name, _, opts = spec.partition(":")
+    overrides = {} if resize_max is None else {"resize_max": resize_max}
+    for kv in filter(None, opts.split(",")):
+        k, _, v = kv.partition("=")
+        try:
+            overrides[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            overrides[k] = v
+    return global_config(name, **overrides)
+
+
 def evaluate(preset: str, images, db, qs, correct, resize_max: int | None, local_cache: dict):
-    cfg = global_config(preset) if resize_max is None else global_config(preset, resize_max=resize_max)
+    cfg = parse_preset(preset, resize_max)
     t0 = time.perf_counter()
     ex = get_global_extractor(cfg)
     local, t_local = None, 0.0
@@ -73,27 +120,36 @@ def evaluate(preset: str, images, db, qs, correct, resize_max: int | None, local
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", nargs="+", default=["gem-aliked", "vlad-aliked-64"])
+    ap.add_argument("--presets", nargs="+", default=["gem-aliked", "vlad-aliked-64"],
+                    help="preset names, optionally with overrides: gem-aliked:layer=dense,pyramid=1")
     ap.add_argument("--image-max", type=int, default=1024, help="images are first downscaled to this longest side")
     ap.add_argument("--resize-max", type=int, default=None, help="override the presets' network input size")
     ap.add_argument("--root", type=Path, default=STRECHA)
+    ap.add_argument("--dataset", type=Path, default=None, help="a dataset folder (dataset.json) instead of Strecha")
+    ap.add_argument("--condition", nargs="+", default=[None], help="query conditions of --dataset (default: all)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a shared CPU)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
 
-    images, names, scene, centres, axes, query = strecha_set(args.root, args.image_max)
-    db = [i for i in range(len(images)) if not query[i]]
-    qs = [i for i in range(len(images)) if query[i]]
-    correct = (pose_neighbours(centres, axes, scene, qs, db, n=3), pose_neighbours(centres, axes, scene, qs, db, n=1))
-    print(f"Strecha: {len(db)} database, {len(qs)} queries, image max side {args.image_max}, "
-          f"network resize_max {args.resize_max or 'preset'}, {args.threads} torch thread(s)")
-    print("| preset | dim | R@1 | R@5 | R@1 strict | R@5 strict | load+fit s | extract s/img (VLAD: + local features) |")
-    print("|---|---|---|---|---|---|---|---|")
-    cache: dict = {}
-    for p in args.presets:
-        r, rs, dim, tf, te = evaluate(p, images, db, qs, correct, args.resize_max, cache)
-        print(f"| {p} | {dim} | {r[1]:.3f} | {r[5]:.3f} | {rs[1]:.3f} | {rs[5]:.3f} | {tf:.1f} | {te:.2f} |", flush=True)
+    for condition in args.condition if args.dataset else [None]:
+        if args.dataset:
+            images, names, scene, centres, axes, query = dataset_set(args.dataset, condition, args.image_max)
+            what = f"{args.dataset.name} ({condition or 'all'} queries)"
+        else:
+            images, names, scene, centres, axes, query = strecha_set(args.root, args.image_max)
+            what = "Strecha"
+        db = [i for i in range(len(images)) if not query[i]]
+        qs = [i for i in range(len(images)) if query[i]]
+        correct = (pose_neighbours(centres, axes, scene, qs, db, n=3), pose_neighbours(centres, axes, scene, qs, db, n=1))
+        print(f"{what}: {len(db)} database, {len(qs)} queries, image max side {args.image_max}, "
+              f"network resize_max {args.resize_max or 'preset'}, {args.threads} torch thread(s)")
+        print("| preset | dim | R@1 | R@5 | R@1 strict | R@5 strict | load+fit s | extract s/img (VLAD: + local features) |")
+        print("|---|---|---|---|---|---|---|---|")
+        cache: dict = {}
+        for p in args.presets:
+            r, rs, dim, tf, te = evaluate(p, images, db, qs, correct, args.resize_max, cache)
+            print(f"| {p} | {dim} | {r[1]:.3f} | {r[5]:.3f} | {rs[1]:.3f} | {rs[5]:.3f} | {tf:.1f} | {te:.2f} |", flush=True)
     return 0
 
 

@@ -1,7 +1,8 @@
 """`fuseloc demo [OUT]`: the whole method on the embedded city, in a few minutes on two cores.
 
 Renders the `tiny` city (or another scene preset) into `OUT/scene` unless it is there, builds
-the map (triangulated from the known database poses), the fused codebooks, localizes every
+the map (SIFT at full size, triangulated from the known database poses; `DEMO_FEATURES`), the
+fused codebooks (VLAD-64 global over the same SIFT descriptors), localizes every
 query (day and night) with FUSELOC light and heavy, the heavy variant with a unit-norm global
 part, and the local-only (vanilla) codebook, then prints the comparison table and writes
 `OUT/comparison.txt`, `OUT/error_cdf.png` and, for one night query, the paper's Figure 2 for

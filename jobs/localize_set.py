@@ -303,6 +303,9 @@ def _localizer(codebook, method: str, localizer_config, hloc_config, matcher_con
         from ..pipeline.localize import Localizer
 
         return Localizer(codebook, config=localizer_config)
+    if not model_path or not feature_store:
+        raise FuseLocError("hloc needs the map model and database features the codebook was built from; "
+                           "this codebook does not record them (build it with build_codebook_stage)")
     from ..pipeline.hloc_baseline import HierarchicalLocalizer
     from ..pipeline.matchers import get_matcher
     from ..storage.colmap import read_model

@@ -100,10 +100,9 @@ def _localize(args) -> int:
     from ..pipeline.hloc_baseline import HierarchicalConfig
     from ..pipeline.localize import LocalizerConfig
     from ..pipeline.matchers import MatcherConfig
-    from ..pipeline.pose import PoseConfig
-    from .localize_set import localize_queries, pose_config
+    from .localize_set import PIPELINE_POSE, localize_queries, pose_config
 
-    pose = pose_config(PoseConfig(), args.pose_threshold)
+    pose = pose_config(PIPELINE_POSE, args.pose_threshold)
     method = "hloc" if args.variant == "hloc" else "fuseloc"
     localizer = LocalizerConfig(variant="light" if method == "hloc" else args.variant, ratio=args.ratio, pose=pose)
     hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=pose)
@@ -185,7 +184,7 @@ def register(subparsers) -> None:
     lo.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
     lo.add_argument("--num-retrieved", type=int, default=10, help="hloc: database images matched (default: 10)")
     lo.add_argument("--matcher", default="mnn", help="hloc: 2D-2D matcher, mnn or lightglue (default: mnn)")
-    lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 12)")
+    lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
     lo.add_argument("--feature-dir", default=None, help="query local features (default: the codebook's folder/features)")
     lo.add_argument("--global-dir", default=None, help="query global descriptors (default: the codebook's folder)")
     lo.add_argument("--out", required=True, help="output folder for results-*.txt and records-*.parquet")
@@ -203,7 +202,7 @@ def register(subparsers) -> None:
     r.add_argument("--no-plots", action="store_true", help="write summary.json only")
     r.add_argument("--num-clusters", type=int, default=None, help="VLAD vocabulary size (default: the preset's)")
     r.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
-    r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px")
+    r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
     _add_feature_args(r, defaults=False)
     _add_fusion_args(r)
     r.set_defaults(func=_run)

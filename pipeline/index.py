@@ -5,7 +5,11 @@ searches each query keypoint's fused descriptor in it (L2). Small maps get exact
 large ones an inverted file. `auto` picks by size. Distances are squared L2, as FAISS returns.
 
 Default approximate parameters come from `bench/index_recall.py` on real SIFT descriptors of the
-Strecha scenes (see the table in that script's docstring).
+Strecha scenes (127k database x 5k query descriptors, table in that script's docstring): IVF
+with nprobe = 32 finds the exact nearest neighbour for 98.5% of the queries (both of the two
+nearest, which the ratio test needs, for 96%) about 12x faster than flat; nprobe = 16 drops to
+95.5% / 90%. HNSW (M = 32, efSearch = 32) reaches 98.8% at a similar speed but has no GPU
+version; IVF-PQ (32 bytes a vector) stays near 82-84% and is only for maps that do not fit.
 """
 from __future__ import annotations
 
@@ -43,13 +47,13 @@ class IndexConfig:
     """
 
     kind: str = "auto"
-    auto_flat_max: int = 100_000
+    auto_flat_max: int = 50_000
     auto_approximate: str = "ivf-flat"
     nlist: int | None = None
-    nprobe: int = 16
+    nprobe: int = 32
     hnsw_m: int = 32
     ef_construction: int = 64
-    ef_search: int = 64
+    ef_search: int = 32
     pq_m: int = 32
     pq_nbits: int = 8
     max_train: int = 200_000

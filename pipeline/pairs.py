@@ -38,7 +38,8 @@ class CovisibilityConfig:
     depth_range: (near, far) sampling depth in world units; None estimates it (see
         `estimate_depth_range`).
     grid: frustum samples per image side (grid x grid rays); depths: samples per ray.
-    max_candidates: only the this many nearest camera centres are scored (bounds the cost on
+    max_center_distance: cameras farther apart (world units) are never paired; None: no limit.
+    max_candidates: only this many nearest camera centres are scored (bounds the cost on
         large maps).
     exhaustive_up_to: maps with at most this many images get all pairs; 0 disables.
     """
@@ -49,6 +50,7 @@ class CovisibilityConfig:
     depth_range: tuple[float, float] | None = None
     grid: int = 12
     depths: int = 8
+    max_center_distance: float | None = None
     max_candidates: int = 100
     exhaustive_up_to: int = 30
 
@@ -155,6 +157,8 @@ def covisibility_scores(reconstruction: pycolmap.Reconstruction, config: Covisib
         for j in np.atleast_1d(nbrs[i]):
             j = int(j)
             if j == i or axes[i] @ axes[j] < cos_max:
+                continue
+            if config.max_center_distance is not None and np.linalg.norm(centers[i] - centers[j]) > config.max_center_distance:
                 continue
             for a, b in ((i, j), (j, i)):
                 if (a, b) not in directed:

@@ -56,14 +56,14 @@ def fountain(tmp_path_factory, strecha_root):
     return {"out": out, "images": manifest.images, "model": model, "rec": rec, "features": info["features"]}
 
 
-def _reference(fountain, reader):
+def _reference(fountain, reader, fusion: FusionConfig | None = None):
     """The in-memory reference codebook, with the global model and truncation the build fitted."""
-    config = reader.to_codebook()
-    extractor = get_global_extractor(GLOBAL, state=config.global_state)
+    built = reader.to_codebook()
+    extractor = get_global_extractor(GLOBAL, state=built.global_state)
     store = FeatureStore(fountain["features"])
     rec = fountain["rec"]
     globals_ = {im.name: extractor.extract(None, store.get(im.name)) for im in rec.images.values()}
-    return build_codebook_from(rec, store, globals_, config.fusion_config, config.truncation(), progress=False)
+    return build_codebook_from(rec, store, globals_, fusion or built.fusion_config, built.truncation(), progress=False)
 
 
 def _assert_equal_codebooks(got, want):
@@ -84,7 +84,9 @@ def _assert_equal_codebooks(got, want):
 def test_ray_build_equals_reference_builder(ray_session, fountain, tmp_path, lam):
     # lambda 1 extracts the local features inside the actors; lambda 0.5 reuses the map's FeatureStore
     feature_dir = fountain["features"] if lam < 1 else None
-    version = build_map(fountain["model"], fountain["images"], tmp_path / "store", _config(lam),
+    # (a 2-image fit sample keeps the driver's own extraction short; the reference uses the stored fit)
+    config = _config(lam, fit_sample_images=2 if feature_dir is None else None)
+    version = build_map(fountain["model"], fountain["images"], tmp_path / "store", config,
                         feature_dir=feature_dir, progress=False)
     store = CodebookStore(tmp_path / "store")
     assert store.versions() == [version]
@@ -95,8 +97,8 @@ def test_ray_build_equals_reference_builder(ray_session, fountain, tmp_path, lam
     want = _reference(fountain, reader)
     _assert_equal_codebooks(got, want)
     if lam < 1:  # the global part really moved the descriptors away from the local mean
-        vanilla = want.sums / want.counts[:, None]
-        assert np.abs(got.mean_descriptors() - vanilla).max() > 1e-3
+        vanilla = _reference(fountain, reader, FusionConfig(lambda_=1.0))
+        assert np.abs(got.mean_descriptors() - vanilla.mean_descriptors()).max() > 1e-2
     record = json.loads((tmp_path / "store.spill" / "build.json").read_text())
     assert record["version"] == version and record["map"]["shards"] == 4 and record["map"]["skipped_shards"] == 0
 

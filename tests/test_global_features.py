@@ -109,6 +109,7 @@ def test_vlad_state_round_trip_through_npz(local_features, tmp_path):
     images, feats = local_features
     config = GlobalConfig(name="vlad", num_clusters=16, local="sift", resize_max=SIZE, local_max_keypoints=512)
     vlad = get_global_extractor(config)
+    assert vlad.dim == 16 * 128  # known before fitting: K x the local feature's dimension
     with pytest.raises(NotFittedError):
         vlad.extract(images[0], feats[0])
     vlad.fit(local=feats[:4])

@@ -23,19 +23,20 @@ from fuseloc.pipeline.index import (
 
 @pytest.fixture(scope="module")
 def sift(strecha_root):
-    """(database `[P x 128]` float16, queries `[Q x 128]` float32): database images 0, 2, 3 and
+    """(database `[P x 128]` float16, queries `[Q x 128]` float32): database images 0 and 2 and
     query image 1 of fountain-P11."""
     extractor = get_extractor(FeatureConfig(name="sift", max_keypoints=2048, resize_max=800))
     images = strecha_root / "fountain-P11" / "images"
-    db = np.concatenate([extractor.extract(read_image(images / f"{i:04d}.jpg")).descriptors for i in (0, 2, 3)])
+    db = np.concatenate([extractor.extract(read_image(images / f"{i:04d}.jpg")).descriptors for i in (0, 2)])
     queries = extractor.extract(read_image(images / "0001.jpg")).descriptors
     return db.astype(np.float16), queries.astype(np.float32)
 
 
 def brute_force(db: np.ndarray, queries: np.ndarray, k: int):
-    x = db.astype(np.float64)
-    d2 = (queries.astype(np.float64) ** 2).sum(1)[:, None] - 2 * queries @ x.T + (x**2).sum(1)[None]
-    ids = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    x, q = db.astype(np.float64), queries.astype(np.float64)
+    d2 = (q**2).sum(1)[:, None] - 2 * q @ x.T + (x**2).sum(1)[None]
+    ids = np.argpartition(d2, k, axis=1)[:, :k]
+    ids = np.take_along_axis(ids, np.argsort(np.take_along_axis(d2, ids, axis=1), axis=1), axis=1)
     return np.take_along_axis(d2, ids, axis=1), ids
 
 
@@ -53,11 +54,13 @@ def test_flat_equals_brute_force(sift):
     assert tie.mean() < 0.05
 
 
+# Settings that really approximate on this small sample (4k points, nlist 105: nprobe 32 would
+# scan a third of it); measured recall 0.98, 0.98, 0.99, 0.80.
 @pytest.mark.parametrize("kind,options,floor", [
-    ("ivf-flat", {"nprobe": 16}, 0.95),
-    ("ivf-fp16", {"nprobe": 16}, 0.95),
-    ("hnsw", {"ef_search": 64}, 0.95),
-    ("ivf-pq", {"nprobe": 16, "pq_m": 16, "pq_nbits": 6}, 0.3),
+    ("ivf-flat", {"nprobe": 8}, 0.95),
+    ("ivf-fp16", {"nprobe": 8}, 0.95),
+    ("hnsw", {"hnsw_m": 16, "ef_search": 16}, 0.95),
+    ("ivf-pq", {"nprobe": 16, "pq_m": 16, "pq_nbits": 6}, 0.7),
 ])
 def test_approximate_recall_against_flat(sift, kind, options, floor):
     db, queries = sift

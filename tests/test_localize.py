@@ -123,6 +123,7 @@ def codebook_for(fountain, lambda_: float):
 def assert_accurate(result, truth):
     assert result.localized, result.reason
     dt, dr = pose_error(result.cam_from_world, truth)
+    print(f"{result.variant}: {dt * 1000:.1f} mm, {dr:.3f} deg, {result.num_inliers}/{result.num_matches} inliers")
     assert dt < 0.25 and dr < 2.0, (dt, dr)
     return dt, dr
 

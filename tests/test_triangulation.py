@@ -14,7 +14,7 @@ from fuseloc.pipeline.errors import FormatError, FuseLocError
 from fuseloc.pipeline.features.registry import default_config
 from fuseloc.pipeline.geometry import project, rigid
 from fuseloc.pipeline.matchers import MatcherConfig
-from fuseloc.pipeline.pairs import pairs_from_covisibility
+from fuseloc.pipeline.pairs import CovisibilityConfig, pairs_from_covisibility
 from fuseloc.pipeline.sfm_attach import assign_nearest, attach_features_to_model
 from fuseloc.pipeline.triangulation import MapPaths, TriangulationConfig, resize_factor, triangulate_map
 from fuseloc.storage.colmap import add_posed_image, model_stats, read_model
@@ -224,6 +224,9 @@ def test_covisibility_pairs_on_constructed_cameras():
     # one partner per image: the nearest neighbours in the row, not the far end
     best = set(pairs_from_covisibility(rec, exhaustive=False, max_pairs_per_image=1))
     assert (row[0], row[1]) in best and (row[0], row[3]) not in best
+    # a distance limit keeps only neighbours closer than 1.5 m
+    near = set(pairs_from_covisibility(rec, exhaustive=False, config=CovisibilityConfig(max_center_distance=1.5)))
+    assert (row[0], row[1]) in near and (row[0], row[2]) not in near
     # small maps are matched exhaustively unless told otherwise
     assert len(pairs_from_covisibility(rec)) == 7 * 6 // 2
 

@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from ..errors import ShapeError
 from ..features.base import FeatureConfig, LocalFeatures
+from ..features.registry import feature_spec, get_extractor
 from ..shapes import check_shape
 from .base import GlobalConfig, GlobalExtractor, NotFittedError, check_image, finish, l2_normalise, require_state
 
@@ -73,7 +74,8 @@ class VLADExtractor(GlobalExtractor):
         super().__init__(config)
         self.centroids: np.ndarray | None = None
         self._local_extractor = None
-        self.dim = 0  # known once the vocabulary is (K x D)
+        # K x D of `config.local` until fitted; then K x D of the descriptors it was fitted on
+        self.dim = config.num_clusters * feature_spec(config.local).dim
 
     @property
     def local_config(self) -> FeatureConfig:
@@ -87,8 +89,6 @@ class VLADExtractor(GlobalExtractor):
             return local
         check_image(image)
         if self._local_extractor is None:
-            from ..features.registry import get_extractor
-
             self._local_extractor = get_extractor(self.local_config)
         return self._local_extractor.extract(image)
 

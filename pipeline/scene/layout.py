@@ -216,18 +216,17 @@ def _pack(rng: np.random.Generator, length: float) -> list[float]:
     raise ValueError(f"cannot pack a block side of {length} m with widths {WIDTHS}")
 
 
-def _assign(rng, order, centres, candidates, out: dict, cap: float) -> None:
-    """Give each slot in `order` the candidate design with the fewest uses so far, then the
-    one farthest from its earlier uses (up to `cap` m): copies of a design end up far apart."""
+def _assign(rng, order, centres, candidates, out: dict, min_sep: float) -> None:
+    """Give each slot in `order` a candidate design: among those whose earlier copies are all at
+    least `min_sep` m away (all candidates if none is), the one with the fewest uses so far,
+    then the farthest. Copies of a design thus stand far apart and are used about equally."""
     placed: dict[int, list[np.ndarray]] = {}
     for i in order:
         c = centres[i]
-
-        def score(d):
-            dist = min((np.linalg.norm(c - p) for p in placed.get(d.id, [])), default=1e9)
-            return (len(placed.get(d.id, [])), -min(dist, cap), float(rng.random()))
-
-        best = min(candidates(i), key=score)
+        cands = candidates(i)
+        dist = {d.id: min((float(np.linalg.norm(c - p)) for p in placed.get(d.id, [])), default=np.inf) for d in cands}
+        far = [d for d in cands if dist[d.id] >= min_sep] or cands
+        best = min(far, key=lambda d: (len(placed.get(d.id, [])), -min(dist[d.id], 4 * min_sep), float(rng.random())))
         out[i] = best.id
         placed.setdefault(best.id, []).append(c)
 
@@ -271,7 +270,7 @@ def build_city(preset: ScenePreset, seed: int) -> CityLayout:
     centre = lambda s: np.array([(s[3] + s[4]) / 2, (s[5] + s[6]) / 2])[:: 1 if s[2] == 0 else -1]  # noqa: E731
     _assign(rng, [i for i in rng.permutation(len(slots)).tolist() if i not in land_slots],
             [centre(s) for s in slots], lambda i: [d for d in designs[: preset.num_designs] if d.width == slots[i][-1]],
-            slot_design, 2 * P)
+            slot_design, P)
 
     # exposed side walls at the block ends carry side designs (also reused), matched by height
     side_slots = []  # (slot index, axis, sign)
@@ -298,7 +297,7 @@ def build_city(preset: ScenePreset, seed: int) -> CityLayout:
     tmp: dict[int, int] = {}
     _assign(rng, rng.permutation(len(side_slots)).tolist(), side_centre,
             lambda k: [d for d in designs[first_side:] if d.height == designs[slot_design[side_slots[k][0]]].height],
-            tmp, 2 * P)
+            tmp, P)
     for k, did in tmp.items():
         i, ax, sg = side_slots[k]
         side_design[(i, ax, sg)] = did
@@ -324,7 +323,6 @@ def build_city(preset: ScenePreset, seed: int) -> CityLayout:
         for k, v in zip(("u_axis", "u_sign", "u_ref", "v_axis", "v_sign", "v_ref"), (ua, us, ur, va, vs, vr)):
             Q[k].append(v)
 
-    tpm = preset.texels_per_m
     for i, s in enumerate(slots):
         bx, by, along, alo, ahi, dlo, dhi, facing, w = s
         d = designs[slot_design[i]]
@@ -355,7 +353,6 @@ def build_city(preset: ScenePreset, seed: int) -> CityLayout:
         qlo, qhi = lo.copy(), hi.copy()
         qlo[2] = qhi[2] = hgt
         add(2, hgt, +1, qlo, qhi, ROOF, b, -1, roof_tex, org())
-    del tpm
 
     az = rng.uniform(0, 2 * np.pi)
     el = np.radians(rng.uniform(35, 55))

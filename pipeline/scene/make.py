@@ -41,7 +41,7 @@ from .render import (
     render_view,
 )
 from .textures import MipTexture
-from .trajectories import Pose, database_poses, query_poses
+from .trajectories import database_poses, query_poses
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ class ScenePreset:
     sidewalk_width: float = 3.0
     num_designs: int = 24
     num_landmarks: int = 4
-    side_designs_per_height: int = 2
+    side_designs_per_height: int = 3
     texels_per_m: float = 40.0
     db_streets: str = "all"
     db_step: float = 8.0
@@ -56,7 +56,7 @@ PRESETS: dict[str, ScenePreset] = {
             db_step=10.0, num_query_poses=24,
         ),
         ScenePreset(
-            name="city", width=640, height=480, fov_deg=65.0, blocks=(10, 10), num_designs=48, num_landmarks=12, side_designs_per_height=3,
+            name="city", width=640, height=480, fov_deg=65.0, blocks=(10, 10), num_designs=48, num_landmarks=12, side_designs_per_height=4,
             db_step=6.0, num_query_poses=200,
         ),
     ]

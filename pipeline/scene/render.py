@@ -15,7 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import UnknownNameError
-from .layout import FACADE, ROOF, CityLayout
+from .layout import ROOF, CityLayout
 from .textures import MipTexture, ValueNoise, box_filtered_stripes, make_facade, make_material
 
 log = logging.getLogger(__name__)

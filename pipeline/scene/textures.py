@@ -54,10 +54,17 @@ def all_colour_photos() -> tuple[str, ...]:
 
 
 def smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float, wrap: bool = False) -> np.ndarray:
-    """Gaussian-filtered white noise with unit standard deviation, `[H x W]` float32."""
-    n = rng.standard_normal(shape, dtype=np.float32)
-    if sigma > 0:
-        n = ndimage.gaussian_filter(n, sigma, mode="wrap" if wrap else "reflect")
+    """Gaussian-filtered white noise with unit standard deviation, `[H x W]` float32. Wide
+    filters run on a coarser grid that is then upsampled (same look, a fraction of the work)."""
+    if sigma >= 4 and not wrap:
+        f = sigma / 2.0
+        small = (max(2, int(np.ceil(shape[0] / f))), max(2, int(np.ceil(shape[1] / f))))
+        n = ndimage.gaussian_filter(rng.standard_normal(small, dtype=np.float32), 2.0, mode="reflect")
+        n = resize(n[..., None], shape)[..., 0]
+    else:
+        n = rng.standard_normal(shape, dtype=np.float32)
+        if sigma > 0:
+            n = ndimage.gaussian_filter(n, sigma, mode="wrap" if wrap else "reflect")
     s = n.std()
     return n / s if s > 0 else n
 

@@ -1,0 +1,290 @@
+"""FUSELOC against local-only matching and hierarchical localization, on Strecha and the city.
+
+    .venv/bin/python bench/fuseloc_benchmark.py --datasets strecha strecha-hard --out outputs/bench
+    .venv/bin/python bench/fuseloc_benchmark.py --datasets city-small --out outputs/bench
+    .venv/bin/python bench/fuseloc_benchmark.py --datasets strecha strecha-hard city-small --out outputs/bench --docs docs/benchmark.md
+
+Datasets: `strecha` (the three Strecha scenes merged into one map, i % 3 == 1 queries),
+`strecha-hard` (same queries, only i % 3 == 0 in the database: DESIGN.md's harder split),
+`city-small` (the embedded city, `fuseloc scene make --preset small --seed 0 outputs/city-small`,
+rendered here when missing; 8 query conditions). Per dataset the map (triangulated from the
+known poses), local features and global descriptors are computed once, in `OUT/<dataset>/`;
+each fusion configuration then costs one codebook build and one localization per variant.
+Every stage reuses what is on disk (results too), so a second invocation only re-reads them:
+run the datasets one by one, then once more with all of them and `--docs` to write the page.
+
+Configurations: vanilla (lambda = 1), light and heavy at several lambdas with the paper's
+formula, with the truncated global rescaled to unit norm (`gunit`), and with the fused
+descriptors L2-normalised (`nafter`), plus the hierarchical baseline (top-10 retrieval by the
+same global descriptor, mutual-NN 2D-2D matching, PnP). All methods share one RANSAC-PnP setup.
+
+Reported: recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg); median errors (failures
+count as infinite); queries per second of matching + pose (extraction excluded; this 2-core
+machine is shared, so rates are indicative only); memory that localization must hold: the
+codebook (fp16 descriptors + fp64 xyz; heavy adds the fp32 database global descriptors) vs
+hloc (database local descriptors at fp16, keypoints at fp32, fp32 global descriptors), and per
+query condition (city) the recall at the three thresholds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from fuseloc.jobs.localize_set import (
+    FEATURES_DIR, PipelineConfig, build_codebook_stage, extract_global, extract_local, localize_queries,
+    map_model, pipeline_preset, records_path,
+)
+from fuseloc.pipeline.evaluation import Evaluation, evaluate, threshold_label
+from fuseloc.pipeline.fusion import FusionConfig
+from fuseloc.pipeline.localize import LocalizerConfig
+from fuseloc.pipeline.pose import PoseConfig
+
+logger = logging.getLogger("fuseloc_benchmark")
+
+ROOT = Path(__file__).resolve().parents[1]
+STRECHA = ROOT.parent / "shared" / "data" / "strecha"
+STRECHA_SCENES = ("fountain-P11", "entry-P10", "Herz-Jesus-P25")
+DATASETS = ("strecha", "strecha-hard", "city-small")
+
+# One pose setup for every method. 10k iterations at most: with ~10 % inliers PoseLib otherwise
+# runs up to 100k iterations (~1-2 s a query here), and the sweep has ~20 localizations.
+POSE = PoseConfig(max_reproj_error=8.0, max_iterations=10_000)
+# SIFT: ALIKED costs 5-10x more CPU per image on this shared machine (city: ~500 images).
+FEATURE = dict(name="sift", max_keypoints=1024, resize_max=1024)
+
+#: (label, fusion) for the sweep; vanilla first (its codebook also serves the hloc baseline)
+FUSIONS: list[tuple[str, FusionConfig]] = [
+    ("vanilla", FusionConfig(lambda_=1.0)),
+    *[(f"paper l{l:g}", FusionConfig(lambda_=l)) for l in (0.3, 0.5, 0.7)],
+    *[(f"unit l{l:g}", FusionConfig(lambda_=l, global_scale="unit")) for l in (0.5, 0.7, 0.9)],
+    *[(f"unit+norm l{l:g}", FusionConfig(lambda_=l, global_scale="unit", normalize="after")) for l in (0.5, 0.7)],
+    ("norm l0.5", FusionConfig(lambda_=0.5, normalize="after")),
+]
+
+
+@dataclass
+class Row:
+    method: str
+    evaluation: Evaluation
+    qps: float
+    memory_bytes: int
+    conditions: dict[str, tuple[float, ...]]
+
+
+# ----------------------------------------------------------------------------- datasets
+
+
+def _strecha(out: Path, hard: bool) -> Path:
+    """The three scenes in one map; `hard`: database i % 3 == 0 only (i % 3 == 2 dropped)."""
+    from fuseloc.storage.colmap import add_posed_image, read_model, write_model
+    from fuseloc.storage.manifest import load_manifest, save_manifest
+    from fuseloc.storage.strecha import import_strecha
+    import pycolmap
+
+    folder = out / "data"
+    manifest = folder / "dataset.json"
+    if manifest.is_file():
+        return manifest
+    path = import_strecha([STRECHA / s for s in STRECHA_SCENES], folder)
+    if not hard:
+        return path
+    full = read_model(folder / "model")
+    rec = pycolmap.Reconstruction()
+    for image in sorted(full.images.values(), key=lambda im: im.name):
+        if int(Path(image.name).stem) % 3 == 0:
+            add_posed_image(rec, image.name, full.cameras[image.camera_id], image.cam_from_world())
+    write_model(rec, folder / "model-hard")
+    m = load_manifest(path)
+    return save_manifest(replace(m.resolve(), model=(folder / "model-hard").resolve(), name=m.name + "-hard"), manifest)
+
+
+def dataset_manifest(name: str, out: Path) -> Path:
+    if name in ("strecha", "strecha-hard"):
+        return _strecha(out, hard=name == "strecha-hard")
+    if name == "city-small":
+        scene = ROOT / "outputs" / "city-small"
+        if not (scene / "dataset.json").is_file():
+            from fuseloc.pipeline.scene import make_scene
+
+            make_scene(scene, preset="small", seed=0)
+        return scene / "dataset.json"
+    raise SystemExit(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def hloc_memory_bytes(model_path: Path, store_root: Path, db_globals: np.ndarray) -> int:
+    """What hloc holds for localization: every database keypoint (fp32 x, y) and descriptor
+    (fp16, as hloc stores them), the global descriptors (fp32)."""
+    from fuseloc.storage.colmap import read_model
+    from fuseloc.storage.feature_store import FeatureStore
+
+    store = FeatureStore(store_root)
+    total = db_globals.astype(np.float32).nbytes
+    for image in read_model(model_path).images.values():
+        f = store.get(image.name)
+        total += len(f) * (2 * 4 + f.dim * 2)
+    return total
+
+
+def codebook_memory_bytes(codebook, heavy: bool) -> int:
+    n = codebook.descriptors.nbytes + codebook.xyz.nbytes
+    return n + (codebook.db_global.nbytes if heavy else 0)
+
+
+def condition_of(name: str) -> str:
+    parts = name.split("/")
+    return parts[1] if len(parts) > 2 and parts[0] == "query" else "all"
+
+
+def per_condition(e: Evaluation) -> dict[str, tuple[float, ...]]:
+    conds = sorted({condition_of(n) for n in e.names})
+    out = {}
+    for c in conds:
+        idx = [i for i, n in enumerate(e.names) if condition_of(n) == c]
+        t, r = e.translation_errors_m[idx], e.rotation_errors_deg[idx]
+        out[c] = tuple(100.0 * float(np.mean((t <= tt) & (r <= rr))) for tt, rr in e.thresholds)
+    return out
+
+
+def _score(manifest, results: Path) -> tuple[Evaluation, float]:
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses
+    from fuseloc.storage.records import read_records
+
+    m = load_manifest(manifest).resolve()
+    records = read_records(records_path(results))
+    e = evaluate(read_poses(results), read_poses(m.ground_truth), records=records)
+    seconds = sum(r.timings["localize"] for r in records)
+    return e, len(records) / max(seconds, 1e-9)
+
+
+def run_dataset(name: str, out_root: Path) -> list[Row]:
+    from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
+
+    out = out_root / name
+    out.mkdir(parents=True, exist_ok=True)
+    if name == "strecha-hard":  # same images as `strecha`: share its feature store
+        (out_root / "strecha" / FEATURES_DIR).mkdir(parents=True, exist_ok=True)
+        link = out / FEATURES_DIR
+        if not link.exists():
+            link.symlink_to((out_root / "strecha" / FEATURES_DIR).resolve(), target_is_directory=True)
+    manifest = dataset_manifest(name, out)
+    base: PipelineConfig = pipeline_preset("vanilla").with_feature(**FEATURE)
+    features = out / FEATURES_DIR
+    t = time.perf_counter()
+    model = map_model(manifest, base, out)
+    extract_local(manifest, base.feature, features, "db")
+    db_globals = extract_global(manifest, base.global_descriptor, out, "db", features)
+    logger.info("%s: map, features and globals ready in %.0f s", name, time.perf_counter() - t)
+
+    rows: list[Row] = []
+    vanilla_codebook = None
+    for label, fusion in FUSIONS:
+        codebook_file = build_codebook_stage(model, base.feature, features, db_globals, fusion, out)
+        codebook = load_codebook(codebook_file)
+        vanilla_codebook = vanilla_codebook or codebook_file
+        for variant in (("light",) if fusion.lambda_ == 1.0 else ("light", "heavy")):
+            run_dir = out / f"{variant}-{fusion.tag}"
+            results = run_dir / f"results-{variant}.txt"
+            if not records_path(results).is_file():
+                localize_queries(manifest, codebook_file, LocalizerConfig(variant=variant, pose=POSE), run_dir,
+                                 feature_dir=features, global_dir=out, label=variant)
+            e, qps = _score(manifest, results)
+            method = label if fusion.lambda_ == 1.0 else f"{variant} {label}"
+            rows.append(Row(method, e, qps, codebook_memory_bytes(codebook, variant == "heavy"), per_condition(e)))
+            logger.info("%s %s: recall %s", name, method, [f"{x:.1f}" for x in e.recall_percent])
+
+    run_dir = out / "hloc-top10-mnn"
+    results = run_dir / "results-hloc-top10-mnn.txt"
+    if not records_path(results).is_file():
+        localize_queries(manifest, vanilla_codebook, None, run_dir, "hloc", feature_dir=features, global_dir=out,
+                         hloc_config=replace(base.hloc, pose=POSE), matcher_config=base.matcher)
+    e, qps = _score(manifest, results)
+    memory = hloc_memory_bytes(model, features / base.feature.tag, read_global_descriptors(db_globals).descriptors)
+    rows.append(Row("hloc (top-10, MNN)", e, qps, memory, per_condition(e)))
+    return rows
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _cm_deg(t: float, r: float) -> str:
+    return "inf" if not np.isfinite(t) else f"{100 * t:.1f} cm / {r:.2f}°"
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
+
+
+def format_rows(rows: list[Row]) -> str:
+    """Markdown table: method, localized, recall x3, median (all), median (localized), q/s, memory."""
+    th = rows[0].evaluation.thresholds
+    head = ["method", "localized", *[threshold_label(t, r) for t, r in th], "median (all)", "median (localized)",
+            "queries/s", "memory"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        e = row.evaluation
+        lines.append("| " + " | ".join([
+            row.method, f"{e.num_localized}/{e.num_queries}", *[f"{p:.1f}" for p in e.recall_percent],
+            _cm_deg(e.median_translation_error_m, e.median_rotation_error_deg),
+            _cm_deg(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
+            f"{row.qps:.1f}", _mb(row.memory_bytes)]) + " |")
+    return "\n".join(lines)
+
+
+def format_conditions(rows: list[Row]) -> str:
+    conds = list(rows[0].conditions)
+    head = ["method", *conds]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        lines.append("| " + " | ".join([row.method, *["/".join(f"{v:.0f}" for v in row.conditions[c]) for c in conds]]) + " |")
+    return "\n".join(lines)
+
+
+def section(name: str, rows: list[Row], seconds: float) -> str:
+    text = [f"### {name}", "", format_rows(rows), ""]
+    if len(rows[0].conditions) > 1:
+        text += [f"Recall per query condition ({' / '.join(threshold_label(t, r) for t, r in rows[0].evaluation.thresholds)}, %):",
+                 "", format_conditions(rows), ""]
+    text.append(f"(this invocation: {seconds:.0f} s for {name}, caches included)")
+    return "\n".join(text) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", default=["strecha", "strecha-hard"], choices=DATASETS)
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
+    ap.add_argument("--docs", type=Path, default=None, help="write the tables into this markdown file")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    sections = []
+    for name in args.datasets:
+        t = time.perf_counter()
+        rows = run_dataset(name, args.out)
+        sections.append(section(name, rows, time.perf_counter() - t))
+        print(sections[-1], flush=True)
+    if args.docs is not None:
+        args.docs.parent.mkdir(parents=True, exist_ok=True)
+        command = "bench/fuseloc_benchmark.py --datasets " + " ".join(args.datasets) + f" --out {args.out}"
+        args.docs.write_text(DOC_HEAD.format(command=command) + "\n".join(sections), encoding="utf-8")
+        print(f"wrote {args.docs}")
+    return 0
+
+
+DOC_HEAD = """# Benchmark: FUSELOC vs local-only vs hierarchical localization
+
+Produced by `.venv/bin/python {command}` (see the script's docstring for what is measured).
+
+"""
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""End to end through the `fuseloc` command line on real data: Strecha fountain-P11 imported as a
+dataset (7 database images with ground-truth poses and no points, 4 held-out queries), then
+`fuseloc run` triangulates the map from SIFT features (~640 px, 512 keypoints), fits a VLAD
+vocabulary (16 words over the same SIFT descriptors: the real offline global descriptor; no
+published place-recognition weights can be had here), builds the fused codebook, localizes the
+queries and scores them against the ground truth. Then the local-only codebook and the
+hierarchical baseline on the same caches, the stage commands, and bad inputs.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from fuseloc.jobs.cli import main
+from fuseloc.storage.codebook_file import load_codebook
+from fuseloc.storage.poses import read_poses
+from fuseloc.storage.records import read_records
+from fuseloc.storage.strecha import import_strecha
+
+SMALL = ["--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--num-clusters", "16", "--no-plots"]
+# Measured: 4/4 queries within (0.25 m, 2 deg) for heavy, light and vanilla (median ~1 cm);
+# the floor leaves room for one query lost to RANSAC/platform differences.
+MIN_RECALL = 0.75
+
+
+@pytest.fixture(scope="module")
+def manifest(strecha_root, tmp_path_factory):
+    return import_strecha(strecha_root / "fountain-P11", tmp_path_factory.mktemp("fountain"))
+
+
+@pytest.fixture(scope="module")
+def runs(manifest, tmp_path_factory):
+    """`fuseloc run` with the heavy preset, then vanilla into the same folder (shared caches)."""
+    out = tmp_path_factory.mktemp("runs")
+    codes = {p: main(["run", str(manifest), "--preset", p, "--out", str(out), *SMALL])
+             for p in ("fuseloc-heavy", "vanilla")}
+    return out, codes
+
+
+def _summary(out, run: str) -> dict:
+    (path,) = out.glob(f"{run}/summary.json")
+    return json.loads(path.read_text())
+
+
+def test_run_localizes_most_queries(runs, manifest):
+    out, codes = runs
+    assert codes == {"fuseloc-heavy": 0, "vanilla": 0}
+    s = _summary(out, "heavy-fuse-l0.5-random-0")
+    assert s["num_queries"] == 4
+    assert s["thresholds"][0]["translation_m"] == 0.25 and s["thresholds"][0]["rotation_deg"] == 2.0
+    assert s["recall"][0] >= MIN_RECALL, s["recall"]
+    results = read_poses(out / "heavy-fuse-l0.5-random-0" / "results-heavy.txt")
+    assert len(results) >= 3 and all(name.startswith("fountain-P11/images/") for name in results)
+    records = read_records(out / "heavy-fuse-l0.5-random-0" / "records-heavy.parquet")
+    assert len(records) == 4 and all(r.variant == "heavy" for r in records)
+    assert all("localize" in r.timings and "extract" not in r.timings for r in records)
+    assert all(r.info["retrieved"].startswith("fountain-P11/") for r in records)  # heavy: nearest database image
+    # the map was triangulated by the run (the imported model has no points)
+    (model_info,) = out.glob("map-sift-k512-r640-mnn/map.json")
+    assert json.loads(model_info.read_text())["stats"]["points"] > 100
+
+
+def test_vanilla_and_fused_codebooks_both_localize(runs):
+    out, _ = runs
+    fused = load_codebook(out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.5-random-0.npz")
+    vanilla = load_codebook(out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l1-random-0.npz")
+    assert fused.meta["fusion"]["lambda_"] == 0.5 and vanilla.meta["fusion"]["lambda_"] == 1.0
+    np.testing.assert_array_equal(fused.point_ids, vanilla.point_ids)  # one map, two codebooks
+    assert not np.allclose(fused.descriptors, vanilla.descriptors)
+    # one feature extraction and one vocabulary served both runs
+    assert len(list(out.glob("global-*-db.npz"))) == 1
+    assert _summary(out, "light-fuse-l1-random-0")["recall"][0] >= MIN_RECALL
+
+
+def test_stage_commands_localize_with_hloc_and_light(runs, manifest, tmp_path):
+    out, _ = runs
+    codebook = out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.5-random-0.npz"
+    for variant in ("hloc", "light"):
+        assert main(["localize", str(manifest), str(codebook), "--variant", variant, "--out", str(tmp_path)]) == 0
+    hloc = read_records(tmp_path / "records-hloc-top10-mnn.parquet")
+    assert all(r.variant == "hloc" for r in hloc)
+    assert sum(r.localized for r in hloc) >= 3
+    assert len(read_poses(tmp_path / "results-light.txt")) >= 3
+    assert main(["evaluate", str(tmp_path / "results-hloc-top10-mnn.txt"),
+                 str(manifest.parent / "ground_truth.txt"), "--no-plots", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["recall"][0] >= MIN_RECALL
+
+
+def test_unknown_preset_exits_2(manifest, tmp_path, capsys):
+    assert main(["run", str(manifest), "--preset", "fuseloc-huge", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown pipeline preset 'fuseloc-huge'" in err and "fuseloc-heavy" in err
+
+
+def test_missing_manifest_exits_2(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nowhere" / "dataset.json"), "--out", str(tmp_path)]) == 2
+    assert "dataset manifest: no such file" in capsys.readouterr().err
+
+
+def test_empty_map_without_triangulation_is_a_clear_error(manifest, tmp_path, capsys):
+    code = main(["run", str(manifest), "--preset", "vanilla", "--out", str(tmp_path), "--no-triangulate", *SMALL])
+    assert code == 2
+    assert "has no 3D points and triangulation is disabled" in capsys.readouterr().err
+    assert not list(tmp_path.glob("codebook-*"))
+
+
+def test_codebook_build_rejects_a_map_without_points(runs, manifest, tmp_path, capsys):
+    out, _ = runs
+    shutil.copytree(out / "features", tmp_path / "features")
+    (db_globals,) = out.glob("global-*-db.npz")
+    code = main(["codebook", "build", "--model", str(manifest.parent / "model"), "--global", str(db_globals),
+                 "--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--out", str(tmp_path)])
+    assert code == 2
+    assert "has no 3D points" in capsys.readouterr().err
+
+
+def test_global_extract_for_queries_uses_the_database_vocabulary(runs, manifest, capsys):
+    from fuseloc.storage.codebook_file import read_global_descriptors
+    from fuseloc.storage.queries import read_query_list
+
+    out, _ = runs
+    args = ["global", "extract", str(manifest), "--preset", "vlad-aliked-16", "--feature", "sift",
+            "--max-keypoints", "512", "--resize-max", "640", "--out", str(out)]
+    assert main([*args, "--names", "queries", "--overwrite"]) == 0
+    path = capsys.readouterr().out.strip().splitlines()[-1]
+    assert path.endswith("global-vlad16-sift-k512-r640-queries.npz")
+    queries, db = read_global_descriptors(path), read_global_descriptors(out / "global-vlad16-sift-k512-r640-db.npz")
+    assert queries.names == [q.name for q in read_query_list(manifest.parent / "queries.txt")]
+    assert queries.descriptors.shape == (4, 16 * 128)
+    np.testing.assert_allclose(np.linalg.norm(queries.descriptors, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(queries.state["vlad_centroids"], db.state["vlad_centroids"])
+    assert queries.meta["config"]["local"] == "sift" and db.meta["images"] == "db"
