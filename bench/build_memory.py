@@ -44,16 +44,16 @@ class Sampler(threading.Thread):
     def __init__(self, period_s: float = 0.1):
         super().__init__(daemon=True)
         self.period_s, self.peak, self.samples = period_s, 0, 0
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def run(self):
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             self.peak = max(self.peak, summed_rss())
             self.samples += 1
-            self._stop.wait(self.period_s)
+            self._halt.wait(self.period_s)
 
     def stop(self) -> int:
-        self._stop.set()
+        self._halt.set()
         self.join()
         return self.peak
 

@@ -17,6 +17,8 @@ COMMAND_MODULES = [
     "jobs.dataset_cli",
     "jobs.scene_cli",
     "jobs.pipeline_cli",
+    "jobs.datasets_cli",
+    "jobs.serve_cli",
 ]
 
 

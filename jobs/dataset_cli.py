@@ -23,6 +23,7 @@ def register(subparsers) -> None:
     info = sub.add_parser("info", help="print a dataset's paths and map statistics")
     info.add_argument("manifest", help="dataset.json (or its folder)")
     info.set_defaults(func=_info)
+    from .datasets_cli import register_subcommands; register_subcommands(sub)  # noqa: E702  check, prepare (jobs/datasets_cli.py)
 
 
 def _import_strecha(args: argparse.Namespace) -> int:

@@ -42,8 +42,9 @@ class PoseConfig:
     """RANSAC-PnP settings (PoseLib's names).
 
     max_reproj_error: inlier threshold in pixels. min_inliers: fewer inliers -> no pose.
-    refine: non-linear refinement of the RANSAC pose on its inliers (Cauchy loss, scale
-    loss_scale or max_reproj_error / 2 when None, as PoseLib does).
+    refine: final non-linear refinement of the RANSAC pose on its inliers (Cauchy loss, scale
+    loss_scale or max_reproj_error / 2 when None, as PoseLib does). PoseLib's LO-RANSAC already
+    refines each new best model, so turning this off changes poses by a hair, not a lot.
     """
 
     max_reproj_error: float = 12.0

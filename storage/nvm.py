@@ -177,36 +177,63 @@ def read_nvm(path: str | Path, progress: bool = True) -> NVMModel:
     num_points = _count(path, next(records, None), "point") if num_cameras else 0
     xyz = np.zeros((num_points, 3))
     rgb = np.zeros((num_points, 3), dtype=np.uint8)
-    point, image, feature, xy = [], [], [], []
+    measurements: list[np.ndarray] = []  # per point: [n x 4] image, feature, x, y
     for p in tqdm(range(num_points), desc=f"read {path.name}", unit="pt", disable=not progress or num_points < 100_000):
         record = next(records, None)
         if record is None:
             raise FormatError(path, None, f"NVM model: file ends after {p} of {num_points} points")
         line, fields = record
-        if len(fields) < _POINT_FIELDS:
-            raise FormatError(path, line, f"point line: expected 'x y z r g b n measurements...', got {len(fields)} field(s)")
-        xyz[p] = parse_floats(path, line, fields[:3], "point xyz")
-        rgb[p] = [_index(path, line, t, "point colour", 256) for t in fields[3:6]]
-        n = _index(path, line, fields[6], "number of measurements")
-        if len(fields) != _POINT_FIELDS + 4 * n:
-            raise FormatError(path, line, f"point line: {n} measurement(s) need {_POINT_FIELDS + 4 * n} fields, got {len(fields)}")
-        for k in range(n):
-            s = _POINT_FIELDS + 4 * k
-            image.append(_index(path, line, fields[s], f"measurement {k} image index", num_cameras))
-            feature.append(_index(path, line, fields[s + 1], f"measurement {k} feature index"))
-            xy.append((parse_float(path, line, fields[s + 2], f"measurement {k} x"),
-                       parse_float(path, line, fields[s + 3], f"measurement {k} y")))
-            point.append(p)
+        values = _fast_point(fields, num_cameras)
+        if values is None:  # something is wrong: the slow path names it
+            values = _checked_point(path, line, fields, num_cameras)
+        xyz[p] = values[:3]
+        rgb[p] = values[3:6]
+        measurements.append(values[_POINT_FIELDS:].reshape(-1, 4))
     rest = next(records, None)
     if rest is not None and rest[1] != ["0"]:
         logger.warning("%s:%d: further NVM models follow; only the first is read", path, rest[0])
+    m = np.concatenate(measurements) if measurements else np.zeros((0, 4))
+    point = np.repeat(np.arange(num_points), [len(x) for x in measurements]).astype(np.int64)
     logger.debug("read NVM %s: %d cameras, %d points, %d measurements", path, len(cameras), num_points, len(point))
     return NVMModel(
-        cameras=tuple(cameras), xyz=xyz, rgb=rgb,
-        point=np.array(point, dtype=np.int64), image=np.array(image, dtype=np.int64),
-        feature=np.array(feature, dtype=np.int64), xy=np.array(xy, dtype=np.float64).reshape(-1, 2),
-        fixed_k=fixed_k,
+        cameras=tuple(cameras), xyz=xyz, rgb=rgb, point=point, image=m[:, 0].astype(np.int64),
+        feature=m[:, 1].astype(np.int64), xy=m[:, 2:4].copy(), fixed_k=fixed_k,
     )
+
+
+def _fast_point(fields: list[str], num_cameras: int) -> np.ndarray | None:
+    """A point line's numbers when everything is valid (bulk conversion), else None."""
+    if len(fields) < _POINT_FIELDS or not fields[6].isdigit() or len(fields) != _POINT_FIELDS + 4 * int(fields[6]):
+        return None
+    integers = fields[3:6] + fields[7::4] + fields[8::4]
+    if not all(t.isdigit() for t in integers):
+        return None
+    try:
+        values = np.array(fields, dtype=np.float64)
+    except ValueError:
+        return None
+    if not np.all(np.isfinite(values)) or np.any(values[3:6] > 255) or np.any(values[7::4] >= num_cameras):
+        return None
+    return values
+
+
+def _checked_point(path: Path, line: int, fields: list[str], num_cameras: int) -> np.ndarray:
+    """A point line's numbers, field by field, raising FormatError at the first bad one."""
+    if len(fields) < _POINT_FIELDS:
+        raise FormatError(path, line, f"point line: expected 'x y z r g b n measurements...', got {len(fields)} field(s)")
+    values = parse_floats(path, line, fields[:3], "point xyz")
+    values += [_index(path, line, t, "point colour", 256) for t in fields[3:6]]
+    n = _index(path, line, fields[6], "number of measurements")
+    if len(fields) != _POINT_FIELDS + 4 * n:
+        raise FormatError(path, line, f"point line: {n} measurement(s) need {_POINT_FIELDS + 4 * n} fields, got {len(fields)}")
+    values.append(n)
+    for k in range(n):
+        s = _POINT_FIELDS + 4 * k
+        values += [_index(path, line, fields[s], f"measurement {k} image index", num_cameras),
+                   _index(path, line, fields[s + 1], f"measurement {k} feature index"),
+                   parse_float(path, line, fields[s + 2], f"measurement {k} x"),
+                   parse_float(path, line, fields[s + 3], f"measurement {k} y")]
+    return np.array(values, dtype=np.float64)
 
 
 def write_nvm(model: NVMModel, path: str | Path) -> Path:

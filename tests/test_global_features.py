@@ -135,6 +135,22 @@ def test_vlad_state_round_trip_through_npz(local_features, tmp_path):
     with pytest.raises(ShapeError, match="lacks vlad_centroids"):
         get_global_extractor(config, state={})
 
+    # with PCA-whitening fitted on the database VLADs: the PCA arrays travel in the state too
+    pca = get_global_extractor(config.replace(pca_dim=3)).fit(local=feats[:4])
+    assert pca.dim == 3 and set(pca.state()) == {"vlad_centroids", "pca_mean", "pca_proj"}
+    gp = pca.extract(images[4], feats[4])
+    check_descriptor(gp, 3)
+    assert np.array_equal(get_global_extractor(config.replace(pca_dim=3), state=pca.state()).extract(images[4], feats[4]), gp)
+    with pytest.raises(ShapeError, match="pca_mean"):
+        get_global_extractor(config.replace(pca_dim=3), state=state)
+
+    # multi-vocabulary: two vocabularies (seeds 0 and 1), VLADs concatenated
+    multi = get_global_extractor(config.replace(num_vocabularies=2)).fit(local=feats[:4])
+    assert multi.dim == 2 * 16 * 128 and multi.state()["vlad_centroids"].shape == (32, 128)
+    g2 = multi.extract(images[4], feats[4])
+    check_descriptor(g2, multi.dim)
+    assert np.allclose(g2[: 16 * 128] * np.sqrt(2), g, atol=1e-6)  # the first is the seed-0 VLAD
+
 
 def test_vlad_edge_cases(local_features):
     _, feats = local_features

@@ -32,7 +32,7 @@ from fuseloc.storage.strecha import scene_cameras
 
 DATABASE = ["0002.jpg", "0003.jpg", "0005.jpg", "0006.jpg"]  # i % 3 != 1, around the query
 QUERY = "0004.jpg"  # i % 3 == 1: a query of the project's split, never in the map
-FEATURES = FeatureConfig(name="sift", max_keypoints=2048, resize_max=1024)
+FEATURES = FeatureConfig(name="sift", max_keypoints=2048, resize_max=800)
 GLOBAL = GlobalConfig(name="vlad", num_clusters=16, local="sift")
 POSE = PoseConfig(max_reproj_error=8.0)
 MAX_TRIANGULATION_ERROR_PX = 2.0
@@ -182,6 +182,13 @@ def test_hloc_baseline_localizes_real_query(fountain, tmp_path):
     with pytest.raises(UnknownNameError):
         HierarchicalLocalizer(fountain["rec"], store, db_global, ["0000.jpg", *DATABASE[1:]],
                               matcher=fountain["matcher"])
+    # Features that are not the ones the map's observations index are refused, not matched.
+    f = fountain["features"]["0003.jpg"]
+    store.put("0003.jpg", LocalFeatures(f.keypoints[:100], f.descriptors[:100], f.scores[:100], f.image_size))
+    hloc = HierarchicalLocalizer(fountain["rec"], store, db_global, DATABASE, matcher=fountain["matcher"],
+                                 config=HierarchicalConfig(num_retrieved=2, pose=POSE))
+    with pytest.raises(ShapeError, match="do not belong together"):
+        hloc.localize_features(fountain["query_local"], fountain["query_global"], fountain["camera"], QUERY)
 
 
 def test_failures_and_bad_input(fountain):

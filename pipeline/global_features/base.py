@@ -28,7 +28,10 @@ class GlobalConfig:
     ignored by it.
 
     VLAD: `num_clusters` k-means centres over the local descriptors of `local` (a
-        FeatureConfig name), `max_train_descriptors` sampled for fitting with `seed`.
+        FeatureConfig name), `max_train_descriptors` sampled for fitting with `seed`;
+        `num_vocabularies` > 1 concatenates VLADs over vocabularies fitted with seeds
+        seed, seed + 1, ... (multi-vocabulary VLAD, Jegou & Chum 2012); `pca_dim` adds
+        PCA-whitening fitted on the database VLADs.
     GeM: `backbone` (shipped weights), `layer` of it, `gem_p`, `pyramid` levels of regional
         pooling (0: whole image only), `pca_dim` for PCA-whitening fitted on the database
         (None: no PCA).
@@ -43,6 +46,7 @@ class GlobalConfig:
     name: str = "vlad"
     # VLAD
     num_clusters: int = 64
+    num_vocabularies: int = 1
     local: str = "aliked-n16"
     local_max_keypoints: int = 1024
     max_train_descriptors: int = 200_000

@@ -13,19 +13,18 @@ def fit_pca_whitening(x: np.ndarray, dim: int, shrinkage: float = 0.1) -> dict[s
 
     The projection divides each component by sqrt(eigenvalue + shrinkage * mean eigenvalue):
     plain whitening blows up the near-zero components a small database (tens of images) has.
-    `dim` is capped at min(N, C) since a rank-deficient fit has no more components.
+    `dim` is capped at min(N - 1, C): centred data has no more components. Computed by SVD
+    of the centred data, so an 8192-D VLAD over a few hundred images costs no C x C matrix.
     """
     check_shape("PCA training descriptors", x, (None, None))
     n, c = x.shape
     if n < 2:
         raise ShapeError(f"PCA-whitening needs at least 2 database descriptors, got {n}")
-    dim = min(dim, c, n)
+    dim = min(dim, c, n - 1)
     x = x.astype(np.float64)
     mean = x.mean(axis=0)
-    cov = np.cov(x - mean, rowvar=False)
-    eig, vec = np.linalg.eigh(cov)
-    order = np.argsort(eig)[::-1][:dim]
-    eig, vec = np.clip(eig[order], 0.0, None), vec[:, order]
+    _, sing, vt = np.linalg.svd(x - mean, full_matrices=False)  # sorted by decreasing variance
+    eig, vec = sing[:dim] ** 2 / (n - 1), vt[:dim].T
     # eigenvector signs are arbitrary: fix them so that a refit gives the same projection
     vec *= np.sign(vec[np.abs(vec).argmax(axis=0), np.arange(dim)])
     proj = vec / np.sqrt(eig + shrinkage * eig.mean() + 1e-12)

@@ -18,6 +18,7 @@ from ..features.base import FeatureConfig, LocalFeatures
 from ..features.registry import feature_spec, get_extractor
 from ..shapes import check_shape
 from .base import GlobalConfig, GlobalExtractor, NotFittedError, check_image, finish, l2_normalise, require_state
+from .pca import apply_pca, fit_pca_whitening
 
 logger = logging.getLogger(__name__)
 
@@ -61,11 +62,22 @@ def vlad(descriptors: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     return l2_normalise(v.reshape(-1))
 
 
+def multi_vlad(descriptors: np.ndarray, centroids: np.ndarray, num_vocabularies: int) -> np.ndarray:
+    """`[N x D]`, `[V*K x D]` (V vocabularies stacked) -> `[V*K*D]`: the V VLADs concatenated,
+    each weighted 1/sqrt(V) so the result keeps unit norm."""
+    if num_vocabularies == 1:
+        return vlad(descriptors, centroids)
+    parts = np.split(centroids, num_vocabularies)
+    return np.concatenate([vlad(descriptors, c) for c in parts]) / np.sqrt(num_vocabularies)
+
+
 class VLADExtractor(GlobalExtractor):
-    """VLAD of the image's local features; `[num_clusters * D]`.
+    """VLAD of the image's local features; `[num_vocabularies * num_clusters * D]`.
 
     `extract(image, local)` uses `local` when given (the map builder already has them);
     otherwise it runs the local extractor `config.local` itself. `fit` or `from_state` first.
+    With `config.pca_dim`, `fit` also fits PCA-whitening on the database VLADs (Jegou & Chum
+    2012) and the output is `[pca_dim]` (at most the number of database images).
     """
 
     needs_fit = True
@@ -73,9 +85,12 @@ class VLADExtractor(GlobalExtractor):
     def __init__(self, config: GlobalConfig):
         super().__init__(config)
         self.centroids: np.ndarray | None = None
+        self._pca: dict[str, np.ndarray] | None = None
         self._local_extractor = None
         # K x D of `config.local` until fitted; then K x D of the descriptors it was fitted on
-        self.dim = config.num_clusters * feature_spec(config.local).dim
+        self.dim = config.num_vocabularies * config.num_clusters * feature_spec(config.local).dim
+        if config.pca_dim is not None:
+            self.dim = min(self.dim, config.pca_dim)
 
     @property
     def local_config(self) -> FeatureConfig:
@@ -95,7 +110,10 @@ class VLADExtractor(GlobalExtractor):
     def extract(self, image: np.ndarray, local: LocalFeatures | None = None) -> np.ndarray:
         if self.centroids is None:
             raise NotFittedError("vlad needs fit(database images or their local features) or from_state(...) first")
-        return finish(vlad(self.local_features(image, local).descriptors, self.centroids), self.dim)
+        v = multi_vlad(self.local_features(image, local).descriptors, self.centroids, self.config.num_vocabularies)
+        if self._pca is not None:
+            v = apply_pca(v[None], self._pca)[0]
+        return finish(v, self.dim)
 
     def fit(self, images: Iterable[np.ndarray] = (), local: Iterable[LocalFeatures] | None = None) -> "VLADExtractor":
         """Fit the vocabulary on the database's local descriptors (given, or computed from `images`).
@@ -109,18 +127,33 @@ class VLADExtractor(GlobalExtractor):
         rng = np.random.default_rng(self.config.seed)
         if len(desc) > self.config.max_train_descriptors:
             desc = desc[np.sort(rng.choice(len(desc), self.config.max_train_descriptors, replace=False))]
-        self.centroids = fit_vocabulary(desc, self.config.num_clusters, self.config.seed)
+        c = self.config
+        self.centroids = np.concatenate([fit_vocabulary(desc, c.num_clusters, c.seed + v) for v in range(c.num_vocabularies)])
         self.dim = self.centroids.size
         logger.info("VLAD vocabulary: %d centres fitted on %d descriptors from %d images",
                     len(self.centroids), len(desc), len(feats))
+        self._pca = None
+        if self.config.pca_dim is not None:
+            self._pca = fit_pca_whitening(
+                np.stack([multi_vlad(f.descriptors, self.centroids, c.num_vocabularies) for f in feats]), c.pca_dim)
+            self.dim = self._pca["pca_proj"].shape[1]
         return self
 
     def state(self) -> dict[str, np.ndarray]:
-        return {} if self.centroids is None else {"vlad_centroids": self.centroids.copy()}
+        if self.centroids is None:
+            return {}
+        return {"vlad_centroids": self.centroids.copy(), **(self._pca or {})}
 
     def load_state(self, state: dict[str, np.ndarray]) -> "VLADExtractor":
         require_state(state, ("vlad_centroids",), "vlad")
         c = np.ascontiguousarray(state["vlad_centroids"], dtype=np.float32)
-        check_shape("vlad_centroids", c, (self.config.num_clusters, None))
+        check_shape("vlad_centroids", c, (self.config.num_vocabularies * self.config.num_clusters, None))
         self.centroids, self.dim = c, c.size
+        self._pca = None
+        if self.config.pca_dim is not None:
+            require_state(state, ("pca_mean", "pca_proj"), "vlad with pca_dim")
+            check_shape("pca_mean", state["pca_mean"], (c.size,))
+            check_shape("pca_proj", state["pca_proj"], (c.size, None))
+            self._pca = {k: np.asarray(state[k], dtype=np.float32) for k in ("pca_mean", "pca_proj")}
+            self.dim = self._pca["pca_proj"].shape[1]
         return self

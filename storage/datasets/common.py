@@ -177,11 +177,11 @@ def rescale_to_images(rec: pycolmap.Reconstruction, images_root: Path, source: P
         scaled = pycolmap.Camera(cam.todict())
         scaled.rescale(width, height)
         for image in images:
-            if image.num_points3D() == 0:
+            if image.num_points3D == 0:
                 continue
             if _reprojection_error(out, image, original) < _reprojection_error(out, image, scaled):
-                image.points2D = pycolmap.Point2DList(
-                    [_scaled_point(p, sx, sy) for p in image.points2D])
+                for p in image.points2D:  # in place: pycolmap refuses to replace a non-empty list
+                    p.xy = np.asarray(p.xy) * [sx, sy]
                 rescaled_points += 1
         out.cameras[camera_id] = scaled
         scales[camera_id] = sx
@@ -189,13 +189,6 @@ def rescale_to_images(rec: pycolmap.Reconstruction, images_root: Path, source: P
         logger.info("%s: rescaled %d camera(s) to the image sizes (scale %s); points2D of %d image(s) rescaled too",
                     source, len(scales), ", ".join(f"{s:.4g}" for s in sorted(set(scales.values()))), rescaled_points)
     return out, scales
-
-
-def _scaled_point(p: pycolmap.Point2D, sx: float, sy: float) -> pycolmap.Point2D:
-    q = pycolmap.Point2D(np.asarray(p.xy) * [sx, sy])
-    if p.has_point3D():
-        q.point3D_id = p.point3D_id
-    return q
 
 
 def write_prepared(out_dir: Path, name: str, images_root: Path, model: pycolmap.Reconstruction | Path,

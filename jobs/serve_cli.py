@@ -1,0 +1,130 @@
+"""`fuseloc serve` and `fuseloc localize-images`: the localization service and its batch client.
+
+    fuseloc serve stores/city --port 8000 --replicas 2                # loopback, latest version
+    fuseloc serve stores/city --write-config serve.yaml                # the cluster's Serve config
+    fuseloc serve --config serve.yaml                                  # run exactly that file
+    fuseloc localize-images http://127.0.0.1:8000 data/images --queries queries.txt --out results.txt
+
+`serve` deploys `serving.config.to_serve_config(...)` (the same Serve config `serve deploy` or
+a RayService runs) on a local Ray instance and blocks until interrupted. `localize-images`
+sends every image of an hloc query list to a running service and writes the poses in the
+benchmark format (unlocalized queries get no line).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+logger = logging.getLogger(__name__)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the localization service (Ray Serve, HTTP)",
+                              formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__)
+    p.add_argument("map", nargs="?", default=None, help="codebook store folder or .npz codebook (or in --config)")
+    p.add_argument("--config", default=None, help="Serve config YAML (as written by --write-config)")
+    p.add_argument("--preset", default=None, help="service preset: default, autoscaling, features-only")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1: loopback only)")
+    p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    p.add_argument("--replicas", type=int, default=None, help="number of replicas (turns autoscaling off)")
+    p.add_argument("--version", default=None, help="codebook version to serve (default: the latest, followed)")
+    p.add_argument("--variant", default=None, choices=("light", "heavy"), help="default variant")
+    p.add_argument("--write-config", default=None, metavar="YAML", help="write the Serve config and exit")
+    p.set_defaults(func=_serve)
+
+    q = subparsers.add_parser("localize-images", help="localize a folder of query images with a running service")
+    q.add_argument("url", help="service URL, e.g. http://127.0.0.1:8000")
+    q.add_argument("folder", help="folder the query names are relative to")
+    q.add_argument("--queries", required=True, help="hloc query list: name MODEL WIDTH HEIGHT params...")
+    q.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
+    q.add_argument("--variant", default=None, choices=("light", "heavy"))
+    q.add_argument("--version", default=None, help="map version that must answer")
+    q.add_argument("--concurrency", type=int, default=2, help="requests in flight (default 2)")
+    q.set_defaults(func=_localize_images)
+
+
+def serve_config_from_args(args):
+    """ServeConfig from --config / --preset, then the flags on top."""
+    from ..pipeline.errors import ConfigError
+    from ..serving.config import read_serve_config, serve_preset
+
+    config = read_serve_config(args.config) if args.config else serve_preset(args.preset or "default")
+    if args.config and args.preset:
+        raise ConfigError("give --config or --preset, not both")
+    changes = {k: v for k, v in (("map", args.map), ("host", args.host), ("port", args.port),
+                                 ("version", args.version), ("variant", args.variant)) if v is not None}
+    if args.replicas is not None:
+        changes.update(num_replicas=args.replicas, autoscaling=False)
+    config = config.replace(**changes)
+    if not config.map:
+        raise ConfigError("which map? give MAP (a codebook store folder or .npz) or --config")
+    return config
+
+
+def _serve(args) -> int:
+    import time
+    from pathlib import Path
+
+    from ..pipeline.errors import FormatError
+    from ..serving.config import write_serve_config
+
+    config = serve_config_from_args(args)
+    if not Path(config.map).exists():
+        raise FormatError(config.map, None, "map: no such codebook store folder or .npz file")
+    config = config.replace(map=str(Path(config.map).resolve()))  # replicas may run elsewhere
+    if args.write_config:
+        print(write_serve_config(config, args.write_config))
+        return 0
+    import ray
+    from ray import serve
+
+    from ..serving.app import deploy
+
+    ray.init(include_dashboard=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    url = deploy(config)
+    print(f"serving {config.map} at {url} (docs: {url}/docs); Ctrl-C stops", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        serve.shutdown()
+    return 0
+
+
+def _localize_images(args) -> int:
+    from concurrent.futures import ThreadPoolExecutor
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from ..pipeline.errors import ConfigError, ImageReadError
+    from ..serving.client import LocalizationClient
+    from ..storage.poses import write_poses
+    from ..storage.queries import read_query_list
+
+    if args.concurrency < 1:
+        raise ConfigError(f"--concurrency must be >= 1, got {args.concurrency}")
+    queries = read_query_list(args.queries)
+    folder = Path(args.folder)
+    for q in queries:
+        if not (folder / q.name).is_file():
+            raise ImageReadError(folder / q.name, "no such file (query list entry)")
+    with LocalizationClient(args.url) as client:
+        client.health()
+
+        def one(q):
+            return client.localize_image(folder / q.name, q.camera, name=q.name, variant=args.variant,
+                                         version=args.version)
+
+        with ThreadPoolExecutor(args.concurrency) as pool:
+            results = list(tqdm(pool.map(one, queries), total=len(queries), desc="localize", unit="query",
+                                disable=len(queries) < 2))
+    for r in results:
+        if not r.localized:
+            logger.info("%s not localized: %s", r.name, r.reason)
+    path = write_poses({r.name: r.cam_from_world for r in results}, args.out)
+    versions = sorted({r.info.get("map", {}).get("version", "?") for r in results})
+    print(f"{sum(r.localized for r in results)}/{len(results)} localized (map version {', '.join(versions)}) -> {path}")
+    return 0
