@@ -94,7 +94,7 @@ def main(argv=None):
     p.add_argument("--observations", type=int, nargs="+", default=[2_000_000, 20_000_000])
     p.add_argument("--obs-per-point", type=int, default=10)
     p.add_argument("--dim", type=int, default=128)
-    p.add_argument("--shard-observations", type=int, default=262144)
+    p.add_argument("--shard-observations", type=int, default=65536)
     p.add_argument("--chunk-points", type=int, default=65536)
     p.add_argument("--num-cpus", type=int, default=2)
     p.add_argument("--object-store-mb", type=int, default=512)

@@ -67,6 +67,8 @@ FUSIONS: list[tuple[str, FusionConfig]] = [
     *[(f"unit+norm l{l:g}", FusionConfig(lambda_=l, global_scale="unit", normalize="after")) for l in (0.5, 0.7)],
     ("norm l0.5", FusionConfig(lambda_=0.5, normalize="after")),
 ]
+#: the city's sweep is a subset (192 queries per localization on a shared 2-core machine)
+CITY_FUSIONS = ("vanilla", "paper l0.5", "unit l0.5", "unit l0.7", "unit+norm l0.5", "norm l0.5")
 
 
 @dataclass
@@ -188,7 +190,8 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
 
     rows: list[Row] = []
     vanilla_codebook = None
-    for label, fusion in FUSIONS:
+    fusions = [(l, f) for l, f in FUSIONS if not name.startswith("city") or l in CITY_FUSIONS]
+    for label, fusion in fusions:
         codebook_file = build_codebook_stage(model, base.feature, features, db_globals, fusion, out)
         codebook = load_codebook(codebook_file)
         vanilla_codebook = vanilla_codebook or codebook_file
@@ -202,6 +205,7 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
             method = label if fusion.lambda_ == 1.0 else f"{variant} {label}"
             rows.append(Row(method, e, qps, codebook_memory_bytes(codebook, variant == "heavy"), per_condition(e)))
             logger.info("%s %s: recall %s", name, method, [f"{x:.1f}" for x in e.recall_percent])
+            (out / "partial.md").write_text(format_rows(rows) + "\n")  # interim numbers while the sweep runs
 
     run_dir = out / "hloc-top10-mnn"
     results = run_dir / "results-hloc-top10-mnn.txt"

@@ -23,7 +23,7 @@ def parse_args(argv=None):
     p.add_argument("--obs-per-point", type=int, default=10, help="observations per point (default: 10)")
     p.add_argument("--dim", type=int, default=128, help="descriptor dimension (default: 128)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--shard-observations", type=int, default=262144, help="observations per shard")
+    p.add_argument("--shard-observations", type=int, default=65536, help="observations per shard")
     p.add_argument("--chunk-points", type=int, default=65536, help="points per chunk / reduce range")
     p.add_argument("--store", required=True, help="codebook store folder (a fresh one is best)")
     p.add_argument("--spill-dir", default=None, help="spill folder (default: <store>.spill)")

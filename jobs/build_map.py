@@ -16,7 +16,7 @@ The job, stage by stage (each stage function is usable on its own):
    (`ActorPoolStrategy`) whose actors hold the local and global networks (loaded once per actor,
    CPU or GPU by config; features from a FeatureStore are reused). Each shard's observations are
    fused with THE `fuse`, pre-aggregated into per-point partial sums and counts, and spilled as
-   one Parquet file per point range (range = dense index // chunk_points); then the shard's
+   one Arrow file per point range (range = dense index // chunk_points); then the shard's
    marker. The streaming executor keeps at most `actors_max * max_shards_per_actor` shards in
    flight (backpressure), so no process ever holds all observations.
 3. The driver gathers the database global descriptors `[M x G]` from the shards (heavy variant)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -138,12 +139,16 @@ def _as_stored(local):
                          scores=np.asarray(local.scores, np.float32), image_size=tuple(local.image_size))
 
 
-def _set_threads(num_threads: int) -> None:
-    import faiss
-    import torch
-
-    torch.set_num_threads(num_threads)  # 2 shared cores: one thread per actor, not one per core
-    faiss.omp_set_num_threads(num_threads)
+def _limit_threads(num_threads: int) -> None:
+    """Actors are the unit of parallelism (2 shared cores here): torch and FAISS get
+    `num_threads` each instead of one per core. Called once the actor's models are loaded;
+    torch is not imported for it (reading precomputed features needs no torch: it costs
+    seconds of actor start-up)."""
+    torch, faiss = sys.modules.get("torch"), sys.modules.get("faiss")
+    if torch is not None:
+        torch.set_num_threads(num_threads)
+    if faiss is not None:
+        faiss.omp_set_num_threads(num_threads)
 
 
 # ----------------------------------------------------------------------------- stage 1
@@ -155,7 +160,7 @@ class QueryFeatureActor:
     Networks (or the precomputed sources) are loaded once per actor. An unreadable image
     becomes a row with `error` set (a failure record downstream), not a crashed job."""
 
-    def __init__(self, feature_config: dict, global_config: dict, global_state: dict, images_root: str,
+    def __init__(self, feature_config: dict, global_config: dict, global_state_ref: list, images_root: str,
                  features: str | None, global_descriptors: str | None, num_threads: int):
         from ..pipeline.features.base import FeatureConfig
         from ..pipeline.global_features.base import GlobalConfig
@@ -163,7 +168,6 @@ class QueryFeatureActor:
         from ..storage.feature_store import FeatureStore
         from .localize_set import config_from_dict
 
-        _set_threads(num_threads)
         self.images_root = Path(images_root)
         self.feature_config = config_from_dict(FeatureConfig, feature_config)
         self.global_config = config_from_dict(GlobalConfig, global_config)
@@ -177,11 +181,15 @@ class QueryFeatureActor:
         if self.global_table is None:
             from ..pipeline.global_features.registry import get_global_extractor
 
-            self.global_extractor = get_global_extractor(self.global_config, state=global_state or None)
+            import ray
+
+            state = ray.get(global_state_ref[0])  # the fitted vocabulary / PCA: via the object store, once
+            self.global_extractor = get_global_extractor(self.global_config, state=state or None)
         # VLAD over the codebook's own local features aggregates exactly those (as extract_global does)
         g = self.global_config
         self.global_from_local = (g.name == "vlad" and self.global_extractor is not None
                                   and self.global_extractor.local_config == self.feature_config)
+        _limit_threads(num_threads)
 
     def __call__(self, batch):
         import pyarrow as pa
@@ -250,11 +258,11 @@ class QueryLocalizerActor:
 
         from ..pipeline.localize import Localizer
 
-        _set_threads(num_threads)
         codebook = ray.get(codebook_ref[0])  # wrapped in a list so Ray hands over the reference
         index_config = dataclasses.replace(localizer_config.index, num_threads=num_threads)
         self.localizer = Localizer(codebook, config=dataclasses.replace(localizer_config, index=index_config))
         self.parts_dir = Path(parts_dir)
+        _limit_threads(num_threads)
 
     def __call__(self, batch):
         import pyarrow as pa
@@ -457,7 +465,7 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
             compute=ActorPoolStrategy(size=config.extract_actors), num_cpus=config.extract_cpus,
             fn_constructor_kwargs=dict(
                 feature_config=local_meta["config"], global_config=global_meta["config"],
-                global_state=book.global_state, images_root=str(m.images),
+                global_state_ref=[ray.put(book.global_state)], images_root=str(m.images),
                 features=None if config.features is None else str(Path(config.features).resolve()),
                 global_descriptors=None if config.global_descriptors is None else str(Path(config.global_descriptors).resolve()),
                 num_threads=config.num_threads))

@@ -361,16 +361,14 @@ def build_app(args: dict):
 
 
 def deploy(config: ServeConfig, timeout_s: float = 180.0) -> str:
-    """Deploy `to_serve_config(config)` (the very config a cluster runs) on the connected Ray
-    cluster, starting Serve on config.host:port if it is not running, and wait until the
-    application is RUNNING. Returns the service URL. Redeploying a changed user_config
-    hot-swaps the map in the running replicas."""
-    from ray.serve._private.api import serve_start  # what `serve run config.yaml` uses
-    from ray.serve.schema import ServeDeploySchema
-
-    schema = ServeDeploySchema.model_validate(to_serve_config(config))
-    client = serve_start(http_options=schema.http_options.model_dump(), proxy_location=schema.proxy_location)
-    client.deploy_apps(schema, _blocking=False)
+    """Run the service on the connected Ray cluster: start Serve on config.host:port unless it
+    runs already, deploy `build_app` with exactly the options `to_serve_config(config)` writes
+    for a cluster (`deployment_options`), and wait until it is RUNNING. Returns the URL.
+    Deploying again with another map/version (user_config) hot-swaps it in the running replicas."""
+    to_serve_config(config)  # refuses an incomplete config before anything starts
+    serve.start(http_options={"host": config.host, "port": config.port})
+    serve.run(build_app({"config": config.to_dict()}), name=config.app_name, route_prefix=config.route_prefix,
+              blocking=False)
     wait_running(config.app_name, timeout_s)
     return config.url
 

@@ -175,25 +175,26 @@ def read_nvm(path: str | Path, progress: bool = True) -> NVMModel:
                                  np.array([cx, cy, cz]), radial))
 
     num_points = _count(path, next(records, None), "point") if num_cameras else 0
-    xyz = np.zeros((num_points, 3))
-    rgb = np.zeros((num_points, 3), dtype=np.uint8)
-    measurements: list[np.ndarray] = []  # per point: [n x 4] image, feature, x, y
-    for p in tqdm(range(num_points), desc=f"read {path.name}", unit="pt", disable=not progress or num_points < 100_000):
-        record = next(records, None)
-        if record is None:
-            raise FormatError(path, None, f"NVM model: file ends after {p} of {num_points} points")
-        line, fields = record
-        values = _fast_point(fields, num_cameras)
-        if values is None:  # something is wrong: the slow path names it
-            values = _checked_point(path, line, fields, num_cameras)
-        xyz[p] = values[:3]
-        rgb[p] = values[3:6]
-        measurements.append(values[_POINT_FIELDS:].reshape(-1, 4))
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # per chunk: xyz, rgb, n, measurements
+    chunk: list[tuple[int, list[str]]] = []
+    with tqdm(total=num_points, desc=f"read {path.name}", unit="pt", disable=not progress or num_points < 100_000) as bar:
+        for p in range(num_points):
+            record = next(records, None)
+            if record is None:
+                raise FormatError(path, None, f"NVM model: file ends after {p} of {num_points} points")
+            chunk.append(record)
+            if len(chunk) == _CHUNK or p == num_points - 1:
+                parts.append(_point_chunk(path, chunk, num_cameras))
+                bar.update(len(chunk))
+                chunk = []
     rest = next(records, None)
     if rest is not None and rest[1] != ["0"]:
         logger.warning("%s:%d: further NVM models follow; only the first is read", path, rest[0])
-    m = np.concatenate(measurements) if measurements else np.zeros((0, 4))
-    point = np.repeat(np.arange(num_points), [len(x) for x in measurements]).astype(np.int64)
+    xyz = np.concatenate([c[0] for c in parts]) if parts else np.zeros((0, 3))
+    rgb = np.concatenate([c[1] for c in parts]) if parts else np.zeros((0, 3), np.uint8)
+    counts = np.concatenate([c[2] for c in parts]) if parts else np.zeros(0, np.int64)
+    m = np.concatenate([c[3] for c in parts]) if parts else np.zeros((0, 4))
+    point = np.repeat(np.arange(num_points), counts).astype(np.int64)
     logger.debug("read NVM %s: %d cameras, %d points, %d measurements", path, len(cameras), num_points, len(point))
     return NVMModel(
         cameras=tuple(cameras), xyz=xyz, rgb=rgb, point=point, image=m[:, 0].astype(np.int64),
@@ -201,20 +202,37 @@ def read_nvm(path: str | Path, progress: bool = True) -> NVMModel:
     )
 
 
-def _fast_point(fields: list[str], num_cameras: int) -> np.ndarray | None:
-    """A point line's numbers when everything is valid (bulk conversion), else None."""
-    if len(fields) < _POINT_FIELDS or not fields[6].isdigit() or len(fields) != _POINT_FIELDS + 4 * int(fields[6]):
-        return None
-    integers = fields[3:6] + fields[7::4] + fields[8::4]
-    if not all(t.isdigit() for t in integers):
-        return None
+_CHUNK = 20_000  # point lines converted at once (numpy's bulk conversion is ~50x a per-field parse)
+
+
+def _point_chunk(path: Path, chunk: list[tuple[int, list[str]]], num_cameras: int):
+    """(xyz [C x 3], rgb [C x 3], measurement counts [C], measurements [M x 4]: image,
+    feature, x, y) of C point lines, converted in bulk; when anything is off, the lines are
+    re-read one by one so the error names the first bad line and field."""
+    lengths = np.array([len(f) for _, f in chunk])
     try:
-        values = np.array(fields, dtype=np.float64)
+        values = np.array([t for _, f in chunk for t in f], dtype=np.float64)
     except ValueError:
-        return None
-    if not np.all(np.isfinite(values)) or np.any(values[3:6] > 255) or np.any(values[7::4] >= num_cameras):
-        return None
-    return values
+        values = None
+    if values is not None and lengths.min() >= _POINT_FIELDS:
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        head = values[starts[:, None] + np.arange(_POINT_FIELDS)]
+        n = head[:, 6]
+        keep = np.ones(len(values), dtype=bool)
+        keep[(starts[:, None] + np.arange(_POINT_FIELDS)).ravel()] = False
+        body = values[keep].reshape(-1, 4) if lengths.sum() == len(values) and keep.sum() % 4 == 0 else None
+        if (body is not None and np.all(lengths == _POINT_FIELDS + 4 * n) and np.all(np.isfinite(values))
+                and _integers(head[:, 3:7], 0, None) and np.all(head[:, 3:6] <= 255)
+                and _integers(body[:, :2], 0, None) and np.all(body[:, 0] < num_cameras)):
+            return head[:, :3], head[:, 3:6].astype(np.uint8), n.astype(np.int64), body
+    rows = [_checked_point(path, line, fields, num_cameras) for line, fields in chunk]  # raises at the bad line
+    return (np.array([r[:3] for r in rows]), np.array([r[3:6] for r in rows], dtype=np.uint8),
+            np.array([int(r[6]) for r in rows], dtype=np.int64),
+            np.concatenate([r[_POINT_FIELDS:] for r in rows]).reshape(-1, 4))
+
+
+def _integers(a: np.ndarray, low: int, high: int | None) -> bool:
+    return bool(np.all(a == np.floor(a)) and np.all(a >= low) and (high is None or np.all(a < high)))
 
 
 def _checked_point(path: Path, line: int, fields: list[str], num_cameras: int) -> np.ndarray:
@@ -260,6 +278,22 @@ def write_nvm(model: NVMModel, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(out), encoding="utf-8")
     return path
+
+
+def subset_nvm(model: NVMModel, keep: list[int], min_track_length: int = 2) -> NVMModel:
+    """The NVM model restricted to cameras `keep` (indices): other cameras' measurements are
+    dropped, then points with fewer than `min_track_length` measurements (a map must not
+    contain what only the queries saw)."""
+    new_index = np.full(len(model.cameras), -1, dtype=np.int64)
+    new_index[keep] = np.arange(len(keep))
+    m = new_index[model.image] >= 0
+    counts = np.bincount(model.point[m], minlength=model.num_points)
+    good = counts >= min_track_length
+    m &= good[model.point]
+    new_point = np.cumsum(good) - 1
+    return NVMModel(cameras=tuple(model.cameras[k] for k in keep), xyz=model.xyz[good], rgb=model.rgb[good],
+                    point=new_point[model.point[m]], image=new_index[model.image[m]], feature=model.feature[m],
+                    xy=model.xy[m], fixed_k=model.fixed_k)
 
 
 def colmap_camera(cam: NVMCamera, width: int, height: int) -> pycolmap.Camera:

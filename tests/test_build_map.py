@@ -1,8 +1,8 @@
-"""The distributed map build (Ray Data actors -> Parquet partials -> range reduce -> Zarr store).
+"""The distributed map build (Ray Data actors -> Arrow partials -> range reduce -> Zarr store).
 
 Real parts throughout: a real triangulated map of fountain-P11's database images (pycolmap SIFT,
 known poses), real VLAD global descriptors fitted in the driver, a real local Ray cluster (the
-session's `ray_session`), real Parquet spill files and the real codebook store. The ground truth
+session's `ray_session`), real Arrow spill files and the real codebook store. The ground truth
 is the in-memory reference builder (pipeline/codebook.py) and, on the synthetic path, numpy.
 """
 from __future__ import annotations

@@ -313,5 +313,8 @@ def test_unknown_names():
         get_global_extractor(GlobalConfig(name="gem", backbone="resnet50"))
     with pytest.raises(UnknownNameError, match="layer"):
         get_global_extractor(GlobalConfig(name="gem", layer="block9"))
+    gem = get_global_extractor(GlobalConfig(name="gem"))
     with pytest.raises(ShapeError, match="uint8"):
-        get_global_extractor(GlobalConfig(name="gem")).extract(np.zeros((32, 32, 3), np.float32))
+        gem.extract(np.zeros((32, 32, 3), np.float32))
+    with pytest.raises(ShapeError, match="smaller than 32"):
+        gem.extract(np.zeros((20, 40, 3), np.uint8))

@@ -191,7 +191,7 @@ def test_image_over_http_equals_in_process_extraction(fountain, client, service,
     local_ex = get_extractor(config_from_dict(FeatureConfig, codebook.meta["local_features"]["config"]))
     global_ex = get_global_extractor(config_from_dict(GlobalConfig, codebook.meta["global_descriptor"]["config"]),
                                      state=codebook.global_state)
-    path = strecha_root.parent / q.name
+    path = strecha_root / q.name
     expected = Localizer(codebook, local_ex, global_ex, LocalizerConfig("light")).localize(read_image(path), q.camera, q.name)
     remote = client.localize_image(path, q.camera, name=q.name)  # multipart: image part + camera field
     assert_same_pose(remote, expected)
@@ -210,7 +210,7 @@ def test_bad_inputs_get_4xx_with_a_message_and_the_replica_stays_healthy(fountai
     http = service["http"]
     q = fountain["queries"][0]
     local, g = fountain["local"][q.name], fountain["global"][q.name]
-    jpeg = (strecha_root.parent / IMAGE_QUERY).read_bytes()
+    jpeg = (strecha_root / IMAGE_QUERY).read_bytes()
     cam = "PINHOLE 3072 2048 2759.48 2764.16 1520.69 1006.81"
 
     def feats(keypoints=local.keypoints, descriptors=local.descriptors, global_desc=g):
@@ -274,7 +274,7 @@ def test_localize_images_cli_against_the_service(fountain, service, strecha_root
     q = next(q for q in fountain["queries"] if q.name == IMAGE_QUERY)
     queries = write_query_list([q], tmp_path / "queries.txt")
     out = tmp_path / "results.txt"
-    assert main(["localize-images", service["url"], str(strecha_root.parent), "--queries", str(queries),
+    assert main(["localize-images", service["url"], str(strecha_root), "--queries", str(queries),
                  "--out", str(out)]) == 0
     dt, dr = pose_error(read_poses(out)[q.name], fountain["truth"][q.name])
     assert dt < 0.25 and dr < 2.0

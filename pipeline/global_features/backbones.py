@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 
-from ..errors import UnknownNameError
+from ..errors import ShapeError, UnknownNameError
 from ..features.registry import feature_spec
 from ..features.resize import resize_max_side
 from ..features.weights import load_checkpoint, load_into, resolve_weights
@@ -66,6 +66,8 @@ class DenseBackbone:
         import torch
 
         self.check_layer(layer)
+        if min(x.shape[-2:]) < 32:
+            raise ShapeError(f"{self.name} backbone: network input {list(x.shape[-2:])} is smaller than 32 px")
         with torch.inference_mode():
             return self._aliked(x, layer) if self.family == "aliked" else self._xfeat(x, layer)
 

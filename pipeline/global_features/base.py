@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -38,7 +38,8 @@ class GlobalConfig:
     hub: `hub_repo` (a GitHub `owner/name` or a local directory), `hub_entry`, `hub_source`
         ("github" or "local"), `hub_kwargs` as (key, value) pairs, `mean`/`std` input
         normalisation.
-    netvlad (checkpoint): `weights` is a state-dict file of the model in `checkpoint.py`.
+    netvlad (checkpoint): `weights` is a state-dict file of the model in `checkpoint.py`;
+        for gem it replaces the backbone's shipped weights file.
     Input size: `resize` as a fixed (height, width), else `resize_max` as the longest side,
         rounded down to a multiple of `resize_multiple` (14 for DINOv2 backbones).
     """

@@ -35,7 +35,7 @@ from ...pipeline.errors import FormatError, FuseLocError
 from ...pipeline.evaluation import pose_error
 from ...pipeline.geometry import rigid
 from ..colmap import read_model
-from ..nvm import NVMModel, colmap_camera, nvm_to_reconstruction, read_nvm
+from ..nvm import colmap_camera, nvm_to_reconstruction, read_nvm, subset_nvm
 from ..queries import QueryEntry
 from ..text import parse_floats, read_lines
 from .common import CheckReport, read_image_sizes, rescale_to_images, resolve_image_name, write_prepared
@@ -193,22 +193,6 @@ def _from_nvm(scene_dir: Path) -> tuple[pycolmap.Reconstruction, list[QueryEntry
         raise FuseLocError(f"{nvm_path}: none of the training images of {scene_dir / 'dataset_train.txt'} is in the NVM")
     rec = nvm_to_reconstruction(subset_nvm(nvm, keep), lambda n: sizes[names[n]], rename=names.__getitem__, source=nvm_path)
     return rec, queries, dict(sorted(test.items()))
-
-
-def subset_nvm(model: NVMModel, keep: list[int], min_track_length: int = 2) -> NVMModel:
-    """The NVM model restricted to cameras `keep` (indices): other cameras' measurements are
-    dropped, then points with fewer than `min_track_length` measurements (a map must not
-    contain what only the queries saw)."""
-    new_index = np.full(len(model.cameras), -1, dtype=np.int64)
-    new_index[keep] = np.arange(len(keep))
-    m = new_index[model.image] >= 0
-    counts = np.bincount(model.point[m], minlength=model.num_points)
-    good = counts >= min_track_length
-    m &= good[model.point]
-    new_point = np.cumsum(good) - 1
-    return NVMModel(cameras=tuple(model.cameras[k] for k in keep), xyz=model.xyz[good], rgb=model.rgb[good],
-                    point=new_point[model.point[m]], image=new_index[model.image[m]], feature=model.feature[m],
-                    xy=model.xy[m], fixed_k=model.fixed_k)
 
 
 def prepare_cambridge(root: str | Path, out_dir: str | Path, scenes=None, hloc_dir: str | Path | None = None) -> list[Path]:
