@@ -22,6 +22,8 @@ def _config(args):
     base = batch_preset(args.variant)
     localizer = replace(base.localizer, ratio=args.ratio, pose=pose_config(base.localizer.pose, args.pose_threshold))
     changes = {k: getattr(args, k) for k in ("batch_size", "extract_actors", "match_actors") if getattr(args, k) is not None}
+    if args.actor_cpus is not None:
+        changes.update(extract_cpus=args.actor_cpus, match_cpus=args.actor_cpus)
     return replace(base, localizer=localizer, version=args.version, features=args.features,
                    global_descriptors=args.global_descriptors, label=args.label, plots=args.plots, **changes)
 
@@ -53,6 +55,7 @@ def register(subparsers) -> None:
     lo.add_argument("--batch-size", type=int, default=None, help="queries per actor call and records part (default: 8)")
     lo.add_argument("--extract-actors", type=int, default=None, help="feature actors (default: 1)")
     lo.add_argument("--match-actors", type=int, default=None, help="matching + pose actors (default: 1)")
+    lo.add_argument("--actor-cpus", type=float, default=None, help="CPUs reserved per actor (default: 1)")
     lo.add_argument("--label", default=None, help="output name (default: the variant, e.g. heavy-ratio0.9)")
     lo.add_argument("--no-resume", action="store_true", help="discard existing records and localize every query")
     lo.add_argument("--plots", action="store_true", help="draw the error CDF and query map")

@@ -91,20 +91,30 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
     totals = {"shards": 0, "skipped_shards": 0, "images": 0, "observations": 0}
     if not todo:
         return {**totals, "seconds": 0.0}
-    ray.data.DataContext.get_current().enable_progress_bars = False  # ours below is per shard
-    ds = ray.data.from_items([{"shard": int(s)} for s in todo], override_num_blocks=len(todo))
-    ds = ds.map_batches(fn, batch_size=1, **map_kwargs)
-    t0 = time.perf_counter()
-    with tqdm(total=len(todo), desc=desc, unit="shard", disable=not progress) as bar:
-        for row in ds.iter_rows():
-            totals["shards"] += 1
-            totals["skipped_shards"] += int(row["skipped"])
-            totals["images"] += int(row.get("images", 0))
-            totals["observations"] += int(row["observations"])
-            for key, value in row.items():
-                if key.startswith("seconds_"):
-                    totals[key] = totals.get(key, 0.0) + float(value)
-            bar.update(1)
+    context = ray.data.DataContext.get_current()
+    ray_bars, context.enable_progress_bars = context.enable_progress_bars, False  # ours below is per shard
+    try:
+        ds = ray.data.from_items([{"shard": int(s)} for s in todo], override_num_blocks=len(todo))
+        ds = ds.map_batches(fn, batch_size=1, **map_kwargs)
+        t0 = time.perf_counter()
+        with tqdm(total=len(todo), desc=desc, unit="shard", disable=not progress) as bar:
+            for row in ds.iter_rows():
+                totals["shards"] += 1
+                totals["skipped_shards"] += int(row["skipped"])
+                totals["images"] += int(row.get("images", 0))
+                totals["observations"] += int(row["observations"])
+                for key, value in row.items():
+                    if key.startswith("seconds_"):
+                        totals[key] = totals.get(key, 0.0) + float(value)
+                bar.update(1)
+    except Exception as e:
+        cause = _fuseloc_cause(e)
+        if cause is e:
+            raise
+        logger.debug("map stage failed", exc_info=e)  # Ray's error carries the worker's traceback
+        raise cause from None
+    finally:
+        context.enable_progress_bars = ray_bars
     totals["seconds"] = seconds = time.perf_counter() - t0
     logger.info("%s: %d shards, %d images (%.2f images/s), %d observations (%.0f observations/s) in %.1f s",
                 desc, totals["shards"], totals["images"], totals["images"] / max(seconds, 1e-9),
@@ -113,6 +123,17 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
     if stages:
         logger.info("%s: worker seconds per stage %s", desc, stages)
     return totals
+
+
+def _fuseloc_cause(error: BaseException) -> BaseException:
+    """The FuseLocError a Ray (Data) exception wraps, if any (so the CLI reports it plainly)."""
+    seen, current = set(), error
+    while current is not None and id(current) not in seen:
+        seen.add(id(current))
+        if isinstance(current, FuseLocError):
+            return current
+        current = getattr(current, "cause", None) or current.__cause__ or current.__context__
+    return error
 
 
 def _observation_shards(batch: dict[str, np.ndarray], source: ObservationSource, spill_root: str,

@@ -475,12 +475,16 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
             fn_constructor_kwargs=dict(codebook_ref=[book_ref], localizer_config=config.localizer,
                                        parts_dir=str(parts.resolve()), num_threads=config.num_threads))
         t = time.perf_counter()
-        localized = 0
+        localized, first = 0, None
         with tqdm(total=len(todo), desc=f"batch localize ({label})", unit="query") as bar:
             for out in ds.iter_batches(batch_size=None, batch_format="pyarrow"):
                 localized += sum(out.column("localized").to_pylist())
                 bar.update(out.num_rows)
+                if first is None:  # start-up (actors, models, index) ends with the first batch
+                    first = (time.perf_counter() - t, out.num_rows)
         seconds = time.perf_counter() - t
+        steady = (len(todo) - first[1]) / (seconds - first[0]) if len(todo) > first[1] and seconds > first[0] else None
+        stats.update(first_batch_s=first[0], steady_queries_per_s=steady)
         del book_ref
         logger.info("batch %s: %d/%d localized in %.1f s (%.2f queries/s, actors included)", label, localized,
                     len(todo), seconds, len(todo) / max(seconds, 1e-9))

@@ -224,3 +224,23 @@ def test_cli_map_build(ray_session, fountain, tmp_path, capsys):
     # a store URL without a spill folder is a clear error
     assert main(["map", "build", str(fountain["model"]), "--images", str(fountain["images"]),
                  "--store", "memory://x", "--feature", "sift"]) == 2
+
+
+def test_features_that_do_not_match_the_model_fail_the_build(ray_session, fountain, tmp_path):
+    """An actor's error reaches the caller as the specific FuseLocError (not a Ray wrapper), and
+    nothing is published."""
+    from fuseloc.pipeline.codebook import CodebookError
+    from fuseloc.pipeline.features.base import LocalFeatures
+
+    source = FeatureStore(fountain["features"])
+    moved = FeatureStore(tmp_path / "features")
+    names = sorted(im.name for im in fountain["rec"].images.values())
+    for name in names:
+        f = source.get(name)
+        if name == names[-1]:  # keypoints one pixel off: not the ones the model's tracks index
+            f = LocalFeatures(f.keypoints + 1.0, f.descriptors, f.scores, f.image_size, f.meta)
+        moved.put(name, f)
+    with pytest.raises(CodebookError, match="features and model do not match"):
+        build_map(fountain["model"], fountain["images"], tmp_path / "store", _config(0.5), moved.root,
+                  progress=False)
+    assert CodebookStore(tmp_path / "store").versions() == []

@@ -38,6 +38,7 @@ from .render import (
     Condition,
     Intrinsics,
     SceneAssets,
+    _visible_quads,
     render_view,
 )
 from .textures import MipTexture
@@ -96,6 +97,17 @@ def _render_task(args) -> str:
     return pose.name
 
 
+def _needed_textures(layout: CityLayout, intr: Intrinsics, poses, far: float) -> list[int]:
+    """Textures of the quads some pose can see (facing it, in its view, within far); roofs and
+    hidden walls are skipped. A texture missed here would still be built on demand."""
+    assets = SceneAssets(layout)
+    needed = set()
+    for pose in poses:
+        for q, *_ in _visible_quads(assets, intr, pose.R, pose.t, pose.center, far):
+            needed.add(int(layout.texture[q]))
+    return sorted(needed)
+
+
 def _map(ex, fn, items, desc: str) -> list:
     from tqdm import tqdm
 
@@ -142,8 +154,11 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
             _WORKER_ASSETS.clear()
             _WORKER_ASSETS[key] = SceneAssets(layout)
         else:  # workers build the textures once, in parallel; every worker then loads them
-            n_tex = len(layout.designs) + len(layout.material_seeds)
-            textures = _map(ex, _build_texture, [(layout, i) for i in range(n_tex)], "textures")
+            needed = _needed_textures(layout, intr, db + queries, p.far)
+            built = _map(ex, _build_texture, [(layout, i) for i in needed], "textures")
+            textures = [None] * (len(layout.designs) + len(layout.material_seeds))
+            for i, tex in zip(needed, built):
+                textures[i] = tex
             key = str(tmp / "textures.pkl")
             with open(key, "wb") as f:
                 pickle.dump(textures, f, protocol=pickle.HIGHEST_PROTOCOL)

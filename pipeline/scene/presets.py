@@ -48,7 +48,7 @@ PRESETS: dict[str, ScenePreset] = {
     for p in [
         ScenePreset(
             name="tiny", width=320, height=240, fov_deg=65.0, blocks=(2, 2), num_designs=5, num_landmarks=2, side_designs_per_height=1,
-            texels_per_m=32.0, db_streets="middle", db_step=8.0, db_yaws=(45.0, -45.0),
+            texels_per_m=24.0, db_streets="middle", db_step=8.0, db_yaws=(45.0, -45.0),
             num_query_poses=4, conditions=("day", "night"), far=250.0,
         ),
         ScenePreset(

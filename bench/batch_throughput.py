@@ -1,0 +1,148 @@
+"""Throughput of the batch localization job (jobs.evaluate_job) from precomputed descriptors,
+for comparison with the service's load test (bench/load_test.py; the issue's bar: batch
+throughput >= 80% of the service's best localizations/s).
+
+    .venv/bin/python bench/batch_throughput.py                        # scene picked as below
+    .venv/bin/python bench/batch_throughput.py --batch-sizes 8 32 --match-actors 1 2 --repeat 50
+    .venv/bin/python bench/batch_throughput.py --service-rate 21.3     # prints the ratio to the bar
+
+The map and query features are the load test's own (same scene pick: the rendered `small`
+city under outputs/city-small when complete, else `tiny`, else Strecha fountain-P11; SIFT
+1024 at 640 px, VLAD-16, lambda 0.5, built once into outputs/serve-bench/<scene>/ by the load
+test's `build_inputs`), so both benches localize the same queries against the same codebook
+with the same pose preset. The query list is repeated `--repeat` times under new names
+(`rep003/<name>`, the feature files linked, not copied) so that the job runs long enough to
+reach a steady state; the job reads the features from the store (no extraction).
+
+Per cell it prints the wall time of the whole job (Ray Data start-up, actors, models, index
+included), the time to the first localized batch, and the steady-state rate after it
+(`steady q/s`, the number to hold against the service, whose load test also warms up first).
+The single-process rate (`Localizer.localize_features` in a loop, matching + pose only) is the
+reference a perfectly overlapped pipeline on one matching actor would reach.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BAR_FRACTION = 0.8
+
+
+def replicated_inputs(codebook_path: Path, manifest: Path, out: Path, repeat: int):
+    """Manifest (no ground truth), feature store and global descriptors holding the scene's
+    queries `repeat` times; feature files are symlinks into the load test's store."""
+    from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors, write_global_descriptors
+    from fuseloc.storage.feature_store import FeatureStore
+    from fuseloc.storage.manifest import DatasetManifest, load_manifest, save_manifest
+    from fuseloc.storage.queries import QueryEntry, read_query_list, write_query_list
+
+    meta = load_codebook(codebook_path).meta
+    work = codebook_path.parent
+    store = FeatureStore(work / "features" / meta["local_features"]["tag"])
+    qglobal = read_global_descriptors(work / f"global-{meta['global_descriptor']['tag']}-queries.npz")
+    m = load_manifest(manifest).resolve()
+    queries = read_query_list(m.queries)
+    rep_store = FeatureStore(out / "features")
+    entries, names, descs = [], [], []
+    table = qglobal.as_dict()
+    for k in range(repeat):
+        for q in queries:
+            name = f"rep{k:03d}/{q.name}"
+            link = rep_store.path(name)
+            if not link.exists():
+                link.parent.mkdir(parents=True, exist_ok=True)
+                os.symlink(store.path(q.name).resolve(), link)
+            entries.append(QueryEntry(name, q.camera))
+            names.append(name)
+            descs.append(table[q.name])
+    import numpy as np
+
+    globals_path = write_global_descriptors(out / "global-queries.npz", names, np.stack(descs))
+    rep = DatasetManifest(name=f"{m.name}-x{repeat}", images=m.images, model=m.model,
+                          queries=write_query_list(entries, out / "queries.txt"))
+    return save_manifest(rep, out), rep_store.root, globals_path, queries, store, table
+
+
+def single_process_rate(codebook_path: Path, queries, store, table, localizer_config, repeat: int = 3) -> float:
+    """Queries/s of the plain in-process Localizer (matching + pose; index built beforehand)."""
+    from fuseloc.pipeline.localize import Localizer
+    from fuseloc.storage.codebook_file import load_codebook
+
+    localizer = Localizer(load_codebook(codebook_path), config=localizer_config)
+    feats = [(store.get(q.name), table[q.name], q.camera, q.name) for q in queries]
+    t = time.perf_counter()
+    for _ in range(repeat):
+        for f in feats:
+            localizer.localize_features(*f)
+    return repeat * len(feats) / (time.perf_counter() - t)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32])
+    p.add_argument("--match-actors", type=int, nargs="+", default=[1])
+    p.add_argument("--repeat", type=int, default=25, help="copies of the query list (default: 25)")
+    p.add_argument("--variant", default="light", choices=["light", "heavy"])
+    p.add_argument("--pose", default="default", help="pose preset, as the load test's --pose (default: default)")
+    p.add_argument("--service-rate", type=float, default=None, help="the service's best loc/s from bench/load_test.py")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.path.insert(0, str(ROOT / "bench"))
+    from load_test import build_inputs, pick_scene
+
+    from fuseloc.jobs.evaluate_job import BatchConfig, evaluate_queries
+    from fuseloc.jobs.ray_runtime import init_ray
+    from fuseloc.pipeline.localize import LocalizerConfig
+    from fuseloc.pipeline.pose import POSE_PRESETS
+
+    scene, source = pick_scene()
+    work = ROOT / "outputs" / "serve-bench" / scene
+    codebook, _ = build_inputs(scene, source, work)
+    scene_manifest = work / "data" / "dataset.json" if scene.startswith("strecha") else source  # as build_inputs
+    out = ROOT / "outputs" / "batch-bench" / scene
+    manifest, features, globals_path, queries, store, table = replicated_inputs(codebook, scene_manifest, out,
+                                                                                args.repeat)
+    localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[args.pose])
+    single = single_process_rate(codebook, queries, store, table, localizer)
+
+    init_ray(num_cpus=2, temp_dir=tempfile.mkdtemp(prefix="ray-batch-"))
+    rows = []
+    for match_actors in args.match_actors:
+        for batch_size in args.batch_sizes:
+            # 2 cores: one feature-reading actor and the matching actors share them
+            cpus = 2.0 / (1 + match_actors)
+            config = BatchConfig(localizer=localizer, features=features, global_descriptors=globals_path,
+                                 batch_size=batch_size, match_actors=match_actors, extract_cpus=cpus,
+                                 match_cpus=cpus, label=f"b{batch_size}-m{match_actors}")
+            run = out / "runs" / config.label
+            stats_path = evaluate_queries(manifest, codebook, config, run, resume=False)
+            s = json.loads(stats_path.read_text())
+            rows.append({"batch": batch_size, "match_actors": match_actors, **{k: s[k] for k in (
+                "computed", "localized", "seconds", "queries_per_s", "first_batch_s", "steady_queries_per_s")}})
+            print(f"  batch {batch_size} match actors {match_actors}: {s['queries_per_s']:.1f} q/s overall, "
+                  f"{s['steady_queries_per_s'] or float('nan'):.1f} q/s steady", flush=True)
+
+    print(f"\nscene {scene}: {len(queries)} queries x {args.repeat}, codebook {codebook.name}, "
+          f"variant {args.variant}, pose {args.pose}; single process (matching + pose): {single:.1f} q/s")
+    print(f"{'batch':>5} {'m.act':>5} {'queries':>7} {'localized':>9} {'wall s':>7} {'q/s':>6} {'first s':>7} {'steady q/s':>10}")
+    for r in rows:
+        print(f"{r['batch']:>5} {r['match_actors']:>5} {r['computed']:>7} {r['localized']:>9} {r['seconds']:>7.1f} "
+              f"{r['queries_per_s']:>6.1f} {r['first_batch_s']:>7.1f} {r['steady_queries_per_s'] or float('nan'):>10.1f}")
+    best = max((r["steady_queries_per_s"] or 0.0) for r in rows)
+    if args.service_rate:
+        ok = best >= BAR_FRACTION * args.service_rate
+        print(f"bar (steady batch >= {BAR_FRACTION:.0%} of the service's {args.service_rate:g}/s = "
+              f"{BAR_FRACTION * args.service_rate:.1f}/s): {'met' if ok else 'NOT met'} ({best:.1f}/s)")
+        return 0 if ok else 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
