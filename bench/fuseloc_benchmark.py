@@ -7,7 +7,8 @@
 Datasets: `strecha` (the three Strecha scenes merged into one map, i % 3 == 1 queries),
 `strecha-hard` (same queries, only i % 3 == 0 in the database: DESIGN.md's harder split),
 `city-small` (the embedded city, `fuseloc scene make --preset small --seed 0 outputs/city-small`,
-rendered here when missing; 8 query conditions). Per dataset the map (triangulated from the
+rendered here when missing; the queries of 4 of its 8 conditions, `CITY_CONDITIONS`, and a
+smaller fusion sweep, `CITY_FUSIONS`, to fit a shared 2-core machine). Per dataset the map (triangulated from the
 known poses), local features and global descriptors are computed once, in `OUT/<dataset>/`;
 each fusion configuration then costs one codebook build and one localization per variant.
 Every stage reuses what is on disk (results too), so a second invocation only re-reads them:
@@ -67,8 +68,10 @@ FUSIONS: list[tuple[str, FusionConfig]] = [
     *[(f"unit+norm l{l:g}", FusionConfig(lambda_=l, global_scale="unit", normalize="after")) for l in (0.5, 0.7)],
     ("norm l0.5", FusionConfig(lambda_=0.5, normalize="after")),
 ]
-#: the city's sweep is a subset (192 queries per localization on a shared 2-core machine)
-CITY_FUSIONS = ("vanilla", "paper l0.5", "unit l0.5", "unit l0.7", "unit+norm l0.5", "norm l0.5")
+#: the city's sweep is a subset, on 4 of its 8 query conditions (96 of 192 query images): a
+#: shared 2-core machine spends ~4 s per image on SIFT alone at this load
+CITY_FUSIONS = ("vanilla", "paper l0.5", "unit l0.5", "unit l0.7", "norm l0.5")
+CITY_CONDITIONS = ("day", "underexposed", "blur", "night")
 
 
 @dataclass
@@ -107,6 +110,23 @@ def _strecha(out: Path, hard: bool) -> Path:
     return save_manifest(replace(m.resolve(), model=(folder / "model-hard").resolve(), name=m.name + "-hard"), manifest)
 
 
+def _city_subset(manifest: Path, folder: Path, conditions) -> Path:
+    """The rendered city with the queries of `conditions` only (same images, map and poses)."""
+    from fuseloc.storage.manifest import load_manifest, save_manifest
+    from fuseloc.storage.poses import read_poses, write_poses
+    from fuseloc.storage.queries import read_query_list, write_query_list
+
+    if (folder / "dataset.json").is_file():
+        return folder / "dataset.json"
+    m = load_manifest(manifest).check().resolve()
+    queries = [q for q in read_query_list(m.queries) if condition_of(q.name) in conditions]
+    gt = read_poses(m.ground_truth)
+    subset = replace(m, name=m.name + "-" + "+".join(conditions),
+                     queries=write_query_list(queries, folder / "queries.txt").resolve(),
+                     ground_truth=write_poses({q.name: gt[q.name] for q in queries}, folder / "queries_gt.txt").resolve())
+    return save_manifest(subset, folder / "dataset.json")
+
+
 def dataset_manifest(name: str, out: Path) -> Path:
     if name in ("strecha", "strecha-hard"):
         return _strecha(out, hard=name == "strecha-hard")
@@ -116,7 +136,7 @@ def dataset_manifest(name: str, out: Path) -> Path:
             from fuseloc.pipeline.scene import make_scene
 
             make_scene(scene, preset="small", seed=0)
-        return scene / "dataset.json"
+        return _city_subset(scene / "dataset.json", out / "data", CITY_CONDITIONS)
     raise SystemExit(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
 
 
@@ -229,11 +249,18 @@ def _mb(n: int) -> str:
     return f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
 
 
+def _inliers(e: Evaluation) -> str:
+    """Mean PnP inliers per query and their share of all 2D-3D matches: how clean the matches
+    are, which still differs between methods where recall saturates."""
+    s = e.record_stats
+    return f"{s['num_inliers']['mean']:.0f} ({100 * s['num_inliers']['total'] / max(s['num_matches']['total'], 1):.0f}%)"
+
+
 def format_rows(rows: list[Row]) -> str:
-    """Markdown table: method, localized, recall x3, median (all), median (localized), q/s, memory."""
+    """Markdown table: method, localized, recall x3, medians, PnP inliers, q/s, memory."""
     th = rows[0].evaluation.thresholds
     head = ["method", "localized", *[threshold_label(t, r) for t, r in th], "median (all)", "median (localized)",
-            "queries/s", "memory"]
+            "PnP inliers", "queries/s", "memory"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in rows:
         e = row.evaluation
@@ -241,7 +268,7 @@ def format_rows(rows: list[Row]) -> str:
             row.method, f"{e.num_localized}/{e.num_queries}", *[f"{p:.1f}" for p in e.recall_percent],
             _cm_deg(e.median_translation_error_m, e.median_rotation_error_deg),
             _cm_deg(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
-            f"{row.qps:.1f}", _mb(row.memory_bytes)]) + " |")
+            _inliers(e), f"{row.qps:.1f}", _mb(row.memory_bytes)]) + " |")
     return "\n".join(lines)
 
 
@@ -279,14 +306,34 @@ def main(argv=None) -> int:
     if args.docs is not None:
         args.docs.parent.mkdir(parents=True, exist_ok=True)
         command = "bench/fuseloc_benchmark.py --datasets " + " ".join(args.datasets) + f" --out {args.out}"
-        args.docs.write_text(DOC_HEAD.format(command=command) + "\n".join(sections), encoding="utf-8")
+        # hand-written findings below the marker survive a regeneration of the tables
+        old = args.docs.read_text(encoding="utf-8") if args.docs.is_file() else ""
+        notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
+        args.docs.write_text(DOC_HEAD.format(command=command) + "\n".join(sections) + "\n" + notes, encoding="utf-8")
         print(f"wrote {args.docs}")
     return 0
 
 
+NOTES_MARKER = "<!-- findings: hand-written, kept when the tables are regenerated -->"
 DOC_HEAD = """# Benchmark: FUSELOC vs local-only vs hierarchical localization
 
-Produced by `.venv/bin/python {command}` (see the script's docstring for what is measured).
+Produced by `.venv/bin/python {command}` (see the script's docstring for what is measured),
+on the shared 2-core CPU machine (no GPU was lent to this task).
+
+Setup, the same for every method: SIFT (pycolmap, RootSIFT), 1024 keypoints, longest side 1024 px;
+map triangulated from the known database poses (`fuseloc map triangulate` logic, mutual-NN + ratio
+0.8, matches verified against the known epipolar geometry, two-view tracks kept); global
+descriptor VLAD-64 over the same SIFT descriptors (8192-D, vocabulary fitted on the database);
+truncation `random-0` (8192 -> 128); exact (flat) FAISS search, k = 1, no ratio test (the
+paper's matching); PoseLib RANSAC-PnP, 8 px, at most 10k iterations, refinement on. Method
+names: `paper lX` is the paper's formula with lambda = X; `unit` rescales the truncated global to
+unit norm before mixing; `norm` L2-normalises the fused descriptors (`normalize="after"`).
+Columns: recall (%) at the benchmark thresholds; median errors over all queries (failures are
+infinite) and over localized ones; queries/s of matching + pose only (feature extraction
+excluded; the machine was shared by 7 people, load 10-20, so rates are indicative and noisy);
+memory that localization holds: codebook = fp16 descriptors + fp64 xyz (heavy: + fp32 database
+global descriptors); hloc = database keypoints (fp32) + local descriptors (fp16, as hloc stores
+them) + fp32 global descriptors.
 
 """
 

@@ -13,8 +13,24 @@ Bounded: every (replicas, clients) cell stops after `--seconds` or `--requests`,
 comes first, and the whole run after the grid; Serve binds 127.0.0.1 only. The issue's bar:
 >= 15 localizations/s with p99 < 300 ms at 4 concurrent clients on this machine (2 cores).
 
-Measured (2 shared cores, Strecha fountain-P11 map, 594 points, 1024 SIFT keypoints per
-query): see the table printed by the run; the report of the run that added this script quotes it.
+Measured 2026-12-14 on the shared 2-core machine while ~7 people worked on it (load average
+11-19, so every stage ran ~5-7x slower than idle), Strecha fountain-P11 map (594 points, 4
+queries, 1024 SIFT keypoints each, pose preset default), 6 s or 300 requests per cell:
+
+    .venv/bin/python bench/load_test.py --scene strecha-fountain --replicas 1 2 --clients 1 4 8 --seconds 6
+
+    replicas clients requests errors   loc/s  p50 ms  p95 ms  p99 ms batch
+           1       1       75      0    12.5    71.2   123.1   167.2  1.00
+           1       4       82      0    13.2   287.6   392.7   642.9  2.71
+           1       8       90      0    14.2   426.3  1233.3  1244.6  5.20
+           2       1       66      0    10.8    89.6   129.5   150.5  1.00
+           2       4       90      0    14.4   238.2   447.7   603.1  1.40
+           2       8       88      0    13.6   371.0  1091.8  1602.4  2.39
+
+The bar was not met under that load: the CPU was the limit (server-side FAISS search of 1024 x
+594 took 17-50 ms and PoseLib 12-34 ms per query, against ~2 ms and ~5 ms idle). Rerun it on
+a quiet machine before quoting it against the bar. city-tiny (SIFT at 320 x 240) is harder:
+its queries keep 5-25% inliers, so RANSAC runs 10^4-10^5 iterations (`--pose fast` caps them).
 """
 from __future__ import annotations
 
@@ -45,9 +61,11 @@ def pick_scene(name: str | None = None) -> tuple[str, Path]:
     if name == "strecha-fountain":
         return name, SHARED / "data" / "strecha" / "fountain-P11"
     for candidate in ((name,) if name else SCENES[:2]):
-        manifest = ROOT / "outputs" / name / "dataset.json"
-        if manifest.is_file() and (ROOT / "outputs" / name / "queries.txt").is_file():
-            return name, manifest
+        manifest = ROOT / "outputs" / candidate / "dataset.json"
+        if manifest.is_file() and (ROOT / "outputs" / candidate / "queries.txt").is_file():
+            return candidate, manifest
+    if name:
+        raise SystemExit(f"scene {name}: no rendered dataset under outputs/{name} (render it with `fuseloc scene`)")
     return "strecha-fountain", SHARED / "data" / "strecha" / "fountain-P11"
 
 
@@ -153,8 +171,6 @@ def main(argv=None) -> int:
     from fuseloc.serving.config import ServeConfig
 
     scene, source = pick_scene(args.scene)
-    if not source.exists():
-        raise SystemExit(f"scene {scene}: {source} is missing (render it with `fuseloc scene`)")
     out = ROOT / "outputs" / "serve-bench" / scene
     codebook, bodies = build_inputs(scene, source, out)
     if args.codebook:

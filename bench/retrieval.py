@@ -54,29 +54,29 @@ def strecha_set(root: Path, image_max: int):
     return images, names, np.array(scene), np.array(centres), np.array(axes), np.array(query)
 
 
-def dataset_set(dataset: Path, condition: str | None, image_max: int):
-    """A FuseLoc dataset folder -> the same tuple as `strecha_set`, queries of one condition
-    (the part of the name after `query/`, e.g. `query/night/q0001.png`), or all."""
+def dataset_set(dataset: Path, image_max: int):
+    """A FuseLoc dataset folder -> the same tuple as `strecha_set` plus each image's query
+    condition (the folder after `query/`, e.g. `query/night/q0001.png`; None for the database)."""
     from fuseloc.pipeline.geometry import camera_center
     from fuseloc.storage.colmap import read_model
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
 
     m = load_manifest(dataset / "dataset.json").resolve()
-    poses = [(img.name, img.cam_from_world(), False) for img in read_model(m.model).images.values()]
-    poses.sort()
+    poses = sorted((img.name, img.cam_from_world(), None) for img in read_model(m.model).images.values())
     gt = read_poses(m.ground_truth)
-    poses += [(n, p, True) for n, p in sorted(gt.items()) if condition is None or Path(n).parts[1] == condition]
-    images, names, centres, axes, query = [], [], [], [], []
-    for name, pose, is_query in poses:
+    poses += [(n, p, Path(n).parts[1] if len(Path(n).parts) > 2 else "query") for n, p in sorted(gt.items())]
+    images, names, centres, axes, conditions = [], [], [], [], []
+    for name, pose, condition in poses:
         im = Image.open(m.images / name).convert("RGB")
         im.thumbnail((image_max, image_max), Image.Resampling.BILINEAR)
         images.append(np.asarray(im))
         names.append(name)
         centres.append(camera_center(pose))
         axes.append(pose.rotation.matrix()[2])  # camera z axis in the world frame
-        query.append(is_query)
-    return images, names, np.zeros(len(images), int), np.array(centres), np.array(axes), np.array(query)
+        conditions.append(condition)
+    query = np.array([c is not None for c in conditions])
+    return images, names, np.zeros(len(images), int), np.array(centres), np.array(axes), query, conditions
 
 
 def parse_preset(spec: str, resize_max: int | None):
@@ -95,27 +95,27 @@ def parse_preset(spec: str, resize_max: int | None):
     return global_config(name, **overrides)
 
 
-def evaluate(preset: str, images, db, qs, correct, resize_max: int | None, local_cache: dict):
-    cfg = parse_preset(preset, resize_max)
+def evaluate(preset: str, images, db, resize_max: int | None, local_cache: dict):
+    """Fit on the database, describe every image -> (descriptors [N x G], dim, load+fit s,
+    extract s/img). Local features for VLAD are cached across presets."""
     t0 = time.perf_counter()
+    cfg = parse_preset(preset, resize_max)
     ex = get_global_extractor(cfg)
     local, t_local = None, 0.0
     if cfg.name == "vlad":
         key = (cfg.local, cfg.local_max_keypoints, cfg.resize_max)
         if key not in local_cache:
-            local_cache[key] = ([ex.local_features(im) for im in images], (time.perf_counter() - t0) / len(images))
+            t1 = time.perf_counter()
+            local_cache[key] = ([ex.local_features(im) for im in images], (time.perf_counter() - t1) / len(images))
         local, t_local = local_cache[key]
-        t0 = time.perf_counter()
         ex.fit(local=[local[j] for j in db])
     else:
         ex.fit([images[j] for j in db])
-    t_fit = time.perf_counter() - t0
+    t_fit = time.perf_counter() - t0 - (t_local * len(images) if cfg.name == "vlad" else 0.0)
     t0 = time.perf_counter()
     descs = np.stack([ex.extract(im, None if local is None else local[i]) for i, im in enumerate(images)])
     t_ext = (time.perf_counter() - t0) / len(images) + t_local
-    idx, _ = nearest_database_images(descs[qs], descs[db], k=5)
-    ranked = np.asarray(db)[idx]
-    return recall_at_k(ranked, correct[0]), recall_at_k(ranked, correct[1]), ex.dim, t_fit, t_ext
+    return descs, ex.dim, max(t_fit, 0.0), t_ext
 
 
 def main(argv=None) -> int:
@@ -126,30 +126,41 @@ def main(argv=None) -> int:
     ap.add_argument("--resize-max", type=int, default=None, help="override the presets' network input size")
     ap.add_argument("--root", type=Path, default=STRECHA)
     ap.add_argument("--dataset", type=Path, default=None, help="a dataset folder (dataset.json) instead of Strecha")
-    ap.add_argument("--condition", nargs="+", default=[None], help="query conditions of --dataset (default: all)")
+    ap.add_argument("--condition", nargs="+", default=[None], help="query conditions of --dataset (default: each)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a shared CPU)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
 
-    for condition in args.condition if args.dataset else [None]:
-        if args.dataset:
-            images, names, scene, centres, axes, query = dataset_set(args.dataset, condition, args.image_max)
-            what = f"{args.dataset.name} ({condition or 'all'} queries)"
-        else:
-            images, names, scene, centres, axes, query = strecha_set(args.root, args.image_max)
-            what = "Strecha"
-        db = [i for i in range(len(images)) if not query[i]]
-        qs = [i for i in range(len(images)) if query[i]]
-        correct = (pose_neighbours(centres, axes, scene, qs, db, n=3), pose_neighbours(centres, axes, scene, qs, db, n=1))
-        print(f"{what}: {len(db)} database, {len(qs)} queries, image max side {args.image_max}, "
-              f"network resize_max {args.resize_max or 'preset'}, {args.threads} torch thread(s)")
-        print("| preset | dim | R@1 | R@5 | R@1 strict | R@5 strict | load+fit s | extract s/img (VLAD: + local features) |")
-        print("|---|---|---|---|---|---|---|---|")
-        cache: dict = {}
-        for p in args.presets:
-            r, rs, dim, tf, te = evaluate(p, images, db, qs, correct, args.resize_max, cache)
-            print(f"| {p} | {dim} | {r[1]:.3f} | {r[5]:.3f} | {rs[1]:.3f} | {rs[5]:.3f} | {tf:.1f} | {te:.2f} |", flush=True)
+    if args.dataset:
+        images, names, scene, centres, axes, query, conds = dataset_set(args.dataset, args.image_max)
+        what = args.dataset.name
+        groups = sorted({c for c in conds if c is not None}) if args.condition == [None] else args.condition
+        keep = [i for i, c in enumerate(conds) if c is None or c in groups]  # describe only what is scored
+        images, names, conds = [images[i] for i in keep], [names[i] for i in keep], [conds[i] for i in keep]
+        scene, centres, axes, query = scene[keep], centres[keep], axes[keep], query[keep]
+    else:
+        images, names, scene, centres, axes, query = strecha_set(args.root, args.image_max)
+        conds, what, groups = [("query" if q else None) for q in query], "Strecha", ["query"]
+    db = [i for i in range(len(images)) if not query[i]]
+    qsets = {g: [i for i in range(len(images)) if conds[i] == g] for g in groups}
+    correct = {g: (pose_neighbours(centres, axes, scene, q, db, n=3), pose_neighbours(centres, axes, scene, q, db, n=1))
+               for g, q in qsets.items()}
+    print(f"{what}: {len(db)} database images; queries: " + ", ".join(f"{g} {len(q)}" for g, q in qsets.items()) +
+          f"; image max side {args.image_max}, network resize_max {args.resize_max or 'preset'}, "
+          f"{args.threads} torch thread(s). Cells: R@1 / R@5 (strict: R@1 / R@5)")
+    print("| preset | dim | " + " | ".join(groups) + " | load+fit s | extract s/img (VLAD: + local features) |")
+    print("|---" * (len(groups) + 4) + "|")
+    cache: dict = {}
+    for p in args.presets:
+        descs, dim, tf, te = evaluate(p, images, db, args.resize_max, cache)
+        cells = []
+        for g, q in qsets.items():
+            idx, _ = nearest_database_images(descs[q], descs[db], k=5)
+            ranked = np.asarray(db)[idx]
+            r, rs = recall_at_k(ranked, correct[g][0]), recall_at_k(ranked, correct[g][1])
+            cells.append(f"{r[1]:.2f} / {r[5]:.2f} ({rs[1]:.2f} / {rs[5]:.2f})")
+        print(f"| {p} | {dim} | " + " | ".join(cells) + f" | {tf:.1f} | {te:.2f} |", flush=True)
     return 0
 
 

@@ -46,6 +46,7 @@ from ..pipeline.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, CodebookError
 from ..pipeline.errors import ConfigError, FuseLocError
 from .build.config import BuildConfig
 from .build.reduce import run_reduce
+from .build.rows import raise_row_error, shard_rows
 from .build.spill import SpillDir, spill_partials
 from .build.synthetic import ObservationSource
 
@@ -99,6 +100,7 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
         t0 = time.perf_counter()
         with tqdm(total=len(todo), desc=desc, unit="shard", disable=not progress) as bar:
             for row in ds.iter_rows():
+                raise_row_error(row)
                 totals["shards"] += 1
                 totals["skipped_shards"] += int(row["skipped"])
                 totals["images"] += int(row.get("images", 0))
@@ -107,12 +109,6 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
                     if key.startswith("seconds_"):
                         totals[key] = totals.get(key, 0.0) + float(value)
                 bar.update(1)
-    except Exception as e:
-        cause = _fuseloc_cause(e)
-        if cause is e:
-            raise
-        logger.debug("map stage failed", exc_info=e)  # Ray's error carries the worker's traceback
-        raise cause from None
     finally:
         context.enable_progress_bars = ray_bars
     totals["seconds"] = seconds = time.perf_counter() - t0
@@ -125,37 +121,26 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
     return totals
 
 
-def _fuseloc_cause(error: BaseException) -> BaseException:
-    """The FuseLocError a Ray (Data) exception wraps, if any (so the CLI reports it plainly)."""
-    seen, current = set(), error
-    while current is not None and id(current) not in seen:
-        seen.add(id(current))
-        if isinstance(current, FuseLocError):
-            return current
-        current = getattr(current, "cause", None) or current.__cause__ or current.__context__
-    return error
-
-
 def _observation_shards(batch: dict[str, np.ndarray], source: ObservationSource, spill_root: str,
                         chunk_points: int) -> dict[str, np.ndarray]:
     """Ray Data task body for observation sources: generate, pre-aggregate, spill, mark."""
     spill = SpillDir(spill_root)
-    rows = {"shard": [], "observations": [], "skipped": [], "seconds_generate": [], "seconds_spill": []}
-    for shard in map(int, batch["shard"]):
+
+    def encode(shard: int) -> dict:
         done = spill.shard_done(shard)
+        if done is not None:
+            return {"shard": shard, "observations": done["observations"], "skipped": True,
+                    "seconds_generate": 0.0, "seconds_spill": 0.0}
         t0 = time.perf_counter()
-        if done is None:
-            point_ids, descriptors = source.shard(shard)
-            t1 = time.perf_counter()
-            ranges = spill_partials(spill, shard, source.dense_index(point_ids), descriptors, chunk_points,
-                                    source.num_points)
-            spill.mark_shard_done(shard, observations=len(point_ids), ranges=ranges)
-            n, gen, spl = len(point_ids), t1 - t0, time.perf_counter() - t1
-        else:
-            n, gen, spl = done["observations"], 0.0, 0.0
-        for key, value in zip(rows, (shard, n, done is not None, gen, spl)):
-            rows[key].append(value)
-    return {k: np.array(v) for k, v in rows.items()}
+        point_ids, descriptors = source.shard(shard)
+        t1 = time.perf_counter()
+        ranges = spill_partials(spill, shard, source.dense_index(point_ids), descriptors, chunk_points,
+                                source.num_points)
+        spill.mark_shard_done(shard, observations=len(point_ids), ranges=ranges)
+        return {"shard": shard, "observations": len(point_ids), "skipped": False, "seconds_generate": t1 - t0,
+                "seconds_spill": time.perf_counter() - t1}
+
+    return shard_rows(batch["shard"], encode)
 
 
 def run_observation_shards(source: ObservationSource, spill: SpillDir, config: BuildConfig,

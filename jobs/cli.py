@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "jobs.batch_cli",
     "jobs.datasets_cli",
     "jobs.serve_cli",
+    "jobs.infra_cli",
 ]
 
 

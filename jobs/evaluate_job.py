@@ -20,7 +20,8 @@ on a file system every node sees. At the end the driver merges the parts into th
 benchmark-format results `results-{label}.txt`, the records `records-{label}.parquet` and, when
 the manifest has ground truth, the evaluation `summary.json` (`evaluate_files`); `batch.json`
 holds the run's fingerprint (codebook content + localizer config: resuming against another map
-or config is refused) and its throughput.
+or config is refused) and its throughput: overall (start-up included), the time to the first
+localized batch, and the steady-state rate after it.
 
 Poses equal `jobs.localize_set.localize_queries` (the single-process path) for the same inputs
 and RANSAC seed: the same extractors, the same float32 round trip the feature store applies,
@@ -38,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..pipeline.errors import ConfigError, FuseLocError, UnknownNameError
+from ..pipeline.errors import ConfigError, FuseLocError, ShapeError, UnknownNameError
 from ..pipeline.localize import LocalizerConfig
 
 logger = logging.getLogger(__name__)
@@ -359,8 +360,11 @@ def _check_run(out_dir: Path, fingerprint: str, resume: bool) -> Path:
     if not resume:
         for p in parts.glob(PART_GLOB):
             p.unlink()
-    elif batch_json.is_file() and any(parts.glob(PART_GLOB)):
-        previous = json.loads(batch_json.read_text()).get("fingerprint")
+    elif any(parts.glob(PART_GLOB)):  # records without a readable fingerprint are not trusted either
+        try:
+            previous = json.loads(batch_json.read_text()).get("fingerprint")
+        except (OSError, ValueError, AttributeError):
+            previous = None
         if previous != fingerprint:
             raise FuseLocError(f"{out_dir} holds records of another codebook or localizer configuration "
                                f"(fingerprint {str(previous)[:12]}, this run {fingerprint[:12]}): use another "
@@ -434,6 +438,8 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
         raise FuseLocError(f"codebook {codebook} does not record its feature and global configurations "
                            "(build it with build_codebook_stage / `fuseloc codebook build`)")
     fuser = book.fuser()
+    if config.localizer.variant == "heavy" and len(book.db_global) == 0:  # fail here, not in an actor
+        raise ShapeError(f"heavy variant: codebook {codebook} holds no database global descriptors")
     config_from_dict(FeatureConfig, local_meta["config"])  # fail here, not in an actor
     label = config.label or localization_label("fuseloc", config.localizer, HierarchicalConfig(), MatcherConfig())
     queries = read_query_list(m.queries)

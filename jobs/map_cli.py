@@ -90,6 +90,7 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser("map", help="map geometry: triangulate known poses, attach features to SfM")
     sub = parser.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     from .build_cli import register_build; register_build(sub)  # noqa: E702  `map build` (jobs/build_cli.py)
+    from .update_map import register_update; register_update(sub)  # noqa: E702  `map update` (jobs/update_map.py)
 
     tri = sub.add_parser("triangulate", help="triangulate 3D points for a model of known poses",
                          description="Extract features, match covisible pairs, verify matches against the "

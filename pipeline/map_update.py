@@ -38,7 +38,7 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -234,8 +234,9 @@ def triangulate_new_images(union: pycolmap.Reconstruction, new_image_ids: list[i
     old_tracks = _tracks(union, old_ids)
     old_xyz = {p: union.point3D(int(p)).xyz.copy() for p in old_ids}
     graph = pycolmap.CorrespondenceGraph()
-    involved = sorted({i for pair in verified for i in pair})
-    for image_id in involved:
+    # COLMAP's ObservationManager indexes every image of the reconstruction in the graph (an
+    # entry per image: cheap); only the new pairs carry correspondences.
+    for image_id in sorted(union.reg_image_ids()):
         graph.add_image(image_id, union.image(image_id).num_points2D())
     for (id0, id1), inliers in verified.items():
         graph.add_two_view_geometry(id0, id1, _two_view_geometry(union.image(id0), union.image(id1), inliers))
@@ -311,7 +312,7 @@ def update_map_geometry(map_dir: str | Path, new_images, images_root: str | Path
     from ..storage.pairs import write_pairs
     from .features.extract import extract_features
     from .matchers import MatcherConfig, get_matcher
-    from .triangulation import _check_observations_are_keypoints, resize_factor
+    from .triangulation import resize_factor
 
     t_start = time.perf_counter()
     parent, out = MapPaths(Path(map_dir)), MapPaths(Path(out_dir))
@@ -366,8 +367,8 @@ def update_map_geometry(map_dir: str | Path, new_images, images_root: str | Path
             verified[(images[name0].image_id, images[name1].image_id)] = inliers
     logger.info("%d new pairs: %d matches, %d verified; %d pairs used", len(pair_list), n_matches, n_inliers, len(verified))
 
+    # (the new images' points2D are their stored keypoints by construction: add_posed_image)
     changes = triangulate_new_images(union, new_ids, verified, config, scale)
-    _check_observations_are_keypoints(union, {n: store.get(n).keypoints for n in new_names})
 
     tmp_model = out.root / "model.tmp"
     shutil.rmtree(tmp_model, ignore_errors=True)

@@ -155,6 +155,7 @@ class _Job:
 # (Helpers the deployment class uses are defined above it: Serve serialises the class when
 # the decorator runs.)
 def _run_batch(jobs: list[_Job]) -> list:
+    """Results (or the exception for that query) of one dynamic batch, in order."""
     now = time.perf_counter()
     out: list = [None] * len(jobs)
     groups: dict[tuple[int, str], list[int]] = {}

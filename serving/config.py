@@ -215,6 +215,9 @@ def from_serve_config(serve_config: dict, where: str = "<serve config>") -> Serv
         for key in ("num_replicas", "max_ongoing_requests", "health_check_period_s", "health_check_timeout_s"):
             if key in dep:
                 changes[key] = dep[key]
+        cpus = (dep.get("ray_actor_options") or {}).get("num_cpus")
+        if cpus is not None:
+            changes["replica_cpus"] = cpus
         auto = dep.get("autoscaling_config")
         if auto:
             changes.update(autoscaling=True, **{k: auto[k] for k in ("min_replicas", "max_replicas",

@@ -8,7 +8,9 @@ is the in-memory reference builder (pipeline/codebook.py) and, on the synthetic 
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,10 +84,17 @@ def _assert_equal_codebooks(got, want):
 
 @pytest.mark.parametrize("lam", [1.0, 0.5])
 def test_ray_build_equals_reference_builder(ray_session, fountain, tmp_path, lam):
-    # lambda 1 extracts the local features inside the actors; lambda 0.5 reuses the map's FeatureStore
-    feature_dir = fountain["features"] if lam < 1 else None
-    # (a 2-image fit sample keeps the driver's own extraction short; the reference uses the stored fit)
-    config = _config(lam, fit_sample_images=2 if feature_dir is None else None)
+    # lambda 0.5 reuses the map's FeatureStore; lambda 1 gets a store that lacks one image, whose
+    # features an actor extracts itself (and VLAD's fit sample avoids it)
+    feature_dir = Path(fountain["features"])
+    if lam == 1.0:
+        feature_dir = tmp_path / "features"
+        names = sorted(im.name for im in fountain["rec"].images.values())
+        for name in names[:3] + names[4:]:  # the 2-image fit sample is the first and the last
+            (feature_dir / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(FeatureStore(fountain["features"]).path(name), FeatureStore(feature_dir).path(name))
+        assert names[3] not in FeatureStore(feature_dir)
+    config = _config(lam, fit_sample_images=None if lam < 1 else 2)
     version = build_map(fountain["model"], fountain["images"], tmp_path / "store", config,
                         feature_dir=feature_dir, progress=False)
     store = CodebookStore(tmp_path / "store")

@@ -302,6 +302,8 @@ def test_netvlad_checkpoint_adapter(tmp_path, strecha_set):
         get_global_extractor(config.replace(weights=str(tmp_path / "junk.pth")))
     with pytest.raises(FuseLocError, match="weights"):
         get_global_extractor(config)
+    with pytest.raises(FuseLocError, match="does not exist"):
+        get_global_extractor(config.replace(weights=str(tmp_path / "absent.pth")))
 
 
 def test_unknown_names():

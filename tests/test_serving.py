@@ -22,7 +22,7 @@ from fuseloc.jobs.localize_set import (PipelineConfig, build_codebook_stage, con
                                        extract_local, map_model, vlad_for)
 from fuseloc.pipeline.errors import ConfigError, FormatError
 from fuseloc.pipeline.evaluation import pose_error
-from fuseloc.pipeline.features.base import FeatureConfig, LocalFeatures
+from fuseloc.pipeline.features.base import FeatureConfig
 from fuseloc.pipeline.features.registry import get_extractor
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.global_features.base import GlobalConfig
@@ -280,43 +280,74 @@ def test_localize_images_cli_against_the_service(fountain, service, strecha_root
     assert dt < 0.25 and dr < 2.0
 
 
+class RequestLoop:
+    """Sends one query over and over in a thread (bounded: 60 s or 400 requests) and records
+    which map version answered each request, and any failure."""
+
+    def __init__(self, client, body: bytes):
+        self.client, self.body = client, body
+        self.seen, self.errors, self._stop = [], [], threading.Event()
+        self._thread = threading.Thread(target=self._run)
+
+    def _run(self):
+        deadline = time.monotonic() + 60
+        while not self._stop.is_set() and time.monotonic() < deadline and len(self.seen) < 400:
+            try:
+                r = self.client.localize_encoded(self.body)
+                self.seen.append((r.info["map"]["version"], r))
+            except Exception as e:  # noqa: BLE001 (any failure fails the test)
+                self.errors.append(e)
+
+    def wait_for(self, version: str, count: int, timeout: float = 45) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self._thread.is_alive() and \
+                sum(v == version for v, _ in self.seen) < count:
+            time.sleep(0.05)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def check_moved(self, old: str, new: str) -> None:
+        assert not self.errors, self.errors[:3]
+        versions = [v for v, _ in self.seen]
+        assert versions[0] == old and versions[-1] == new, versions
+        assert set(versions[versions.index(new):]) == {new}, versions  # moved over once, never back
+
+
 def test_hot_swap_to_a_published_version_drops_no_request(fountain, service, client):
-    """Runs last in the module: afterwards the service serves v000002."""
+    """A new version published while requests flow (follow_latest): afterwards v000002 serves."""
     q = fountain["queries"][1]
     local, g = fountain["local"][q.name], fountain["global"][q.name]
     body = encode_features(local, g, q.camera, q.name)
-    seen, errors, stop = [], [], threading.Event()
-
-    def loop():  # bounded: stops on its own after 60 s or 400 requests
-        deadline = time.monotonic() + 60
-        while not stop.is_set() and time.monotonic() < deadline and len(seen) < 400:
-            try:
-                r = client.localize_encoded(body)
-                seen.append((r.info["map"]["version"], r))
-            except Exception as e:  # noqa: BLE001 (any failure fails the test below)
-                errors.append(e)
-
-    thread = threading.Thread(target=loop)
-    thread.start()
-    try:
-        while len(seen) < 3 and thread.is_alive():
-            time.sleep(0.05)
+    with RequestLoop(client, body) as loop:
+        loop.wait_for("v000001", 3)
         assert import_codebook(fountain["codebooks"][1], fountain["store"]) == "v000002"
-        deadline = time.monotonic() + 45
-        while time.monotonic() < deadline and sum(v == "v000002" for v, _ in seen) < 3 and thread.is_alive():
-            time.sleep(0.1)
-    finally:
-        stop.set()
-        thread.join()
-    assert not errors, errors[:3]
-    versions = [v for v, _ in seen]
-    assert versions[0] == "v000001" and versions[-1] == "v000002", versions
-    first_new = versions.index("v000002")
-    assert set(versions[first_new:]) == {"v000002"}  # moved over once, never back
+        loop.wait_for("v000002", 3)
+    loop.check_moved("v000001", "v000002")
     expected = localizers(fountain["codebooks"][1])["light"].localize_features(local, g, q.camera, q.name)
-    assert_same_pose(seen[-1][1], expected)
+    assert_same_pose(loop.seen[-1][1], expected)
     old = service["http"].post("/localize", content=body, headers={"content-type": FEATURES_CONTENT_TYPE},
                                params={"version": "v000001"})
     assert old.status_code == 409 and "serves v000002" in old.json()["detail"]
     assert CodebookStore(fountain["store"]).latest() == "v000002"
     assert json.loads(service["http"].get("/healthz").text)["version"] == "v000002"
+
+
+def test_reconfigure_pins_a_version_without_dropping_requests(fountain, service, client):
+    """Redeploying with another user_config (here: pin v000001) reconfigures the running
+    replicas in place; requests keep being answered throughout."""
+    from fuseloc.serving.app import deploy
+
+    q = fountain["queries"][1]
+    body = encode_features(fountain["local"][q.name], fountain["global"][q.name], q.camera, q.name)
+    with RequestLoop(client, body) as loop:
+        loop.wait_for("v000002", 2)
+        deploy(service["config"].replace(version="v000001", follow_latest=False))
+        loop.wait_for("v000001", 3)
+    loop.check_moved("v000002", "v000001")
+    assert service["http"].get("/healthz").json()["version"] == "v000001"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError, FuseLocError
+from ..errors import FormatError, FuseLocError, MissingDependencyError
 from ..features.base import LocalFeatures
 from ..features.weights import load_checkpoint as load_weights_file
 from .backbones import image_to_tensor
@@ -104,7 +104,7 @@ def load_checkpoint(model, path: str | Path) -> None:
     """
     path = Path(path)
     if not path.is_file():
-        raise FuseLocError(f"checkpoint {path}: no such file")
+        raise MissingDependencyError(f"netvlad: weights file {path} does not exist")
     state = _unwrap(load_weights_file(path), path)
     want = model.state_dict()
     missing = sorted(set(want) - set(state))

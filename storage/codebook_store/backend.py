@@ -176,21 +176,27 @@ class FsspecRoot(Root):
         except (NotImplementedError, ValueError):
             # No conditional create on this filesystem: check-then-write (a race with a
             # concurrent publisher is possible there; docs/codebook-format.md says so).
-            if self.fs.exists(self._p(rel)):
+            if self.exists(rel):
                 return False
             self.fs.pipe_file(self._p(rel), data)
             return True
 
+    def _fresh(self, path: str) -> str:
+        # fsspec caches listings (s3fs/gcsfs: forever) and answers `exists`/`info` from them, so
+        # a long-lived reader would never see a version or chunk marker another process wrote.
+        self.fs.invalidate_cache(path)
+        return path
+
     def list(self, rel):
         try:
-            entries = self.fs.ls(self._p(rel), detail=False)
+            entries = self.fs.ls(self._fresh(self._p(rel)), detail=False)
         except (FileNotFoundError, NotADirectoryError):
             return []
         names = {str(e).rstrip("/").rsplit("/", 1)[-1] for e in entries}
         return sorted(n for n in names if n and not n.startswith("."))
 
     def exists(self, rel):
-        return self.fs.exists(self._p(rel))
+        return self.fs.exists(self._fresh(self._p(rel)))
 
     def remove_file(self, rel):
         try:

@@ -170,6 +170,21 @@ class VersionWriter:
             self._root.write_atomic(self._marker(k), to_json(rec))
         logger.debug("%s: wrote points %d-%d", self.staging_id, start, stop)
 
+    def release(self, start: int, stop: int) -> list[int]:
+        """Update writers: stop sharing the chunks of [start, stop) (whole chunks) with the parent.
+        Their marker goes first, then their files (unlinked: the parent's names stay), so they
+        count as missing until written, for jobs whose writer skips written ranges (the map
+        update hands touched chunks to the build's reduce). Returns the chunks released."""
+        self._check_aligned(start, stop)
+        released = []
+        for k in range(start // self.chunk_points, (stop - 1) // self.chunk_points + 1):
+            if self._is_shared(k):
+                self._root.remove_file(self._marker(k))
+                for name in POINT_ARRAYS:
+                    self._root.unshare(f"{self.data_path}/{name}/{chunk_key(name, k)}")
+                released.append(k)
+        return released
+
     def read_range(self, start: int, stop: int, arrays=("point_ids", "xyz", "sums", "counts")) -> PointRange:
         """The parent version's rows [start, min(stop, parent P)) (update writers): what a touched
         range held before the update, for `new = parent + delta`. Reading the parent, not this
