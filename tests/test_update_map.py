@@ -197,7 +197,8 @@ def test_update_with_missing_pose_or_mismatched_camera_publishes_nothing(fountai
     new = _subset(fountain["reference"], fountain["batch"][:1])
     new.deregister_frame(next(iter(new.images.values())).frame_id)
     with pytest.raises(MapUpdateError, match="has no pose"):
-        update_map(fountain["map0"], new, fountain["images"], fountain["store"], tmp_path / "nopose", config=CONFIG)
+        update_map(fountain["map0"], new, fountain["images"], fountain["store"], tmp_path / "nopose", fountain["v1"],
+                   config=CONFIG)
 
     # a camera of half the image's size, through the CLI (exit 2, message names image and sizes)
     bad = pycolmap.Reconstruction()
@@ -208,16 +209,17 @@ def test_update_with_missing_pose_or_mismatched_camera_publishes_nothing(fountai
     add_posed_image(bad, image.name, half, image.cam_from_world())
     write_model(bad, tmp_path / "bad_model")
     code = main(["map", "update", str(fountain["map0"]), "--new-images", str(tmp_path / "bad_model"), "--images",
-                 str(fountain["images"]), "--store", str(fountain["store"]), "--out", str(tmp_path / "badcam")])
+                 str(fountain["images"]), "--store", str(fountain["store"]), "--out", str(tmp_path / "badcam"), "--version", fountain["v1"]])
     err = capsys.readouterr().err
     assert code == 2 and "camera mismatched" in err and fountain["batch"][0] in err and f"{cam.width // 2} x" in err
 
     # an image already in the map
     with pytest.raises(MapUpdateError, match="already in the map"):
         update_map(fountain["map0"], _subset(fountain["reference"], fountain["initial"][:1]), fountain["images"],
-                   fountain["store"], tmp_path / "dup", config=CONFIG)
+                   fountain["store"], tmp_path / "dup", fountain["v1"], config=CONFIG)
     # the latest version is no longer the map0 codebook: an update of map0 must name its version
     with pytest.raises(MapUpdateError, match="was not built from the map"):
         update_map(fountain["map0"], _subset(fountain["reference"], fountain["batch"]), fountain["images"],
                    fountain["store"], tmp_path / "wrongparent", config=CONFIG)
     assert store.versions() == versions and store.staging() == []
+    assert not any((tmp_path / d).exists() for d in ("nopose", "badcam", "dup", "wrongparent"))
