@@ -6,11 +6,11 @@ throughput >= 80% of the service's best localizations/s).
     .venv/bin/python bench/batch_throughput.py --batch-sizes 8 32 --match-actors 1 2 --repeat 50
     .venv/bin/python bench/batch_throughput.py --service-rate 21.3     # prints the ratio to the bar
 
-The map and query features are the load test's own (same scene pick: the rendered `small`
-city under outputs/city-small when complete, else `tiny`, else Strecha fountain-P11; SIFT
-1024 at 640 px, VLAD-16, lambda 0.5, built once into outputs/serve-bench/<scene>/ by the load
-test's `build_inputs`), so both benches localize the same queries against the same codebook
-with the same pose preset. The query list is repeated `--repeat` times under new names
+The map and query features are the load test's own (SIFT 1024 at 640 px, VLAD-16, lambda 0.5,
+built once into outputs/serve-bench/<scene>/ by the load test's `build_inputs`), so both
+benches localize the same queries against the same codebook with the same pose preset. The
+scene: `--scene`, else the rendered `small` city when its map is already built there, else
+Strecha fountain-P11. The query list is repeated `--repeat` times under new names
 (`rep003/<name>`, the feature files linked, not copied) so that the job runs long enough to
 reach a steady state; the job reads the features from the store (no extraction).
 
@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("FUSELOC_SHARED", ROOT.parent / "shared"))
 BAR_FRACTION = 0.8
 
 
@@ -84,6 +85,22 @@ def single_process_rate(codebook_path: Path, queries, store, table, localizer_co
     return repeat * len(feats) / (time.perf_counter() - t)
 
 
+def choose_scene(name: str | None, pick_scene) -> tuple[str, Path]:
+    """`name` (city-small, city-tiny, strecha-fountain), else the small city when its map is
+    already built (outputs/serve-bench/city-small holds a codebook), else Strecha fountain-P11:
+    building the small city's map takes many minutes, so a bench run never starts it unasked."""
+    strecha = ("strecha-fountain", SHARED / "data" / "strecha" / "fountain-P11")
+    if name is None:
+        built = any((ROOT / "outputs" / "serve-bench" / "city-small").glob("codebook-*.npz"))
+        name = "city-small" if built else strecha[0]
+    if name == strecha[0]:
+        return strecha
+    scene, source = pick_scene()
+    if scene != name:
+        raise SystemExit(f"scene {name} is not available (outputs/{name} incomplete); the load test would pick {scene}")
+    return scene, source
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32])
@@ -91,6 +108,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=25, help="copies of the query list (default: 25)")
     p.add_argument("--variant", default="light", choices=["light", "heavy"])
     p.add_argument("--pose", default="default", help="pose preset, as the load test's --pose (default: default)")
+    p.add_argument("--scene", default=None, choices=["city-small", "city-tiny", "strecha-fountain"],
+                   help="map to measure (default: city-small if its map is built, else strecha-fountain)")
     p.add_argument("--service-rate", type=float, default=None, help="the service's best loc/s from bench/load_test.py")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -102,7 +121,7 @@ def main(argv=None) -> int:
     from fuseloc.pipeline.localize import LocalizerConfig
     from fuseloc.pipeline.pose import POSE_PRESETS
 
-    scene, source = pick_scene()
+    scene, source = choose_scene(args.scene, pick_scene)
     work = ROOT / "outputs" / "serve-bench" / scene
     codebook, _ = build_inputs(scene, source, work)
     scene_manifest = work / "data" / "dataset.json" if scene.startswith("strecha") else source  # as build_inputs

@@ -52,9 +52,6 @@ from .build.synthetic import ObservationSource
 
 logger = logging.getLogger(__name__)
 
-FIT_FILE = "fit.npz"
-
-
 def default_spill_dir(store_url: str | Path) -> Path:
     """`<store>.spill` beside a local store (URL stores need an explicit spill folder)."""
     text = str(store_url)
@@ -277,22 +274,18 @@ def fit_database_models(names: list[str], config: BuildConfig, images_root: str 
 
 
 def _save_fit(spill: SpillDir, global_state: dict, truncation_state: dict, global_dim: int) -> None:
-    from .build.spill import _save_npz
-
     arrays = {f"global/{k}": v for k, v in global_state.items()}
     arrays.update({f"truncation/{k}": v for k, v in truncation_state.items()})
-    arrays["global_dim"] = np.array(global_dim)
-    _save_npz(spill.root / FIT_FILE, arrays)
+    spill.save_fit({**arrays, "global_dim": np.array(global_dim)})
 
 
 def _load_fit(spill: SpillDir) -> tuple[dict, dict, int] | None:
-    from .build.spill import _load_npz
-
-    path = spill.root / FIT_FILE
-    if not path.is_file():
+    arrays = spill.load_fit()
+    if arrays is None:
         return None
-    arrays = _load_npz(path)
-    part = lambda prefix: {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}  # noqa: E731
+
+    def part(prefix):
+        return {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
     return part("global/"), part("truncation/"), int(arrays["global_dim"])
 
 

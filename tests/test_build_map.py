@@ -18,8 +18,8 @@ import pytest
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.reduce import reduce_range
 from fuseloc.jobs.build.spill import SpillDir, SpillMismatchError, preaggregate
-from fuseloc.jobs.build_map import (_reduce_and_publish, build_from_observations, build_map, plan_image_build,
-                                    run_image_shards, run_observation_shards, write_point_tables)
+from fuseloc.jobs.build_map import (build_from_observations, build_map, plan_image_build, run_image_shards,
+                                    run_observation_shards, write_point_tables)
 from fuseloc.jobs.cli import main
 from fuseloc.pipeline.codebook import build_codebook_from
 from fuseloc.pipeline.features.registry import default_config

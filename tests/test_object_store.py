@@ -25,11 +25,13 @@ import pytest
 
 from fuseloc.storage.codebook_store import CodebookStore
 
-# The store tests that take the `store` fixture: collected here again, with the fixture below.
+# The store tests about publishing and reading that take the `store` fixture: collected here
+# again, with the fixture below. (Range validation and gc do not depend on the backend's
+# atomicity and cost ~30 s more over S3 on a loaded 2-core machine: test_codebook_store.py runs
+# them on folders and memory://.)
 from test_codebook_store import (CHUNK, _write_worker, assert_codebooks_equal, begin_for, make_codebook,  # noqa: F401
-                                 test_misaligned_and_bad_writes_raise, test_publish_is_atomic_and_abort_leaves_nothing,
-                                 test_remove_and_gc, test_round_trip_to_codebook, test_unknown_version_and_empty_store,
-                                 write_ranges)
+                                 test_publish_is_atomic_and_abort_leaves_nothing, test_round_trip_to_codebook,
+                                 test_unknown_version_and_empty_store, write_ranges)
 
 BUCKET = "fuseloc-test"
 SPAWN = mp.get_context("spawn")  # zarr and s3fs run event-loop threads: never fork them
@@ -117,27 +119,20 @@ def test_store_url_kinds(s3_url, tmp_path):
     assert s3.root.read_bytes("x.json") == b"first"
 
 
-def test_processes_write_one_staged_version_on_s3(s3_url, pool):
-    cb = make_codebook()
+def test_processes_write_one_version_and_publishers_race_on_s3(s3_url, pool):
     store = CodebookStore(s3_url)
-    writer = begin_for(store, cb)
-    ranges = writer.chunk_ranges()
-    pids = pool.starmap(_write_worker, [(writer, 0, ranges[0::2]), (writer, 0, ranges[1::2])])
-    assert os.getpid() not in pids
-    assert writer.missing_ranges() == [] and store.versions() == []
-    version = writer.publish()
-    assert_codebooks_equal(store.open(version).verify().to_codebook(), cb)
-
-
-def test_concurrent_publishers_get_distinct_versions_on_s3(s3_url, pool):
-    store = CodebookStore(s3_url)
-    codebooks = [make_codebook(num_points=130, seed=s, tag=str(s)) for s in (1, 2)]
-    writers = [begin_for(store, cb) for cb in codebooks]
-    for w, cb in zip(writers, codebooks):
-        write_ranges(w, cb, w.chunk_ranges())
-    versions = pool.starmap(_publish_worker, [(s3_url, w.staging_id) for w in writers])
-    assert sorted(versions) == store.versions() == ["v000001", "v000002"]  # nobody overwrote anybody
-    for v, w, cb in zip(versions, writers, codebooks):
+    shared, other = make_codebook(seed=1), make_codebook(num_points=130, seed=2, tag="2")  # _write_worker: seed 1
+    a, b = begin_for(store, shared), begin_for(store, other)
+    # two processes write disjoint chunk ranges of one staged version
+    ranges = a.chunk_ranges()
+    pids = pool.starmap(_write_worker, [(a, 1, ranges[0::2]), (a, 1, ranges[1::2])])
+    assert os.getpid() not in pids and a.missing_ranges() == []
+    write_ranges(b, other, b.chunk_ranges())
+    assert store.versions() == []
+    # two processes publish at once: each gets its own number, nobody overwrites anybody
+    versions = pool.starmap(_publish_worker, [(s3_url, w.staging_id) for w in (a, b)])
+    assert sorted(versions) == store.versions() == ["v000001", "v000002"]
+    for v, w, cb in zip(versions, (a, b), (shared, other)):
         assert store.manifest(v)["data"] == f"data/{w.staging_id}"
         assert_codebooks_equal(store.open(v).verify().to_codebook(), cb)
     assert store.staging() == []
@@ -159,23 +154,23 @@ def test_long_lived_reader_sees_versions_published_elsewhere(s3_url, pool, tmp_p
 
 def test_update_copies_shared_chunks_server_side_and_keeps_parent(s3_url):
     store = CodebookStore(s3_url)
-    parent = make_codebook()
+    parent = make_codebook(num_points=150)
     v1 = store.write_codebook(parent, chunk_points=CHUNK)
     fs, root = store.root.fs, store.root.root
     parent_data = f"{root}/{store.manifest(v1)['data']}"
     before = {p: fs.info(p)["ETag"] for p in fs.find(parent_data)}
 
-    writer = store.begin_update(v1, 320)  # the last chunk grows from 44 to 64 points
-    assert writer.shared_ranges() == [(0, 64), (64, 128), (128, 192), (192, 256)]
-    old = writer.read_range(256, 320)
-    grown = make_codebook(num_points=320, seed=3)
-    ids = np.concatenate([old.point_ids, parent.point_ids[-1] + 1 + np.arange(20)])
-    writer.write_range(256, 320, point_ids=ids, xyz=grown.xyz[256:], sums=grown.sums[256:],
-                       counts=grown.counts[256:])
+    writer = store.begin_update(v1, 192)  # the last chunk grows from 22 to 64 points
+    assert writer.shared_ranges() == [(0, 64), (64, 128)]
+    old = writer.read_range(128, 192)
+    grown = make_codebook(num_points=192, seed=3)
+    ids = np.concatenate([old.point_ids, parent.point_ids[-1] + 1 + np.arange(42)])
+    writer.write_range(128, 192, point_ids=ids, xyz=grown.xyz[128:], sums=grown.sums[128:],
+                       counts=grown.counts[128:])
     v2 = writer.publish()
 
     child = store.open(v2).verify().to_codebook()
-    assert np.array_equal(child.sums[:256], parent.sums[:256]) and np.array_equal(child.point_ids[:300], parent.point_ids)
+    assert np.array_equal(child.sums[:128], parent.sums[:128]) and np.array_equal(child.point_ids[:150], parent.point_ids)
     child_data = f"{root}/{store.manifest(v2)['data']}"
     assert fs.cat_file(f"{child_data}/sums/c/0/0") == fs.cat_file(f"{parent_data}/sums/c/0/0")  # copied, same bytes
     fs.invalidate_cache()
