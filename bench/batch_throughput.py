@@ -14,11 +14,14 @@ Strecha fountain-P11. The query list is repeated `--repeat` times under new name
 (`rep003/<name>`, the feature files linked, not copied) so that the job runs long enough to
 reach a steady state; the job reads the features from the store (no extraction).
 
-Per cell it prints the wall time of the whole job (Ray Data start-up, actors, models, index
-included), the time to the first localized batch, and the steady-state rate after it
-(`steady q/s`, the number to hold against the service, whose load test also warms up first).
-The single-process rate (`Localizer.localize_features` in a loop, matching + pose only) is the
-reference a perfectly overlapped pipeline on one matching actor would reach.
+Per cell it runs the job twice, on `--repeat` / 10 and on `--repeat` copies, and prints the
+long run's wall time and queries/s (Ray Data start-up, actors, models and index included) and
+the steady-state rate (queries of the long run minus the short one, over their time
+difference: the fixed start-up cancels; the number to hold against the service, whose load
+test also warms up first). The single-process rate (`Localizer.localize_features` in a loop,
+matching + pose only, one FAISS thread, one query per search) is the in-process reference;
+`match cap.` is what the matching actors sustain by their own clocks (actors / mean per-query
+busy time from the records), a second steady-state estimate that start-up noise cannot touch.
 """
 from __future__ import annotations
 
@@ -29,7 +32,10 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FUSELOC_SHARED", ROOT.parent / "shared"))
@@ -63,8 +69,6 @@ def replicated_inputs(codebook_path: Path, manifest: Path, out: Path, repeat: in
             entries.append(QueryEntry(name, q.camera))
             names.append(name)
             descs.append(table[q.name])
-    import numpy as np
-
     globals_path = write_global_descriptors(out / "global-queries.npz", names, np.stack(descs))
     rep = DatasetManifest(name=f"{m.name}-x{repeat}", images=m.images, model=m.model,
                           queries=write_query_list(entries, out / "queries.txt"))
@@ -101,11 +105,17 @@ def choose_scene(name: str | None, pick_scene) -> tuple[str, Path]:
     return scene, source
 
 
+def run_job(manifest, codebook, config, run_dir) -> dict:
+    from fuseloc.jobs.evaluate_job import evaluate_queries
+
+    return json.loads(evaluate_queries(manifest, codebook, config, run_dir, resume=False).read_text())
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32])
     p.add_argument("--match-actors", type=int, nargs="+", default=[1])
-    p.add_argument("--repeat", type=int, default=25, help="copies of the query list (default: 25)")
+    p.add_argument("--repeat", type=int, default=100, help="copies of the query list in the long run (default: 100)")
     p.add_argument("--variant", default="light", choices=["light", "heavy"])
     p.add_argument("--pose", default="default", help="pose preset, as the load test's --pose (default: default)")
     p.add_argument("--scene", default=None, choices=["city-small", "city-tiny", "strecha-fountain"],
@@ -116,45 +126,60 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT / "bench"))
     from load_test import build_inputs, pick_scene
 
-    from fuseloc.jobs.evaluate_job import BatchConfig, evaluate_queries
+    from fuseloc.jobs.evaluate_job import BatchConfig
     from fuseloc.jobs.ray_runtime import init_ray
+    from fuseloc.pipeline.index import IndexConfig
     from fuseloc.pipeline.localize import LocalizerConfig
     from fuseloc.pipeline.pose import POSE_PRESETS
+    from fuseloc.storage.records import read_records
 
     scene, source = choose_scene(args.scene, pick_scene)
     work = ROOT / "outputs" / "serve-bench" / scene
     codebook, _ = build_inputs(scene, source, work)
     scene_manifest = work / "data" / "dataset.json" if scene.startswith("strecha") else source  # as build_inputs
     out = ROOT / "outputs" / "batch-bench" / scene
-    manifest, features, globals_path, queries, store, table = replicated_inputs(codebook, scene_manifest, out,
-                                                                                args.repeat)
     localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[args.pose])
-    single = single_process_rate(codebook, queries, store, table, localizer)
+    # One FAISS thread, as in the actors and the service's replicas (OpenMP spinning on shared cores
+    # would otherwise make the reference look slow).
+    single_config = replace(localizer, index=IndexConfig(num_threads=1))
 
     init_ray(num_cpus=2, temp_dir=tempfile.mkdtemp(prefix="ray-batch-"))
     rows = []
     for match_actors in args.match_actors:
         for batch_size in args.batch_sizes:
-            # 2 cores: one feature-reading actor and the matching actors share them
+            # 2 cores: the feature-reading actor and the matching actors share them
             cpus = 2.0 / (1 + match_actors)
-            config = BatchConfig(localizer=localizer, features=features, global_descriptors=globals_path,
-                                 batch_size=batch_size, match_actors=match_actors, extract_cpus=cpus,
-                                 match_cpus=cpus, label=f"b{batch_size}-m{match_actors}")
-            run = out / "runs" / config.label
-            stats_path = evaluate_queries(manifest, codebook, config, run, resume=False)
-            s = json.loads(stats_path.read_text())
-            rows.append({"batch": batch_size, "match_actors": match_actors, **{k: s[k] for k in (
-                "computed", "localized", "seconds", "queries_per_s", "first_batch_s", "steady_queries_per_s")}})
-            print(f"  batch {batch_size} match actors {match_actors}: {s['queries_per_s']:.1f} q/s overall, "
-                  f"{s['steady_queries_per_s'] or float('nan'):.1f} q/s steady", flush=True)
+            config = BatchConfig(localizer=localizer, batch_size=batch_size, match_actors=match_actors,
+                                 extract_cpus=cpus, match_cpus=cpus)
+            runs = {}
+            # a short and a long run: their difference cancels the fixed start-up cost
+            for repeat in (max(1, args.repeat // 10), args.repeat):
+                manifest, features, globals_path, queries, store, table = replicated_inputs(
+                    codebook, scene_manifest, out / f"x{repeat}", repeat)
+                runs[repeat] = run_job(manifest, codebook, replace(config, features=features, global_descriptors=globals_path,
+                                                                    label=f"b{batch_size}-m{match_actors}"),
+                                       out / "runs" / f"b{batch_size}-m{match_actors}-x{repeat}")
+            short, long_ = runs[min(runs)], runs[max(runs)]
+            steady = (long_["computed"] - short["computed"]) / max(long_["seconds"] - short["seconds"], 1e-9)
+            # what the matching actors sustain: their busy time per query, from the records
+            busy = float(np.mean([r.timings["localize"] for r in read_records(long_["records"])]))
+            rows.append({"batch": batch_size, "match_actors": match_actors, "queries": long_["computed"],
+                         "localized": long_["localized"], "seconds": long_["seconds"], "rate": long_["queries_per_s"],
+                         "short_s": short["seconds"], "steady": steady, "capacity": match_actors / busy})
+            print(f"  batch {batch_size} match actors {match_actors}: {long_['queries_per_s']:.1f} q/s overall, "
+                  f"{steady:.1f} q/s steady", flush=True)
+    single = single_process_rate(codebook, queries, store, table, single_config)
 
     print(f"\nscene {scene}: {len(queries)} queries x {args.repeat}, codebook {codebook.name}, "
-          f"variant {args.variant}, pose {args.pose}; single process (matching + pose): {single:.1f} q/s")
-    print(f"{'batch':>5} {'m.act':>5} {'queries':>7} {'localized':>9} {'wall s':>7} {'q/s':>6} {'first s':>7} {'steady q/s':>10}")
+          f"variant {args.variant}, pose {args.pose}; single process (matching + pose, 1 thread): {single:.1f} q/s")
+    print(f"{'batch':>5} {'m.act':>5} {'queries':>7} {'localized':>9} {'wall s':>7} {'q/s':>6} "
+          f"{'short run s':>11} {'steady q/s':>10} {'match cap. q/s':>14}")
     for r in rows:
-        print(f"{r['batch']:>5} {r['match_actors']:>5} {r['computed']:>7} {r['localized']:>9} {r['seconds']:>7.1f} "
-              f"{r['queries_per_s']:>6.1f} {r['first_batch_s']:>7.1f} {r['steady_queries_per_s'] or float('nan'):>10.1f}")
-    best = max((r["steady_queries_per_s"] or 0.0) for r in rows)
+        print(f"{r['batch']:>5} {r['match_actors']:>5} {r['queries']:>7} {r['localized']:>9} {r['seconds']:>7.1f} "
+              f"{r['rate']:>6.1f} {r['short_s']:>11.1f} {r['steady']:>10.1f} {r['capacity']:>14.1f}")
+    # the bar is judged on the smaller of the two steady-state estimates (start-up on a loaded
+    # machine varies by seconds, which the two-run difference does not always cancel)
+    best = max(min(r["steady"], r["capacity"]) for r in rows)
     if args.service_rate:
         ok = best >= BAR_FRACTION * args.service_rate
         print(f"bar (steady batch >= {BAR_FRACTION:.0%} of the service's {args.service_rate:g}/s = "

@@ -7,7 +7,8 @@ feature extraction (reported separately, per image). Then:
 - initial: `triangulate_map` over the N images + `build_map` (Ray) -> v1 (not timed);
 - update:  `update_map` (geometry of the k new images + codebook child of v1) -> v2 (timed,
   per stage);
-- rebuild: `triangulate_map` over the N + k images + `build_map` into a fresh store (timed).
+- rebuild: `triangulate_map` over the N + k images + `build_map` into a fresh store (timed);
+- the codebook update once more (same parent), timed with Ray's workers warm.
 
 It prints the timings and how far the update agrees with the rebuild's geometry (points,
 identical tracks, shared observations) and how many chunks the update shared with its parent.
@@ -107,6 +108,12 @@ def main(argv=None) -> int:
     build_map(union, manifest.images, out / "rebuild_store", config, feature_dir=features, progress=False)
     t_rebuild_codebook = time.perf_counter() - t
 
+    # Ray's worker start-up lands on whichever job runs first after the initial build: run the
+    # codebook update once more (same parent, another child) now that the workers are warm.
+    t = time.perf_counter()
+    update_codebook(out / "map1", manifest.images, out / "store", v1, config, progress=False)
+    t_codebook_warm = time.perf_counter() - t
+
     rec_u, rec_s = read_model(out / "map1" / "model"), read_model(union)
     tu, ts = _tracks(rec_u), _tracks(rec_s)
     ou, os_ = set().union(*tu), set().union(*ts)
@@ -121,7 +128,8 @@ def main(argv=None) -> int:
     print(f"scene {args.scene}: N={len(initial)} + k={len(batch)} images, sift {args.max_keypoints} @ "
           f"{args.resize_max} px, chunk_points {args.chunk_points}; features {t_features / len(names):.2f} s/image "
           "(excluded below)")
-    print(f"update : geometry {t_geometry:6.1f} s + codebook {t_codebook:6.1f} s = {t_geometry + t_codebook:6.1f} s")
+    print(f"update : geometry {t_geometry:6.1f} s + codebook {t_codebook:6.1f} s = {t_geometry + t_codebook:6.1f} s "
+          f"(codebook again, warm workers: {t_codebook_warm:.1f} s)")
     print(f"rebuild: geometry {t_rebuild_geometry:6.1f} s + codebook {t_rebuild_codebook:6.1f} s = "
           f"{t_rebuild_geometry + t_rebuild_codebook:6.1f} s")
     print(f"update: {update['touched_points']} touched + {update['new_points']} new points, "

@@ -1,6 +1,6 @@
 """Running FuseLoc on a Kubernetes cluster with KubeRay (`fuseloc.infra`).
 
-- `manifests`: the RayJob (map build, batch evaluation) and RayService (localization service)
+- `manifests`: the RayJobs (map build, map update, batch evaluation) and the RayService (localization)
   manifests, generated from the same configuration objects the CLI uses (`ServeConfig`,
   `BuildConfig` presets); `fuseloc infra render` writes them to infra/kuberay/.
 - `kuberay_schema`: a JSON-schema subset of KubeRay's ray.io/v1 CRDs plus the semantic checks

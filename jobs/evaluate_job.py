@@ -20,8 +20,10 @@ on a file system every node sees. At the end the driver merges the parts into th
 benchmark-format results `results-{label}.txt`, the records `records-{label}.parquet` and, when
 the manifest has ground truth, the evaluation `summary.json` (`evaluate_files`); `batch.json`
 holds the run's fingerprint (codebook content + localizer config: resuming against another map
-or config is refused) and its throughput: overall (start-up included), the time to the first
-localized batch, and the steady-state rate after it.
+or config is refused), its wall time and queries/s (start-up included) and the time to the
+first localized batch (Ray Data buffers between the stages, so rates taken from the driver's
+view of single batches mean little: bench/batch_throughput.py takes the steady-state rate
+from two runs of different sizes).
 
 Poses equal `jobs.localize_set.localize_queries` (the single-process path) for the same inputs
 and RANSAC seed: the same extractors, the same float32 round trip the feature store applies,
@@ -486,11 +488,10 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
             for out in ds.iter_batches(batch_size=None, batch_format="pyarrow"):
                 localized += sum(out.column("localized").to_pylist())
                 bar.update(out.num_rows)
-                if first is None:  # start-up (actors, models, index) ends with the first batch
+                if first is None:  # start-up latency: actors, models, index, one batch
                     first = (time.perf_counter() - t, out.num_rows)
         seconds = time.perf_counter() - t
-        steady = (len(todo) - first[1]) / (seconds - first[0]) if len(todo) > first[1] and seconds > first[0] else None
-        stats.update(first_batch_s=first[0], steady_queries_per_s=steady)
+        stats.update(first_batch_s=first[0])
         del book_ref
         logger.info("batch %s: %d/%d localized in %.1f s (%.2f queries/s, actors included)", label, localized,
                     len(todo), seconds, len(todo) / max(seconds, 1e-9))

@@ -5,7 +5,8 @@
     fuseloc infra render --serve-config serve.yaml --store s3://maps/city --out k8s/   # ...deploy the same
     fuseloc infra check infra/kuberay/
 
-`render` writes rayjob-build-map.yaml, rayjob-batch-eval.yaml and rayservice-localization.yaml.
+`render` writes rayjob-build-map.yaml, rayjob-update-map.yaml, rayjob-batch-eval.yaml and
+rayservice-localization.yaml.
 The RayService's serveConfigV2 is the Serve config `fuseloc serve` deploys for the same
 ServeConfig, with the map set to the store the build job publishes to and the HTTP proxy bound
 to the pod's address. `check` validates manifests against the KubeRay CRD schema subset and the

@@ -12,27 +12,29 @@ Two stages, each usable on its own:
    the old points kept. Writes the updated map folder and `update.npz` (`NewObservations`).
 2. `update_codebook`: only the new observations are fused and added to the stored per-point
    sums and counts; nothing of the old observations is recomputed. It reuses the build's Ray
-   path (jobs/build_map.py): the images that have new observations (the new images, and old
-   images whose unmatched keypoints now observe new points) are shards for the build's actor
-   pool (`run_image_shards`, THE fuse), and the build's reduce (`run_reduce`) writes the
-   touched chunks. The parent's rows of a touched chunk enter the reduce as one more partial
-   file, so `new sums = parent sums + delta` comes out of the same code, and an untouched point
-   of a touched chunk keeps its bits (one float32 addend survives the float64 sum exactly).
-   `CodebookStore.begin_update` shares every untouched chunk with the parent (hard links); the
-   touched ones are released from sharing before the reduce writes them (copy-on-write). New
-   points are appended (their pycolmap ids are larger than every old one). The version is
-   published only when everything succeeded; any error aborts the staged version.
+   path (jobs/build_map.py): the new images are shards for the build's actor pool
+   (`run_image_shards`, THE fuse, their global descriptors computed with the parent's model);
+   old images whose unmatched keypoints now observe new points are fused from their stored
+   local features and their stored global descriptor (Ray tasks, no network, no pixels); both
+   spill per-range partial sums with the build's `spill_partials`, and the build's reduce
+   (`run_reduce`) writes the touched chunks. The parent's rows of a touched chunk enter the
+   reduce as one more partial file, so `new sums = parent sums + delta` comes out of the same
+   code, and an untouched point of a touched chunk keeps its bits (one float32 addend survives
+   the float64 sum exactly). `CodebookStore.begin_update` shares every untouched chunk with
+   the parent (hard links); the touched ones are released from sharing
+   (`VersionWriter.release`) before the reduce writes them (copy-on-write). New points are
+   appended (their pycolmap ids are larger than every old one). The version is published only
+   when everything succeeded; any error aborts the staged version.
 
 The global model and the truncation stay the parent's (refitting them would change every
-point); the new images' global descriptors are appended to `db_global`. Old images that are
-re-encoded (for their new observations) must reproduce their stored global descriptor, which
-guards against features or models that changed since the parent was built.
+point); the new images' global descriptors are appended to `db_global`.
 
 Cost: stage 1 extracts k new images and matches about k x (pairs per image) pairs; stage 2
-encodes the images with new observations and rewrites the touched chunks. Neither reads the
-old images' pixels or old observations (old images' stored features are read where they
-observe new points), so an update costs in proportion to the new images and their
-neighbourhood, not to the map (bench/update_map.py measures update vs. full rebuild).
+runs the networks on the k new images only, reads the stored features of the old images that
+gained observations, and rewrites the touched chunks. Neither reads old images' pixels or old
+observations, so the work follows the new images and their neighbourhood, not the map. What
+still grows with the map: reading the model, COLMAP's observation bookkeeping over it, and the
+parent's point ids / database globals (bench/update_map.py measures update vs. full rebuild).
 """
 from __future__ import annotations
 
@@ -88,14 +90,17 @@ def _check_parent_matches_map(reader, rec, changes, map_dir) -> np.ndarray:
     return parent_ids
 
 
-def _write_shard_inputs(spill, rec, changes, image_ids: list[int], dense_of, shard_images: int) -> int:
-    """The build's shard input files, for the new observations only (see build_map's)."""
+def _write_shard_inputs(spill, rec, changes, image_ids: list[int], dense_of, shard_images: int, first_shard: int,
+                       db_global: np.ndarray | None = None) -> list[int]:
+    """The build's shard input files for the new observations of `image_ids`, shards numbered
+    from `first_shard`; returns the shard ids. `db_global` `[len(image_ids) x G]`: the images'
+    stored global descriptors, kept in the shard input for `_stored_shards`."""
     by_image: dict[int, list[int]] = {}
     for b, image_id in enumerate(changes.image_ids.tolist()):
         by_image.setdefault(image_id, []).append(b)
-    num_shards = -(-len(image_ids) // shard_images)
-    for shard in range(num_shards):
-        ids = image_ids[shard * shard_images:(shard + 1) * shard_images]
+    shards = []
+    for i in range(0, len(image_ids), shard_images):
+        ids = image_ids[i:i + shard_images]
         names, offsets, dense, idxs, xy = [], [0], [], [], []
         for image_id in ids:
             image = rec.image(image_id)
@@ -104,12 +109,49 @@ def _write_shard_inputs(spill, rec, changes, image_ids: list[int], dense_of, sha
             names.append(image.name)
             dense.append(dense_of(changes.point_ids[rows]))
             idxs.append(k)
-            xy.append(np.array([image.points2D[int(i)].xy for i in k], dtype=np.float64).reshape(-1, 2))
+            xy.append(np.array([image.points2D[int(j)].xy for j in k], dtype=np.float64).reshape(-1, 2))
             offsets.append(offsets[-1] + len(rows))
-        spill.save_shard_input(shard, {"names": np.array(names, dtype=str), "image_ids": np.array(ids, np.int64),
-                                       "offsets": np.array(offsets, np.int64), "dense_idx": np.concatenate(dense),
-                                       "point2D_idxs": np.concatenate(idxs), "xy": np.concatenate(xy)})
-    return num_shards
+        arrays = {"names": np.array(names, dtype=str), "image_ids": np.array(ids, np.int64),
+                  "offsets": np.array(offsets, np.int64), "dense_idx": np.concatenate(dense),
+                  "point2D_idxs": np.concatenate(idxs), "xy": np.concatenate(xy)}
+        if db_global is not None:
+            arrays["db_global"] = np.asarray(db_global[i:i + shard_images], np.float32)
+        shard = first_shard + len(shards)
+        spill.save_shard_input(shard, arrays)
+        shards.append(shard)
+    return shards
+
+
+def _stored_shards(batch: dict[str, np.ndarray], spill_root: str, feature_dir: str, fusion, truncation_state: dict,
+                   chunk_points: int, num_points: int, tolerance: float | None) -> dict[str, np.ndarray]:
+    """Ray Data task body for old images' new observations: their local features come from the
+    map's FeatureStore and their global descriptor from the parent version, so no network runs
+    and no pixels are read (fused with THE fuse, spilled with the build's `spill_partials`)."""
+    from ..pipeline.codebook import ImageObservations, _check_features
+    from ..pipeline.fusion import Fuser, Truncation
+    from ..storage.feature_store import FeatureStore
+    from .build.spill import SpillDir, spill_partials
+
+    spill, store = SpillDir(spill_root), FeatureStore(feature_dir)
+    fuser = Fuser(fusion, Truncation.from_state(truncation_state))
+    rows = {"shard": [], "images": [], "observations": [], "skipped": []}
+    for shard in map(int, batch["shard"]):
+        done = spill.shard_done(shard)
+        if done is None:
+            data = spill.load_shard_input(shard)
+            offsets, dense, idxs, xy = data["offsets"], data["dense_idx"], data["point2D_idxs"], data["xy"]
+            fused = []
+            for j, name in enumerate(map(str, data["names"])):
+                s, e = offsets[j], offsets[j + 1]
+                local = store.get(name)
+                _check_features(name, local, ImageObservations(dense[s:e], idxs[s:e], xy[s:e]),
+                                fuser.truncation.out_dim, tolerance)
+                fused.append(fuser(local.descriptors[idxs[s:e]], data["db_global"][j]))
+            ranges = spill_partials(spill, shard, dense, np.concatenate(fused), chunk_points, num_points)
+            done = spill.mark_shard_done(shard, images=len(data["names"]), observations=len(dense), ranges=ranges)
+        for key, value in zip(rows, (shard, done["images"], done["observations"], False)):
+            rows[key].append(value)
+    return {k: np.array(v) for k, v in rows.items()}
 
 
 def update_codebook(updated_map: str | Path, images_root: str | Path, store_url: str | Path,
@@ -123,14 +165,15 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
     spill_dir: work folder (default `<updated_map>/spill`; removed after publishing unless
         `config.keep_spill`).
     """
-    from ..pipeline.codebook import CodebookError
+    import ray
+
     from ..pipeline.map_update import UPDATE_FILE, MapUpdateError, NewObservations
     from ..pipeline.triangulation import MapPaths
     from ..storage.codebook_store import CodebookStore
     from ..storage.colmap import read_model
     from .build.reduce import run_reduce
     from .build.spill import SpillDir, write_partial
-    from .build_map import ImageBuildPlan, run_image_shards
+    from .build_map import ImageBuildPlan, _map_shards, run_image_shards
     from .ray_runtime import init_ray
 
     init_ray()
@@ -166,33 +209,38 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
         shutil.rmtree(spill.root)
     record = spill.claim(f"upd-{config.fingerprint()}-{parent_version}-{paths.root.resolve()}", store_url)
 
-    # Shards: every new image (each needs its global descriptor), and old images with new observations.
+    # Shards 0..S-1: every new image (each needs its global descriptor), through the build's
+    # actor pool; then the old images with new observations (of new points), from stored
+    # features and stored global descriptors; the parent's rows of the rewritten chunks last.
     new_images = set(changes.new_image_ids.tolist())
-    image_ids = sorted(new_images | set(changes.image_ids.tolist()))
-    num_shards = _write_shard_inputs(spill, rec, changes, image_ids, dense_of, config.shard_images)
+    old_images = sorted(set(changes.image_ids.tolist()) - new_images)
+    new_shards = _write_shard_inputs(spill, rec, changes, sorted(new_images), dense_of, config.shard_images, 0)
+    parent_global = np.asarray(reader.db_global[...], dtype=np.float32)
+    parent_rows = {name: i for i, name in enumerate(reader.db_names)}
+    old_shards = _write_shard_inputs(spill, rec, changes, old_images, dense_of, config.shard_images, len(new_shards),
+                                     parent_global[[parent_rows[rec.image(i).name] for i in old_images]])
+    parent_shard = len(new_shards) + len(old_shards)
     transform = reader.transform_arrays()
-    G = int(reader.db_global.shape[1])
+    truncation_state = transform.get("truncation", {})
     plan = ImageBuildPlan(spill=spill, store_url=store_url, images_root=str(images_root), feature_dir=info["features"],
-                          num_points=P + Q, num_shards=num_shards, dim=reader.dim, global_dim=G,
-                          truncation_state=transform.get("truncation", {}), global_state=transform.get("global_state", {}),
-                          record=record, meta=reader.meta)
+                          num_points=P + Q, num_shards=len(new_shards), dim=reader.dim,
+                          global_dim=int(parent_global.shape[1]), truncation_state=truncation_state,
+                          global_state=transform.get("global_state", {}), record=record, meta=reader.meta)
     t_map = time.perf_counter()
     record["map"] = run_image_shards(plan, config, progress=progress)
+    record["map_stored"] = _map_shards(
+        old_shards, _stored_shards, desc="old images (stored features)", progress=progress,
+        fn_kwargs={"spill_root": str(spill.root), "feature_dir": info["features"], "fusion": config.fusion,
+                   "truncation_state": truncation_state, "chunk_points": C, "num_points": P + Q,
+                   "tolerance": config.keypoint_tolerance_px},
+        compute=ray.data.TaskPoolStrategy(), num_cpus=1)
     t_map = time.perf_counter() - t_map
 
-    # Database globals: the parent's, then the new images' (image-id order); re-encoded old
-    # images must give what the parent stored.
-    parent_rows = {name: i for i, name in enumerate(reader.db_names)}
-    parent_global = np.asarray(reader.db_global[...], dtype=np.float32)
+    # Database globals: the parent's, then the new images' (image-id order).
     fresh: dict[str, np.ndarray] = {}
-    for shard in range(num_shards):
+    for shard in new_shards:
         data = spill.load_globals(shard)
-        for name, image_id, g in zip(data["names"], data["image_ids"], data["descriptors"]):
-            if int(image_id) in new_images:
-                fresh[str(name)] = g
-            elif not np.allclose(g, parent_global[parent_rows[str(name)]], rtol=1e-4, atol=1e-5):
-                raise CodebookError(f"old image {name}: its global descriptor differs from the one in {parent_version} "
-                                    "(features or global model changed since the parent was built)")
+        fresh.update({str(name): g for name, g in zip(data["names"], data["descriptors"])})
     new_names = [rec.image(i).name for i in sorted(new_images)]
     db_names = np.concatenate([reader.db_names, np.array(new_names, dtype=str)])
     db_global = np.concatenate([parent_global, np.stack([fresh[n] for n in new_names]).astype(np.float32)])
@@ -222,20 +270,22 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
                 old = reader.read_range(start, min(stop, P), ("xyz", "sums", "counts"))
                 if not np.array_equal(old.xyz, xyz[: len(old)]):
                     raise MapUpdateError(f"range {k}: the updated map moved old points (update_map_geometry never does)")
-                write_partial(spill.partial(k, num_shards), np.arange(len(old), dtype=np.int32), old.counts, old.sums)
+                write_partial(spill.partial(k, parent_shard), np.arange(len(old), dtype=np.int32), old.counts, old.sums)
         record["reduce"] = run_reduce(writer, store_url, spill, config.reduce_tasks, config.cpus_per_reducer, progress)
         version = writer.publish()
     except BaseException:
         writer.abort()
         raise
     record.update({"version": version, "released_chunks": sorted(released), "rewritten_chunks": sorted(todo),
-                   "shared_chunks": len(ranges) - len(todo), "seconds_map": t_map})
+                   "shared_chunks": len(ranges) - len(todo), "seconds_map": t_map,
+                   "encoded_images": len(new_images), "stored_images": len(old_images)})
     spill.write_record(record)
     if not config.keep_spill:
         shutil.rmtree(spill.root, ignore_errors=True)
-    logger.info("published %s (child of %s): %d new images, %d touched + %d new points, %d new observations; "
-                "%d of %d chunks rewritten, in %.1f s", version, parent_version, len(new_names), len(touched), Q,
-                len(changes.point_ids), len(todo), len(ranges), time.perf_counter() - t0)
+    logger.info("published %s (child of %s): %d new images encoded, %d old images' new observations from stored "
+                "features; %d touched + %d new points, %d new observations; %d of %d chunks rewritten, in %.1f s",
+                version, parent_version, len(new_names), len(old_images), len(touched), Q, len(changes.point_ids),
+                len(todo), len(ranges), time.perf_counter() - t0)
     return version
 
 

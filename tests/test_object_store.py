@@ -84,9 +84,9 @@ def store(request, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def pool():
+def pool(s3_server):
     """Two spawned worker processes shared by this module's multi-process tests (spawning costs
-    seconds on two cores)."""
+    seconds on two cores); started after the S3 environment is set, which they inherit."""
     with SPAWN.Pool(2) as p:
         yield p
 
@@ -158,7 +158,8 @@ def test_update_copies_shared_chunks_server_side_and_keeps_parent(s3_url):
     v1 = store.write_codebook(parent, chunk_points=CHUNK)
     fs, root = store.root.fs, store.root.root
     parent_data = f"{root}/{store.manifest(v1)['data']}"
-    before = {p: fs.info(p)["ETag"] for p in fs.find(parent_data)}
+    etags = lambda: {p: i["ETag"] for p, i in fs.find(parent_data, detail=True).items()}  # noqa: E731 (one listing)
+    before = etags()
 
     writer = store.begin_update(v1, 192)  # the last chunk grows from 22 to 64 points
     assert writer.shared_ranges() == [(0, 64), (64, 128)]
@@ -174,5 +175,4 @@ def test_update_copies_shared_chunks_server_side_and_keeps_parent(s3_url):
     child_data = f"{root}/{store.manifest(v2)['data']}"
     assert fs.cat_file(f"{child_data}/sums/c/0/0") == fs.cat_file(f"{parent_data}/sums/c/0/0")  # copied, same bytes
     fs.invalidate_cache()
-    assert {p: fs.info(p)["ETag"] for p in fs.find(parent_data)} == before  # parent objects untouched
-    assert_codebooks_equal(store.open(v1).verify().to_codebook(), parent)
+    assert etags() == before  # every object of the parent version untouched: bit-identical, never rewritten

@@ -117,6 +117,8 @@ def test_update_adds_only_new_observations_and_shares_untouched_chunks(fountain,
     # counts of touched points grew by exactly their new observations; untouched ones are bit-identical
     old = np.isin(changes.point_ids, parent.point_ids)
     assert set(changes.image_ids[old].tolist()) <= set(changes.new_image_ids.tolist())
+    # new points also observe old images' unmatched keypoints (fused from stored features)
+    assert set(changes.image_ids[~old].tolist()) - set(changes.new_image_ids.tolist())
     added = np.zeros(P, np.int64)
     np.add.at(added, np.searchsorted(parent.point_ids, changes.point_ids[old]), 1)
     np.testing.assert_array_equal(child.counts[:P], parent.counts + added)
