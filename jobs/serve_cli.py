@@ -30,6 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--version", default=None, help="codebook version to serve (default: the latest, followed)")
     p.add_argument("--variant", default=None, choices=("light", "heavy"), help="default variant")
     p.add_argument("--write-config", default=None, metavar="YAML", help="write the Serve config and exit")
+    p.add_argument("--address", default=None, help="existing Ray cluster (default: $RAY_ADDRESS, else a local one)")
     p.set_defaults(func=_serve)
 
     q = subparsers.add_parser("localize-images", help="localize a folder of query images with a running service")
@@ -68,10 +69,13 @@ def _serve(args) -> int:
     from ..pipeline.errors import FormatError
     from ..serving.config import write_serve_config
 
+    from ..serving.maps import is_url
+
     config = serve_config_from_args(args)
-    if not Path(config.map).exists():
-        raise FormatError(config.map, None, "map: no such codebook store folder or .npz file")
-    config = config.replace(map=str(Path(config.map).resolve()))  # replicas may run elsewhere
+    if not is_url(config.map):
+        if not Path(config.map).exists():
+            raise FormatError(config.map, None, "map: no such codebook store folder or .npz file")
+        config = config.replace(map=str(Path(config.map).resolve()))  # replicas may run elsewhere
     if args.write_config:
         print(write_serve_config(config, args.write_config))
         return 0
@@ -80,7 +84,9 @@ def _serve(args) -> int:
 
     from ..serving.app import deploy
 
-    ray.init(include_dashboard=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    from .ray_runtime import init_ray
+
+    init_ray(address=args.address)
     url = deploy(config)
     print(f"serving {config.map} at {url} (docs: {url}/docs); Ctrl-C stops", flush=True)
     try:

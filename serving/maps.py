@@ -28,8 +28,13 @@ from .config import ServeConfig
 logger = logging.getLogger(__name__)
 
 
+def is_url(path: str | Path) -> bool:
+    return "://" in str(path)
+
+
 def is_store(path: str | Path) -> bool:
-    return Path(path).is_dir()
+    """A versioned codebook store (a folder or an object-store URL), as opposed to one .npz."""
+    return is_url(path) or Path(path).is_dir()
 
 
 def map_name(path: str | Path) -> str:

@@ -225,3 +225,19 @@ def test_update_with_missing_pose_or_mismatched_camera_publishes_nothing(fountai
                    fountain["store"], tmp_path / "wrongparent", config=CONFIG)
     assert store.versions() == versions and store.staging() == []
     assert not any((tmp_path / d).exists() for d in ("nopose", "badcam", "dup", "wrongparent"))
+
+
+def test_pairs_for_new_images_on_a_large_map_never_pair_two_old_images(fountain):
+    """Above `exhaustive_up_to`, only the new images' neighbourhood is scored (poses only)."""
+    from fuseloc.pipeline.map_update import pairs_for_new_images
+    from fuseloc.pipeline.pairs import CovisibilityConfig
+
+    union = _subset(fountain["reference"], fountain["names"])
+    config = CovisibilityConfig(exhaustive_up_to=0, max_candidates=3, max_pairs_per_image=3)
+    pairs = pairs_for_new_images(union, fountain["batch"], config)
+    new = set(fountain["batch"])
+    assert pairs and all(p[0] < p[1] and (p[0] in new or p[1] in new) for p in pairs)
+    assert {n for p in pairs for n in p} >= new  # every new image is matched with something
+    # exhaustive for small maps: each new image with every other image
+    small = pairs_for_new_images(union, fountain["batch"])
+    assert len(small) == len(fountain["batch"]) * (len(fountain["names"]) - 1) - 1
