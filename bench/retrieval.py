@@ -101,21 +101,22 @@ def evaluate(preset: str, images, db, resize_max: int | None, local_cache: dict)
     t0 = time.perf_counter()
     cfg = parse_preset(preset, resize_max)
     ex = get_global_extractor(cfg)
-    local, t_local = None, 0.0
+    local, t_local, t_spent = None, 0.0, 0.0
     if cfg.name == "vlad":
         key = (cfg.local, cfg.local_max_keypoints, cfg.resize_max)
         if key not in local_cache:
             t1 = time.perf_counter()
             local_cache[key] = ([ex.local_features(im) for im in images], (time.perf_counter() - t1) / len(images))
+            t_spent = local_cache[key][1] * len(images)
         local, t_local = local_cache[key]
         ex.fit(local=[local[j] for j in db])
     else:
         ex.fit([images[j] for j in db])
-    t_fit = time.perf_counter() - t0 - (t_local * len(images) if cfg.name == "vlad" else 0.0)
+    t_fit = time.perf_counter() - t0 - t_spent
     t0 = time.perf_counter()
     descs = np.stack([ex.extract(im, None if local is None else local[i]) for i, im in enumerate(images)])
     t_ext = (time.perf_counter() - t0) / len(images) + t_local
-    return descs, ex.dim, max(t_fit, 0.0), t_ext
+    return descs, ex.dim, t_fit, t_ext
 
 
 def main(argv=None) -> int:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 
+from .cli_options import add_local_feature_args, local_feature_config
+
 
 def register_build(map_subparsers) -> None:
     """Add `build` to the `fuseloc map` actions."""
@@ -23,9 +25,7 @@ def register_build(map_subparsers) -> None:
     p.add_argument("--images", required=True, help="folder the model's image names are relative to")
     p.add_argument("--store", required=True, help="codebook store (folder or URL)")
     p.add_argument("--preset", default="cpu", help="build preset: cpu-small, cpu, gpu (default: cpu)")
-    p.add_argument("--feature", default="aliked-n16", help="local feature preset (default: aliked-n16)")
-    p.add_argument("--max-keypoints", type=int, default=None, help="keypoint budget (default: the preset's)")
-    p.add_argument("--resize-max", type=int, default=1024, help="longest side for detection; 0 = full (default: 1024)")
+    add_local_feature_args(p)
     p.add_argument("--feature-dir", default=None, help="FeatureStore folder with precomputed features to reuse")
     p.add_argument("--global", dest="global_preset", default=None,
                    help="global descriptor preset (default: VLAD over the local features)")
@@ -50,19 +50,12 @@ def config_from_args(args: argparse.Namespace):
     """The BuildConfig the flags describe (the preset, then the flags that were given)."""
     from dataclasses import replace
 
-    from ..pipeline.errors import ConfigError
-    from ..pipeline.features.registry import default_config
     from ..pipeline.fusion import TruncationConfig, fusion_preset
     from ..pipeline.global_features.base import GlobalConfig
     from ..pipeline.global_features.registry import global_config
     from .build.config import build_preset
 
-    if args.resize_max < 0:
-        raise ConfigError(f"--resize-max must be >= 0, got {args.resize_max}")
-    overrides = {"resize_max": args.resize_max or None}
-    if args.max_keypoints is not None:
-        overrides["max_keypoints"] = args.max_keypoints
-    feature = default_config(args.feature, **overrides)
+    feature = local_feature_config(args)
     if args.global_preset:
         global_ = global_config(args.global_preset)
     else:  # VLAD over the build's own local features: no second network to run

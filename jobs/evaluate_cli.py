@@ -28,11 +28,9 @@ def merge_thresholds(extra: Sequence[Sequence[float]] | None,
 
 
 def _write_json(obj, path: Path) -> Path:
-    from ..storage.records import atomic_output
+    from ..storage.atomic import write_text_atomic
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    return path
+    return write_text_atomic(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 
 def evaluate_files(

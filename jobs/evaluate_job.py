@@ -376,11 +376,9 @@ def _check_run(out_dir: Path, fingerprint: str, resume: bool) -> Path:
 
 
 def _write_json(obj, path: Path) -> Path:
-    from ..storage.records import atomic_output
+    from ..storage.atomic import write_text_atomic
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n", encoding="utf-8")
-    return path
+    return write_text_atomic(path, json.dumps(obj, indent=2, default=str) + "\n")
 
 
 def _check_precomputed(config: BatchConfig, names: list[str], dim: int, global_dim: int) -> None:

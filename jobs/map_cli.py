@@ -13,32 +13,17 @@ import argparse
 import json
 import logging
 
+from .cli_options import add_local_feature_args, local_feature_config
+
 logger = logging.getLogger(__name__)
 
 
 def _add_feature_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
-    p.add_argument("--feature", default="aliked-n16", help="local feature preset (default: aliked-n16)")
-    p.add_argument("--max-keypoints", type=int, default=None, help="keypoint budget (default: the preset's)")
-    p.add_argument("--resize-max", type=int, default=1024,
-                   help="longest image side for detection; 0 = full size (default: 1024)")
+    add_local_feature_args(p)
     p.add_argument("--out", required=True, help="output folder; the run goes to a provenance-named subfolder")
     p.add_argument("--feature-dir", default=None,
                    help="shared features folder to reuse (default: the run's features/ subfolder)")
-
-
-def _feature_config(args):
-    from ..pipeline.errors import ConfigError
-    from ..pipeline.features.registry import default_config
-
-    if args.resize_max is not None and args.resize_max < 0:
-        raise ConfigError(f"--resize-max must be >= 0, got {args.resize_max}")
-    overrides = {"resize_max": args.resize_max or None}
-    if args.max_keypoints is not None:
-        if args.max_keypoints < 1:
-            raise ConfigError(f"--max-keypoints must be >= 1, got {args.max_keypoints}")
-        overrides["max_keypoints"] = args.max_keypoints
-    return default_config(args.feature, **overrides)
 
 
 def _manifest(path):
@@ -60,7 +45,7 @@ def _triangulate(args) -> int:
     from ..pipeline.triangulation import TriangulationConfig, triangulate_map
 
     manifest = _manifest(args.manifest)
-    feature = _feature_config(args)
+    feature = local_feature_config(args)
     matcher = MatcherConfig(name=args.matcher, ratio=args.ratio if args.ratio > 0 else None)
     config = TriangulationConfig(
         max_epipolar_error=args.max_epipolar_error,
@@ -79,7 +64,7 @@ def _attach(args) -> int:
     from ..pipeline.sfm_attach import attach_features_to_model
 
     manifest = _manifest(args.manifest)
-    model = attach_features_to_model(manifest.images, manifest.model, _feature_config(args), args.out,
+    model = attach_features_to_model(manifest.images, manifest.model, local_feature_config(args), args.out,
                                      radius_px=args.radius, min_track_length=args.min_track_length,
                                      feature_dir=args.feature_dir)
     _report(model)

@@ -130,12 +130,13 @@ def _stored_shards(batch: dict[str, np.ndarray], spill_root: str, feature_dir: s
     from ..pipeline.codebook import ImageObservations, _check_features
     from ..pipeline.fusion import Fuser, Truncation
     from ..storage.feature_store import FeatureStore
+    from .build.rows import shard_rows
     from .build.spill import SpillDir, spill_partials
 
     spill, store = SpillDir(spill_root), FeatureStore(feature_dir)
     fuser = Fuser(fusion, Truncation.from_state(truncation_state))
-    rows = {"shard": [], "images": [], "observations": [], "skipped": []}
-    for shard in map(int, batch["shard"]):
+
+    def encode(shard: int) -> dict:
         done = spill.shard_done(shard)
         if done is None:
             data = spill.load_shard_input(shard)
@@ -149,9 +150,9 @@ def _stored_shards(batch: dict[str, np.ndarray], spill_root: str, feature_dir: s
                 fused.append(fuser(local.descriptors[idxs[s:e]], data["db_global"][j]))
             ranges = spill_partials(spill, shard, dense, np.concatenate(fused), chunk_points, num_points)
             done = spill.mark_shard_done(shard, images=len(data["names"]), observations=len(dense), ranges=ranges)
-        for key, value in zip(rows, (shard, done["images"], done["observations"], False)):
-            rows[key].append(value)
-    return {k: np.array(v) for k, v in rows.items()}
+        return {"shard": shard, "images": done["images"], "observations": done["observations"], "skipped": False}
+
+    return shard_rows(batch["shard"], encode)  # a FuseLocError travels back to the driver as itself
 
 
 def update_codebook(updated_map: str | Path, images_root: str | Path, store_url: str | Path,

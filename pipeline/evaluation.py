@@ -230,12 +230,14 @@ class Evaluation:
         return format_comparison({label or "result": self})
 
 
-def _cm_deg(t_m: float, r_deg: float) -> str:
+def format_pose_error(t_m: float, r_deg: float, template: str = "{t} cm / {r}°") -> str:
+    """A (translation m, rotation deg) error as text: centimetres with 1 decimal, degrees with 2,
+    "inf" for failures, "n/a" for NaN (nothing to measure); `template` places the two."""
     if math.isnan(t_m):
         return "n/a"
     t = "inf" if math.isinf(t_m) else f"{100 * t_m:.1f}"
     r = "inf" if math.isinf(r_deg) else f"{r_deg:.2f}"
-    return f"{t} cm / {r}°"
+    return template.format(t=t, r=r)
 
 
 def format_comparison(evaluations: Mapping[str, Evaluation]) -> str:
@@ -254,8 +256,8 @@ def format_comparison(evaluations: Mapping[str, Evaluation]) -> str:
         rows.append([
             label,
             f"{e.num_localized}/{e.num_queries}",
-            _cm_deg(e.median_translation_error_m, e.median_rotation_error_deg),
-            _cm_deg(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
+            format_pose_error(e.median_translation_error_m, e.median_rotation_error_deg),
+            format_pose_error(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
             *[f"{p:.1f}" for p in e.recall_percent],
         ])
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(heads)]

@@ -30,6 +30,21 @@ def rigid(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(pycolmap.Rotation3d(project_to_so3(R)), np.asarray(t, dtype=np.float64))
 
 
+def quat_wxyz(rotation: pycolmap.Rotation3d) -> np.ndarray:
+    """The rotation's unit quaternion `[4]` float64 in the (qw, qx, qy, qz) order of COLMAP's
+    text files (and NVM, Cambridge, the service's JSON); pycolmap itself stores x, y, z, w."""
+    qx, qy, qz, qw = rotation.quat
+    return np.array([qw, qx, qy, qz], dtype=np.float64)
+
+
+def rotation_from_wxyz(q_wxyz) -> pycolmap.Rotation3d:
+    """pycolmap.Rotation3d from a (qw, qx, qy, qz) quaternion `[4]`, normalised to unit length
+    (pycolmap does not normalise; callers that care check the norm first)."""
+    qw, qx, qy, qz = np.asarray(q_wxyz, dtype=np.float64)
+    q = np.array([qx, qy, qz, qw])
+    return pycolmap.Rotation3d(q / np.linalg.norm(q))
+
+
 def camera_center(cam_from_world: pycolmap.Rigid3d) -> np.ndarray:
     """Camera centre in world coordinates, `[3]`."""
     R = cam_from_world.rotation.matrix()

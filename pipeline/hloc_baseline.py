@@ -22,7 +22,7 @@ import pycolmap
 from .errors import ConfigError, ShapeError, UnknownNameError
 from .features.base import LocalFeatures
 from .global_features.retrieval import nearest_database_images
-from .localize import failure, pose_result
+from .localize import failure, localize_image, pose_result
 from .pose import PoseConfig, estimate_pose
 from .results import LocalizationResult
 from .shapes import check_finite, check_shape
@@ -89,18 +89,7 @@ class HierarchicalLocalizer:
 
     def localize(self, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
         """Image `[H x W x 3]` uint8 RGB -> LocalizationResult (extraction timed too)."""
-        if self.local_extractor is None or self.global_extractor is None:
-            raise ConfigError("HierarchicalLocalizer.localize needs local and global extractors; "
-                              "use localize_features for precomputed descriptors")
-        t = time.perf_counter()
-        local = self.local_extractor.extract(image)
-        t_local = time.perf_counter() - t
-        t = time.perf_counter()
-        global_desc = self.global_extractor.extract(image, local)
-        t_global = time.perf_counter() - t
-        result = self.localize_features(local, global_desc, camera, name)
-        result.timings = {"extract": t_local, "global": t_global, **result.timings}
-        return result
+        return localize_image(self, image, camera, name)
 
     def correspondences(self, local: LocalFeatures, retrieved: list[int]):
         """(query keypoint rows `[K]`, point3D ids `[K]`, xyz `[K x 3]`) from matching the query

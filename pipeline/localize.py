@@ -96,6 +96,24 @@ def pose_result(name: str, variant: str, estimate: PoseEstimate | None, num_matc
                               num_inliers=estimate.num_inliers, timings=timings, variant=variant, info=info)
 
 
+def localize_image(localizer, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
+    """Image `[H x W x 3]` uint8 RGB -> `localizer.localize_features(local, global, camera, name)`
+    with both extractions timed ("extract", "global"); the `localize` of every localizer that
+    has `local_extractor`, `global_extractor` and `localize_features` (Localizer, hloc's)."""
+    if localizer.local_extractor is None or localizer.global_extractor is None:
+        raise ConfigError(f"{type(localizer).__name__}.localize needs local and global extractors; "
+                          "use localize_features for precomputed descriptors")
+    t = time.perf_counter()
+    local = localizer.local_extractor.extract(image)
+    t_local = time.perf_counter() - t
+    t = time.perf_counter()
+    global_desc = localizer.global_extractor.extract(image, local)
+    t_global = time.perf_counter() - t
+    result = localizer.localize_features(local, global_desc, camera, name)
+    result.timings = {"extract": t_local, "global": t_global, **result.timings}
+    return result
+
+
 class Localizer:
     """Localizes query images against a codebook. The index is built once, here (or passed in)."""
 
@@ -121,18 +139,7 @@ class Localizer:
 
     def localize(self, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
         """Image `[H x W x 3]` uint8 RGB -> LocalizationResult (extraction timed too)."""
-        if self.local_extractor is None or self.global_extractor is None:
-            raise ConfigError("Localizer.localize needs local and global extractors; "
-                              "use localize_features for precomputed descriptors")
-        t = time.perf_counter()
-        local = self.local_extractor.extract(image)
-        t_local = time.perf_counter() - t
-        t = time.perf_counter()
-        global_desc = self.global_extractor.extract(image, local)
-        t_global = time.perf_counter() - t
-        result = self.localize_features(local, global_desc, camera, name)
-        result.timings = {"extract": t_local, "global": t_global, **result.timings}
-        return result
+        return localize_image(self, image, camera, name)
 
     def localize_features(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
                           name: str) -> LocalizationResult:

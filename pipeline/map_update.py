@@ -196,12 +196,8 @@ def _two_view_geometry(image0: pycolmap.Image, image1: pycolmap.Image, inliers: 
     return geometry
 
 
-def _tracks(rec: pycolmap.Reconstruction, point_ids) -> dict[int, set[tuple[int, int]]]:
-    return {int(p): {(e.image_id, e.point2D_idx) for e in rec.point3D(int(p)).track.elements} for p in point_ids}
-
-
 def _filter_new_observations(rec: pycolmap.Reconstruction, manager: pycolmap.ObservationManager,
-                             new_image_ids: set[int], old_ids: set[int], max_error_px: float) -> int:
+                             new_image_ids: set[int], max_old_id: int, max_error_px: float) -> int:
     """Delete new images' observations of old points that reproject worse than `max_error_px`
     (COLMAP's triangulator continues tracks on an angular threshold; the full build's bundle
     adjustment filter is in pixels). Old observations are never touched."""
@@ -210,7 +206,7 @@ def _filter_new_observations(rec: pycolmap.Reconstruction, manager: pycolmap.Obs
     removed = 0
     for image_id in sorted(new_image_ids):
         image = rec.image(image_id)
-        idxs = [i for i, p in enumerate(image.points2D) if p.has_point3D() and p.point3D_id in old_ids]
+        idxs = [i for i, p in enumerate(image.points2D) if p.has_point3D() and p.point3D_id <= max_old_id]
         if not idxs:
             continue
         xyz = np.array([rec.point3D(image.points2D[i].point3D_id).xyz for i in idxs])
@@ -228,11 +224,14 @@ def triangulate_new_images(union: pycolmap.Reconstruction, new_image_ids: list[i
     """In place: triangulate the new images into `union` (old points present) from the verified
     matches {(image_id0, image_id1): [M x 2] point2D indices}. Returns what changed.
 
-    Raises MapUpdateError if an old point lost an observation, moved or vanished (the codebook
-    update relies on old tracks only growing)."""
-    old_ids = np.array(sorted(union.point3D_ids()), dtype=np.int64)
-    old_tracks = _tracks(union, old_ids)
-    old_xyz = {p: union.point3D(int(p)).xyz.copy() for p in old_ids}
+    Raises MapUpdateError if an old point lost an observation or vanished (the codebook update
+    relies on old tracks only growing, by new images' observations)."""
+    # Bookkeeping stays out of Python loops over the whole map: only the new images' points2D
+    # and the new points are walked; counts done in C++ prove nothing else changed.
+    old_ids = np.fromiter(union.point3D_ids(), dtype=np.int64)
+    old_ids.sort()
+    max_old = int(old_ids[-1]) if len(old_ids) else -1
+    old_observations = union.compute_num_observations()
     graph = pycolmap.CorrespondenceGraph()
     # COLMAP's ObservationManager indexes every image of the reconstruction in the graph (an
     # entry per image: cheap); only the new pairs carry correspondences.
@@ -248,45 +247,44 @@ def triangulate_new_images(union: pycolmap.Reconstruction, new_image_ids: list[i
         triangulator.triangulate_image(options, int(image_id))
 
     new_set = set(map(int, new_image_ids))
-    old_set = set(map(int, old_ids))
-    max_err = (config.final_max_reproj_error or config.filter_max_reproj_error) * scale
-    n_bad = _filter_new_observations(union, manager, new_set, old_set, config.filter_max_reproj_error * scale)
-    created = set(union.point3D_ids()) - old_set
+    n_bad = _filter_new_observations(union, manager, new_set, max_old, config.filter_max_reproj_error * scale)
+    created = {p for p in union.point3D_ids() if p > max_old}
     if created:
+        max_err = (config.final_max_reproj_error or config.filter_max_reproj_error) * scale
         manager.filter_points3D_with_large_reprojection_error(max_err, created)
-        manager.filter_points3D_with_small_triangulation_angle(config.min_tri_angle_deg, set(union.point3D_ids()) - old_set)
-    for pid in set(union.point3D_ids()) - old_set:
-        if union.point3D(pid).track.length() < config.min_track_length:
-            union.delete_point3D(pid)
+        created = {p for p in created if union.exists_point3D(p)}
+        manager.filter_points3D_with_small_triangulation_angle(config.min_tri_angle_deg, created)
+        for pid in [p for p in created if union.exists_point3D(p)]:
+            if union.point3D(pid).track.length() < config.min_track_length:
+                union.delete_point3D(pid)
+    new_ids = np.array(sorted(p for p in union.point3D_ids() if p > max_old), dtype=np.int64)
     logger.info("update triangulation: %d new points, %d new observations of old points rejected (> %.1f px)",
-                union.num_points3D() - len(old_ids), n_bad, config.filter_max_reproj_error * scale)
+                len(new_ids), n_bad, config.filter_max_reproj_error * scale)
 
-    rows_p, rows_i, rows_k, touched = [], [], [], []
-    for pid in old_ids:
-        pid = int(pid)
-        if not union.exists_point3D(pid):
-            raise MapUpdateError(f"the update deleted old point {pid} (old tracks may only grow)")
-        track = _tracks(union, [pid])[pid]
-        if not old_tracks[pid] <= track or not np.array_equal(union.point3D(pid).xyz, old_xyz[pid]):
-            raise MapUpdateError(f"the update changed old point {pid} (old tracks may only grow, points never move)")
-        added = sorted(track - old_tracks[pid])
-        if added:
-            if any(i not in new_set for i, _ in added):
-                raise MapUpdateError(f"old point {pid} gained an observation from an old image")
-            touched.append(pid)
-            for image_id, idx in added:
-                rows_p.append(pid), rows_i.append(image_id), rows_k.append(idx)
-    new_ids = np.array(sorted(set(union.point3D_ids()) - old_set), dtype=np.int64)
-    if len(new_ids) and len(old_ids) and new_ids[0] <= old_ids[-1]:
-        raise MapUpdateError(f"new point id {new_ids[0]} is not above the map's largest id {old_ids[-1]}")
+    rows_p, rows_i, rows_k = [], [], []
+    for image_id in sorted(new_set):  # new observations of old points: only new images add them
+        for idx, p in enumerate(union.image(image_id).points2D):
+            if p.has_point3D() and p.point3D_id <= max_old:
+                rows_p.append(p.point3D_id), rows_i.append(image_id), rows_k.append(idx)
+    touched = np.unique(np.array(rows_p, np.int64))
+    added_to_old = len(rows_p)
+    new_observations = 0
     for pid in new_ids:
-        for e in sorted((e.image_id, e.point2D_idx) for e in union.point3D(int(pid)).track.elements):
-            rows_p.append(int(pid)), rows_i.append(e[0]), rows_k.append(e[1])
+        for e in union.point3D(int(pid)).track.elements:
+            rows_p.append(int(pid)), rows_i.append(e.image_id), rows_k.append(e.point2D_idx)
+            new_observations += 1
+    old_now = union.compute_num_observations() - new_observations
+    # no old point deleted or merged away, and old points hold their old observations plus
+    # exactly the new images' ones (no point moves either: nothing here refines positions)
+    if union.num_points3D() - len(new_ids) != len(old_ids) or old_now != old_observations + added_to_old:
+        raise MapUpdateError(f"the update changed old points beyond adding new images' observations "
+                             f"({len(old_ids)} -> {union.num_points3D() - len(new_ids)} old points, "
+                             f"{old_observations} -> {old_now} of their observations)")
     order = np.lexsort((np.array(rows_k, np.int64), np.array(rows_i, np.int64))) if rows_p else np.zeros(0, np.int64)
     return NewObservations(
         new_image_ids=np.array(sorted(new_set), dtype=np.int64),
         point_ids=np.array(rows_p, np.int64)[order], image_ids=np.array(rows_i, np.int64)[order],
-        point2D_idxs=np.array(rows_k, np.int64)[order], touched_point_ids=np.array(touched, np.int64),
+        point2D_idxs=np.array(rows_k, np.int64)[order], touched_point_ids=touched,
         new_point_ids=new_ids)
 
 

@@ -27,7 +27,7 @@ import pycolmap
 
 from ..pipeline.errors import FuseLocError
 from ..pipeline.features.base import LocalFeatures
-from ..pipeline.geometry import camera_center
+from ..pipeline.geometry import camera_center, quat_wxyz, rotation_from_wxyz
 from ..pipeline.results import LocalizationResult
 from ..storage.queries import camera_model_param_counts
 
@@ -220,8 +220,7 @@ def _jsonable(x):
 
 
 def pose_to_dict(cam_from_world: pycolmap.Rigid3d) -> dict:
-    qx, qy, qz, qw = cam_from_world.rotation.quat  # pycolmap: x, y, z, w
-    return {"cam_from_world": {"qvec_wxyz": [float(qw), float(qx), float(qy), float(qz)],
+    return {"cam_from_world": {"qvec_wxyz": [float(v) for v in quat_wxyz(cam_from_world.rotation)],
                                "tvec": [float(v) for v in cam_from_world.translation]},
             "camera_center": [float(v) for v in camera_center(cam_from_world)]}
 
@@ -248,8 +247,7 @@ def result_from_dict(d: dict) -> LocalizationResult:
     pose = None
     if d.get("pose"):
         p = d["pose"]["cam_from_world"]
-        qw, qx, qy, qz = p["qvec_wxyz"]
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([qx, qy, qz, qw])), np.array(p["tvec"], np.float64))
+        pose = pycolmap.Rigid3d(rotation_from_wxyz(p["qvec_wxyz"]), np.array(p["tvec"], np.float64))
     info = {**d.get("info", {}), "map": d.get("map", {})}
     return LocalizationResult(name=d["name"], cam_from_world=pose, num_matches=d.get("num_matches", 0),
                               num_inliers=d.get("num_inliers", 0), timings=d.get("timings", {}),

@@ -9,8 +9,6 @@ reference.) Also here: a small npz format for database global descriptors, the i
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +18,7 @@ import numpy as np
 from ..pipeline.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, Codebook
 from ..pipeline.errors import FormatError, FuseLocError
 from ..pipeline.shapes import check_finite, check_shape
+from .atomic import atomic_open
 
 _ARRAYS = ("point_ids", "xyz", "descriptors", "sums", "counts", "db_image_names", "db_global")
 _TRUNC, _GSTATE = "truncation/", "global_state/"
@@ -28,19 +27,9 @@ _TRUNC, _GSTATE = "truncation/", "global_state/"
 def _write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     """np.savez into a temp file beside `path`, fsync, then os.replace: readers see the old
     file or the complete new one, never a partial write."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:  # a file object, so numpy does not append ".npz"
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return Path(path)
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:

@@ -12,8 +12,6 @@ are not stored.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path, PurePosixPath
 
@@ -21,6 +19,7 @@ import numpy as np
 
 from ..pipeline.errors import FormatError, FuseLocError
 from ..pipeline.features.base import LocalFeatures
+from .atomic import atomic_open
 
 SUFFIX = ".npz"
 _KEYS = ("keypoints", "descriptors", "scores", "image_size")
@@ -68,7 +67,6 @@ class FeatureStore:
     def put(self, name: str, features: LocalFeatures) -> Path:
         """Write one image's features atomically; replaces an existing entry."""
         path = self.path(name)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {
             "keypoints": np.asarray(features.keypoints, dtype=np.float32),
             "descriptors": np.asarray(features.descriptors, dtype=np.float32),
@@ -77,16 +75,8 @@ class FeatureStore:
             "feature": np.asarray(str(features.meta.get("feature", ""))),
         }
         # The temporary name does not end in .npz, so names() never lists a half-written file.
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_open(path, "wb") as f:
+            np.savez(f, **arrays)
         return path
 
     def get(self, name: str) -> LocalFeatures:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from ..pipeline.errors import FormatError
+from .atomic import write_text_atomic
 
 MANIFEST_FORMAT = "fuseloc-dataset"
 MANIFEST_VERSION = 1
@@ -89,8 +90,7 @@ def save_manifest(m: DatasetManifest, path: str | Path) -> Path:
         p = getattr(resolved, key)
         doc[key] = None if p is None else Path(os.path.relpath(p, folder)).as_posix()
     doc["world_offsets"] = {k: [float(x) for x in v] for k, v in sorted(m.world_offsets.items())}
-    path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    return path
+    return write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
 
 
 def load_manifest(path: str | Path) -> DatasetManifest:

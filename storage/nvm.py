@@ -37,7 +37,7 @@ import pycolmap
 from tqdm import tqdm
 
 from ..pipeline.errors import FormatError
-from ..pipeline.geometry import rigid
+from ..pipeline.geometry import camera_center, quat_wxyz, rigid, rotation_from_wxyz
 from .colmap import add_posed_image
 from .text import format_float, parse_float, parse_floats
 
@@ -63,16 +63,13 @@ class NVMCamera:
     radial: float = 0.0
 
     def cam_from_world(self) -> pycolmap.Rigid3d:
-        qw, qx, qy, qz = self.quaternion_wxyz
-        R = pycolmap.Rotation3d(np.array([qx, qy, qz, qw]) / np.linalg.norm(self.quaternion_wxyz)).matrix()
+        R = rotation_from_wxyz(self.quaternion_wxyz).matrix()
         return rigid(R, -R @ np.asarray(self.center, dtype=np.float64))
 
     @classmethod
     def from_pose(cls, name: str, focal: float, cam_from_world: pycolmap.Rigid3d, radial: float = 0.0) -> "NVMCamera":
-        qx, qy, qz, qw = cam_from_world.rotation.quat  # pycolmap order is x, y, z, w
-        R = cam_from_world.rotation.matrix()
-        return cls(name, float(focal), (float(qw), float(qx), float(qy), float(qz)),
-                   -R.T @ np.asarray(cam_from_world.translation), float(radial))
+        qw, qx, qy, qz = (float(v) for v in quat_wxyz(cam_from_world.rotation))
+        return cls(name, float(focal), (qw, qx, qy, qz), camera_center(cam_from_world), float(radial))
 
 
 @dataclass(frozen=True, eq=False)

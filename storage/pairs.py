@@ -9,6 +9,7 @@ from collections.abc import Collection, Iterable
 from pathlib import Path
 
 from ..pipeline.errors import FormatError, FuseLocError
+from .atomic import write_text_atomic
 
 Pair = tuple[str, str]
 
@@ -58,8 +59,4 @@ def write_pairs(pairs: Iterable[Pair], path: str | Path) -> Path:
             if not name or any(c.isspace() for c in name):
                 raise FuseLocError(f"image name {name!r} cannot be written to a pair file (empty or whitespace)")
         lines.append(f"{name0} {name1}\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(lines), encoding="utf-8")
-    tmp.replace(path)  # readers never see a half-written file
-    return path
+    return write_text_atomic(path, "".join(lines))  # readers never see a half-written file

@@ -15,6 +15,8 @@ import numpy as np
 import pycolmap
 
 from ..pipeline.errors import FormatError
+from ..pipeline.geometry import quat_wxyz, rotation_from_wxyz
+from .atomic import write_text_atomic
 from .text import format_float, parse_floats, read_lines
 
 logger = logging.getLogger(__name__)
@@ -37,14 +39,13 @@ def read_poses(path: str | Path, quaternion_tolerance: float = DEFAULT_QUATERNIO
             raise FormatError(path, line, f"expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}")
         name = fields[0]
         qw, qx, qy, qz, tx, ty, tz = parse_floats(path, line, fields[1:], "qw qx qy qz tx ty tz")
-        q = np.array([qx, qy, qz, qw])
-        norm = float(np.linalg.norm(q))
+        norm = float(np.linalg.norm([qw, qx, qy, qz]))
         if abs(norm - 1.0) > quaternion_tolerance:
             raise FormatError(path, line, f"quaternion (qw qx qy qz) has norm {norm:.6g}, not 1 (tolerance {quaternion_tolerance:g})")
         if name in first_line:
             raise FormatError(path, line, f"image {name!r} already has a pose on line {first_line[name]}")
         first_line[name] = line
-        poses[name] = pycolmap.Rigid3d(pycolmap.Rotation3d(q / norm), np.array([tx, ty, tz]))
+        poses[name] = pycolmap.Rigid3d(rotation_from_wxyz([qw, qx, qy, qz]), np.array([tx, ty, tz]))
     logger.debug("read %d poses from %s", len(poses), path)
     return poses
 
@@ -60,11 +61,8 @@ def write_poses(poses: Mapping[str, pycolmap.Rigid3d | None], path: str | Path) 
             continue
         if not name or any(c.isspace() for c in name):
             raise FormatError(path, None, f"cannot write image name {name!r}: empty or contains whitespace")
-        qx, qy, qz, qw = pose.rotation.quat  # pycolmap order is x, y, z, w; the file's is w, x, y, z
-        values = [qw, qx, qy, qz, *pose.translation]
+        values = [*quat_wxyz(pose.rotation), *pose.translation]
         if not np.all(np.isfinite(values)):
             raise FormatError(path, None, f"cannot write a non-finite pose for {name!r}")
         lines.append(name + " " + " ".join(format_float(v) for v in values) + "\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(lines), encoding="utf-8")
-    return path
+    return write_text_atomic(path, "".join(lines))

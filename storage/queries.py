@@ -18,6 +18,7 @@ from types import MappingProxyType
 import pycolmap
 
 from ..pipeline.errors import FormatError
+from .atomic import write_text_atomic
 from .text import format_float, parse_floats, parse_positive_int, read_lines
 
 logger = logging.getLogger(__name__)
@@ -86,6 +87,4 @@ def write_query_list(entries: Iterable[QueryEntry], path: str | Path) -> Path:
         cam = entry.camera
         params = " ".join(format_float(p) for p in cam.params)
         lines.append(f"{entry.name} {cam.model.name} {cam.width} {cam.height} {params}\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(lines), encoding="utf-8")
-    return path
+    return write_text_atomic(path, "".join(lines))

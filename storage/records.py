@@ -8,11 +8,7 @@ Files are written atomically: readers never see a half-written table.
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,25 +17,14 @@ import pyarrow.parquet as pq
 import pycolmap
 
 from ..pipeline.errors import FormatError
+from ..pipeline.geometry import quat_wxyz, rotation_from_wxyz
 from ..pipeline.results import LocalizationResult
+from .atomic import atomic_output  # noqa: F401 (re-exported: the helper used to live here)
 
 TIME_PREFIX = "time_"
 FORMAT_KEY = b"fuseloc.records"
 FORMAT_VERSION = b"1"
 REQUIRED_COLUMNS = ("name", "localized", "qvec", "tvec", "num_matches", "num_inliers", "variant", "reason")
-
-
-@contextlib.contextmanager
-def atomic_output(path: Path) -> Iterator[Path]:
-    """Yield a temporary path beside `path` to write to; on success it replaces `path` in one
-    os.replace (readers see the old file or the new one, never half of one), on error it is
-    removed. The temp file is created by the writer, so it gets the usual umask permissions."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _json_default(x):
@@ -53,8 +38,7 @@ def _json_default(x):
 
 
 def _qvec(cam_from_world: pycolmap.Rigid3d) -> list[float]:
-    x, y, z, w = cam_from_world.rotation.quat  # pycolmap stores xyzw
-    return [float(w), float(x), float(y), float(z)]
+    return [float(v) for v in quat_wxyz(cam_from_world.rotation)]
 
 
 def records_table(results: list[LocalizationResult]) -> pa.Table:
@@ -111,10 +95,9 @@ def read_records(path: str | Path) -> list[LocalizationResult]:
             raise FormatError(path, i, f"{row['name']!r}: 'localized' disagrees with qvec/tvec")
         pose = None
         if q is not None:
-            w, x, y, z = q
             if not np.isfinite(q).all() or not np.isfinite(t).all() or abs(np.linalg.norm(q) - 1) > 1e-3:
                 raise FormatError(path, i, f"{row['name']!r}: qvec must be a finite unit quaternion, tvec finite")
-            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([x, y, z, w])), np.array(t, dtype=np.float64))
+            pose = pycolmap.Rigid3d(rotation_from_wxyz(q), np.array(t, dtype=np.float64))
         timings = {s: row[TIME_PREFIX + s] for s in stages if row[TIME_PREFIX + s] is not None}
         try:
             info = json.loads(row["info_json"]) if row.get("info_json") else {}

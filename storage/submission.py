@@ -14,7 +14,6 @@ submission names collide are an error, never a silent overwrite.
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import numpy as np
 import pycolmap
 
 from ..pipeline.errors import FormatError, FuseLocError, UnknownNameError
-from ..pipeline.evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate
+from ..pipeline.evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate, format_pose_error
 from .poses import read_poses, write_poses
 
 logger = logging.getLogger(__name__)
@@ -126,11 +125,7 @@ def evaluate_cambridge_files(results: Mapping[str, str | Path], manifests: Mappi
 
 
 def _cell(t_m: float, r_deg: float) -> str:
-    if math.isnan(t_m):
-        return "n/a"
-    t = "inf" if math.isinf(t_m) else f"{100 * t_m:.1f}"
-    r = "inf" if math.isinf(r_deg) else f"{r_deg:.2f}"
-    return f"{t}/{r}"
+    return format_pose_error(t_m, r_deg, "{t}/{r}")
 
 
 def cambridge_averages(evaluations: Mapping[str, Evaluation]) -> tuple[float, float]:

@@ -9,20 +9,16 @@ from fuseloc.pipeline.errors import ShapeError, UnknownNameError
 from fuseloc.pipeline.features import FeatureConfig, LocalFeatures, get_extractor
 from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.matchers import LIGHTGLUE_WEIGHTS, LightGlueMatcher, MatcherConfig, get_matcher
+from fuseloc.storage.strecha import read_strecha_camera
 
 PAIR = ("0000", "0001")
 
 
-def read_strecha_camera(path):
-    """Strecha `.camera` file: K (3 lines), distortion, R camera-to-world (3 lines), C, w h."""
-    values = np.array(path.read_text().split(), dtype=np.float64)
-    return values[:9].reshape(3, 3), values[12:21].reshape(3, 3), values[21:24]
-
-
 def fundamental_from_gt(scene, a: str, b: str) -> np.ndarray:
-    """F with x_b^T F x_a = 0, from x ~ K R^T (X - C)."""
-    K0, R0, C0 = read_strecha_camera(scene / "gt_dense_cameras" / f"{a}.jpg.camera")
-    K1, R1, C1 = read_strecha_camera(scene / "gt_dense_cameras" / f"{b}.jpg.camera")
+    """F with x_b^T F x_a = 0, from x ~ K R^T (X - C) (K in Strecha's pixel convention)."""
+    cam0 = read_strecha_camera(scene / "gt_dense_cameras" / f"{a}.jpg.camera")
+    cam1 = read_strecha_camera(scene / "gt_dense_cameras" / f"{b}.jpg.camera")
+    (K0, R0, C0), (K1, R1, C1) = (cam0.K, cam0.R, cam0.C), (cam1.K, cam1.R, cam1.C)
     R = R1.T @ R0  # cam1_from_cam0
     t = R1.T @ (C0 - C1)
     t_cross = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])

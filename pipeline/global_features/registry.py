@@ -26,6 +26,8 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     # offline, from the shipped local-feature weights
     "vlad-aliked-64": GlobalConfig(name="vlad", num_clusters=64, local="aliked-n16"),
     "vlad-aliked-16": GlobalConfig(name="vlad", num_clusters=16, local="aliked-n16"),
+    # PCA-whitened on the database VLADs: best measured on the rendered city (at most N_db - 1 dims)
+    "vlad-aliked-64-pca256": GlobalConfig(name="vlad", num_clusters=64, local="aliked-n16", pca_dim=256),
     "vlad-sift-64": GlobalConfig(name="vlad", num_clusters=64, local="sift"),
     "gem-aliked": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4"),
     "gem-aliked-rmac": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4", pyramid=2),
@@ -42,7 +44,9 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     "netvlad-aliked": GlobalConfig(name="netvlad", backbone="aliked-n16", layer="block4", num_clusters=64),
 }
 
-#: the offline default, chosen by retrieval recall on Strecha (bench/retrieval.py)
+#: the offline default, chosen by retrieval recall (bench/retrieval.py): on Strecha every offline
+#: preset reaches R@5 = 1 (R@1 0.87-1.0); on the rendered small city VLAD-64 over ALIKED has
+#: R@1 0.71 (day) against 0.08 for GeM-XFeat, and it reuses the local features the map needs.
 DEFAULT_PRESET = "vlad-aliked-64"
 
 

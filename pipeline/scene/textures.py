@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import MissingDependencyError
+from ..images import read_image
 
 log = logging.getLogger(__name__)
 
@@ -34,15 +35,12 @@ _PHOTO_FILES = {"colorwheel": "color.png", "motorcycle": "motorcycle_left.png", 
 @lru_cache(maxsize=None)
 def photo(name: str) -> np.ndarray:
     """A bundled scikit-image photograph as `[H x W x 3]` float32 in [0, 1]."""
-    from PIL import Image
     import skimage.data
 
     path = Path(skimage.data.__file__).parent / _PHOTO_FILES.get(name, f"{name}.png")
     if not path.is_file():
         raise MissingDependencyError(f"scikit-image's bundled image {path.name} is missing (reinstall scikit-image)")
-    with Image.open(path) as im:
-        im = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
-    return np.ascontiguousarray(im)
+    return np.ascontiguousarray(read_image(path).astype(np.float32) / 255.0)
 
 
 def all_colour_photos() -> tuple[str, ...]:

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from abc import ABC, abstractmethod
 from pathlib import Path
 
 import zarr
+
+from ..atomic import create_exclusive, write_bytes_atomic
 
 
 class Root(ABC):
@@ -80,34 +81,11 @@ class LocalRoot(Root):
         except FileNotFoundError:
             return None
 
-    def _temp_with(self, rel: str, data: bytes) -> Path:
-        target = self._p(rel)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        return Path(tmp)
-
     def write_atomic(self, rel, data):
-        tmp = self._temp_with(rel, data)
-        try:
-            os.replace(tmp, self._p(rel))
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        write_bytes_atomic(self._p(rel), data)
 
     def create_exclusive(self, rel, data):
-        # link(2) fails if the target exists: an atomic "create if absent" with complete content.
-        tmp = self._temp_with(rel, data)
-        try:
-            os.link(tmp, self._p(rel))
-            return True
-        except FileExistsError:
-            return False
-        finally:
-            tmp.unlink(missing_ok=True)
+        return create_exclusive(self._p(rel), data)
 
     def list(self, rel):
         try:

@@ -33,7 +33,7 @@ import pycolmap
 
 from ...pipeline.errors import FormatError, FuseLocError
 from ...pipeline.evaluation import pose_error
-from ...pipeline.geometry import rigid
+from ...pipeline.geometry import rigid, rotation_from_wxyz
 from ..colmap import read_model
 from ..nvm import colmap_camera, nvm_to_reconstruction, read_nvm, subset_nvm
 from ..queries import QueryEntry
@@ -65,7 +65,7 @@ def read_pose_file(path: str | Path) -> dict[str, pycolmap.Rigid3d]:
         norm = float(np.linalg.norm([qw, qx, qy, qz]))
         if abs(norm - 1) > 1e-3:
             raise FormatError(path, line, f"quaternion (W P Q R) has norm {norm:.6g}, not 1")
-        R = pycolmap.Rotation3d(np.array([qx, qy, qz, qw]) / norm).matrix()
+        R = rotation_from_wxyz([qw, qx, qy, qz]).matrix()
         poses[fields[0]] = rigid(R, -R @ np.array([x, y, z]))
     return poses
 
