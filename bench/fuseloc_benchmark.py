@@ -29,7 +29,6 @@ query condition (city) the recall at the three thresholds.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
@@ -286,7 +285,7 @@ def section(name: str, rows: list[Row], seconds: float) -> str:
     if len(rows[0].conditions) > 1:
         text += [f"Recall per query condition ({' / '.join(threshold_label(t, r) for t, r in rows[0].evaluation.thresholds)}, %):",
                  "", format_conditions(rows), ""]
-    text.append(f"(this invocation: {seconds:.0f} s for {name}, caches included)")
+    logger.info("%s: %.0f s in this invocation (cached stages are reused)", name, seconds)
     return "\n".join(text) + "\n"
 
 

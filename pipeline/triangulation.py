@@ -190,19 +190,26 @@ def _create_database(path: Path, reconstruction: pycolmap.Reconstruction) -> pyc
     return db
 
 
-def _write_pair(db: pycolmap.Database, image0: pycolmap.Image, image1: pycolmap.Image,
-                matches: np.ndarray, inliers: np.ndarray) -> None:
-    if image0.image_id > image1.image_id:  # COLMAP stores pairs with id0 < id1
-        image0, image1 = image1, image0
-        matches, inliers = matches[:, ::-1], inliers[:, ::-1]
-    db.write_matches(image0.image_id, image1.image_id, np.ascontiguousarray(matches, dtype=np.uint32))
+def calibrated_two_view_geometry(image0: pycolmap.Image, image1: pycolmap.Image,
+                                 inliers: np.ndarray) -> pycolmap.TwoViewGeometry:
+    """COLMAP's verified geometry of a pair from the known poses: CALIBRATED, cam2_from_cam1
+    and E from the poses, `inliers` `[M x 2]` (keypoint rows of image0, image1) as uint32."""
     rel = relative_pose(image0.cam_from_world(), image1.cam_from_world())
     geometry = pycolmap.TwoViewGeometry()
     geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
     geometry.cam2_from_cam1 = rel
     geometry.E = essential_matrix(rel)
     geometry.inlier_matches = np.ascontiguousarray(inliers, dtype=np.uint32)
-    db.write_two_view_geometry(image0.image_id, image1.image_id, geometry)
+    return geometry
+
+
+def _write_pair(db: pycolmap.Database, image0: pycolmap.Image, image1: pycolmap.Image,
+                matches: np.ndarray, inliers: np.ndarray) -> None:
+    if image0.image_id > image1.image_id:  # COLMAP stores pairs with id0 < id1
+        image0, image1 = image1, image0
+        matches, inliers = matches[:, ::-1], inliers[:, ::-1]
+    db.write_matches(image0.image_id, image1.image_id, np.ascontiguousarray(matches, dtype=np.uint32))
+    db.write_two_view_geometry(image0.image_id, image1.image_id, calibrated_two_view_geometry(image0, image1, inliers))
 
 
 # -- triangulation ---------------------------------------------------------------------------

@@ -44,30 +44,37 @@ def camera_model_param_counts() -> Mapping[str, int]:
     return MappingProxyType(counts)
 
 
+def parse_camera_fields(path: Path, line: int, fields: list[str], label: str = "name") -> tuple[str, pycolmap.Camera]:
+    """One `LABEL MODEL WIDTH HEIGHT params...` line (hloc query lists, CMU intrinsics) ->
+    (its first field, the pycolmap.Camera). Raises FormatError (file and line) on a short
+    line, an unknown model, a wrong number of params, a bad number or a non-positive size."""
+    counts = camera_model_param_counts()
+    if len(fields) < 4:
+        raise FormatError(path, line, f"expected '{label} MODEL WIDTH HEIGHT params...', got {len(fields)} field(s)")
+    model = fields[1]
+    if model not in counts:
+        raise FormatError(path, line, f"unknown camera model {model!r}; known: {', '.join(sorted(counts))}")
+    width = parse_positive_int(path, line, fields[2], "WIDTH")
+    height = parse_positive_int(path, line, fields[3], "HEIGHT")
+    params = fields[4:]
+    if len(params) != counts[model]:
+        raise FormatError(path, line, f"camera model {model} takes {counts[model]} params, got {len(params)}")
+    values = parse_floats(path, line, params, f"{model} params")
+    return fields[0], pycolmap.Camera(model=model, width=width, height=height, params=values)
+
+
 def read_query_list(path: str | Path) -> list[QueryEntry]:
     """Read an hloc query list. Raises FormatError (file and line) on a missing file, a short
     line, an unknown camera model, a wrong number of params, a non-numeric or non-finite value,
     a non-positive width/height, or a name that appears twice."""
     path = Path(path)
-    counts = camera_model_param_counts()
     entries: list[QueryEntry] = []
     first_line: dict[str, int] = {}
     for line, fields in read_lines(path, "query list"):
-        if len(fields) < 4:
-            raise FormatError(path, line, f"expected 'name MODEL WIDTH HEIGHT params...', got {len(fields)} field(s)")
-        name, model = fields[0], fields[1]
-        if model not in counts:
-            raise FormatError(path, line, f"unknown camera model {model!r}; known: {', '.join(sorted(counts))}")
-        width = parse_positive_int(path, line, fields[2], "WIDTH")
-        height = parse_positive_int(path, line, fields[3], "HEIGHT")
-        params = fields[4:]
-        if len(params) != counts[model]:
-            raise FormatError(path, line, f"camera model {model} takes {counts[model]} params, got {len(params)}")
-        values = parse_floats(path, line, params, f"{model} params")
+        name, camera = parse_camera_fields(path, line, fields)
         if name in first_line:
             raise FormatError(path, line, f"query {name!r} already listed on line {first_line[name]}")
         first_line[name] = line
-        camera = pycolmap.Camera(model=model, width=width, height=height, params=values)
         entries.append(QueryEntry(name, camera))
     logger.debug("read %d queries from %s", len(entries), path)
     return entries

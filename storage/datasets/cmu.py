@@ -28,8 +28,8 @@ import pycolmap
 from ...pipeline.errors import FormatError, FuseLocError
 from ..colmap import detect_model_format, read_model
 from ..nvm import nvm_to_reconstruction, read_nvm
-from ..queries import QueryEntry, camera_model_param_counts
-from ..text import parse_floats, parse_positive_int, read_lines
+from ..queries import QueryEntry, parse_camera_fields
+from ..text import read_lines
 from .common import CheckReport, read_image_sizes, resolve_image_name, write_prepared
 
 logger = logging.getLogger(__name__)
@@ -60,21 +60,12 @@ def read_cmu_intrinsics(path: str | Path) -> dict[str, pycolmap.Camera]:
     (file and line) on a short line, an unknown model, a wrong number of params, a bad number
     or a camera given twice."""
     path = Path(path)
-    counts = camera_model_param_counts()
     cameras: dict[str, pycolmap.Camera] = {}
     for line, fields in read_lines(path, "CMU intrinsics"):
-        if len(fields) < 4:
-            raise FormatError(path, line, f"expected 'CAMERA MODEL WIDTH HEIGHT params...', got {len(fields)} field(s)")
-        cam, model = fields[0], fields[1]
-        if model not in counts:
-            raise FormatError(path, line, f"unknown camera model {model!r}")
-        if len(fields) - 4 != counts[model]:
-            raise FormatError(path, line, f"camera model {model} takes {counts[model]} params, got {len(fields) - 4}")
+        cam, camera = parse_camera_fields(path, line, fields, label="CAMERA")
         if cam in cameras:
             raise FormatError(path, line, f"camera {cam!r} given twice")
-        cameras[cam] = pycolmap.Camera(model=model, width=parse_positive_int(path, line, fields[2], "WIDTH"),
-                                       height=parse_positive_int(path, line, fields[3], "HEIGHT"),
-                                       params=parse_floats(path, line, fields[4:], f"{model} params"))
+        cameras[cam] = camera
     return cameras
 
 
