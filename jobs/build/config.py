@@ -1,0 +1,99 @@
+"""`BuildConfig`: everything a distributed map build needs, shared by the CLI and the Python API."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+
+from ...pipeline.errors import ConfigError, UnknownNameError
+from ...pipeline.features.base import FeatureConfig
+from ...pipeline.fusion import FusionConfig
+from ...pipeline.global_features.base import GlobalConfig
+from ...pipeline.global_features.registry import DEFAULT_PRESET, global_config
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """How `build_map` turns a model and its images into a codebook version.
+
+    feature / global_ / fusion: the local features, global descriptor and fusion (the query side
+        reads them back from the version's meta).
+    chunk_points: points per codebook chunk = per reduce range (the store's chunking).
+    shard_images: database images per shard (the unit of work, of resumption and of the
+        pre-aggregation; observation sources define their own shards).
+    actors_min / actors_max: size of the actor pool that holds the networks (each actor loads
+        them once); cpus_per_actor / gpus_per_actor: its resources (gpus > 0 puts the networks
+        on "cuda"); max_shards_per_actor: shards queued per actor (backpressure: at most
+        actors_max * max_shards_per_actor shards are in flight).
+    reduce_tasks: how many Ray tasks share the ranges (None: 2 per CPU of the cluster, at most
+        one per range); cpus_per_reducer: their CPU request.
+    fit_sample_images: database images the driver fits the global model (e.g. the VLAD
+        vocabulary) and a fitted truncation (pca) on, spread evenly over the image ids; the
+        fitted state is stored with the version. None: all images.
+    keypoint_tolerance_px: check that the model's 2D points are the features' keypoints
+        (None: off), as the reference builder does.
+    keep_spill: keep the spill folder after publishing (else it is deleted).
+    """
+
+    feature: FeatureConfig = field(default_factory=lambda: FeatureConfig("aliked-n16", max_keypoints=2048))
+    global_: GlobalConfig = field(default_factory=lambda: global_config(DEFAULT_PRESET))
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    chunk_points: int = 65536
+    shard_images: int = 16
+    actors_min: int = 1
+    actors_max: int = 2
+    cpus_per_actor: float = 1.0
+    gpus_per_actor: float = 0.0
+    max_shards_per_actor: int = 2
+    reduce_tasks: int | None = None
+    cpus_per_reducer: float = 1.0
+    fit_sample_images: int | None = 64
+    keypoint_tolerance_px: float | None = 0.25
+    keep_spill: bool = False
+
+    def __post_init__(self):
+        for name in ("chunk_points", "shard_images", "actors_min", "actors_max",
+                     "max_shards_per_actor"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"BuildConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.actors_min > self.actors_max:
+            raise ConfigError(f"BuildConfig.actors_min ({self.actors_min}) > actors_max ({self.actors_max})")
+        if self.cpus_per_actor < 0 or self.gpus_per_actor < 0 or self.cpus_per_reducer <= 0:
+            raise ConfigError("BuildConfig: cpus/gpus per actor must be >= 0 and cpus_per_reducer > 0")
+        if self.reduce_tasks is not None and self.reduce_tasks < 1:
+            raise ConfigError(f"BuildConfig.reduce_tasks must be >= 1, got {self.reduce_tasks}")
+        if self.fit_sample_images is not None and self.fit_sample_images < 2:
+            raise ConfigError(f"BuildConfig.fit_sample_images must be >= 2 (or None), got {self.fit_sample_images}")
+
+    @property
+    def device(self) -> str:
+        return "cuda" if self.gpus_per_actor > 0 else "cpu"
+
+    def for_actor(self) -> tuple[FeatureConfig, GlobalConfig]:
+        """The feature and global configs with the actor's device."""
+        return replace(self.feature, device=self.device), self.global_.replace(device=self.device)
+
+    def fingerprint(self) -> str:
+        """What must not change between a killed build and its resumption (the shards' content):
+        features, global descriptor, fusion, chunking, sharding, fit sample."""
+        keys = {k: v for k, v in asdict(self).items()
+                if k in ("feature", "global_", "fusion", "chunk_points", "shard_images", "fit_sample_images",
+                         "keypoint_tolerance_px")}
+        keys["feature"].pop("device", None)
+        keys["global_"].pop("device", None)
+        return hashlib.sha1(json.dumps(keys, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+#: Named build configurations. `cpu-small`: tests and laptops; `gpu`: one GPU actor per GPU.
+BUILD_PRESETS: dict[str, BuildConfig] = {
+    "cpu-small": BuildConfig(chunk_points=16384, shard_images=8, actors_max=2),
+    "cpu": BuildConfig(),
+    "gpu": BuildConfig(shard_images=32, actors_min=1, actors_max=8, cpus_per_actor=2.0, gpus_per_actor=1.0,
+                       max_shards_per_actor=2),
+}
+
+
+def build_preset(name: str, **overrides) -> BuildConfig:
+    if name not in BUILD_PRESETS:
+        raise UnknownNameError("build preset", name, BUILD_PRESETS)
+    return replace(BUILD_PRESETS[name], **overrides)
