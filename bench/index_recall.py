@@ -132,7 +132,7 @@ def main(argv=None) -> int:
             rows.append((f"{name} {param}={value}", build, ms, hit1.mean(), hit2.mean()))
         print(f"  {name}: built in {build:.1f} s", flush=True)
 
-    print(f"\n| index | build s | search ms / 1k queries | speed-up | recall@1 | also top-2 |")
+    print("\n| index | build s | search ms / 1k queries | speed-up | recall@1 | also top-2 |")
     print("|---|---|---|---|---|---|")
     for name, build, ms, r1, r2 in rows:
         print(f"| {name} | {build:.1f} | {ms:.0f} | {flat_ms / ms:.1f}x | {r1:.3f} | {r2:.3f} |")

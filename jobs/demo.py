@@ -16,26 +16,11 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 
 logger = logging.getLogger(__name__)
 
 DEMO_PRESETS = ("vanilla", "fuseloc-light", "fuseloc-heavy", "fuseloc-heavy-unit")
 SCENE_DIR = "scene"
-
-
-def matched_points(localizer, local, global_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What a FUSELOC `Localizer` matches for one query: (keypoints `[K x 2]`, map points
-    `[K x 3]`), before RANSAC. Mirrors `Localizer.localize_features` (light: the query's own
-    global descriptor; heavy: its nearest database image's) for the figure only."""
-    from ..pipeline.global_features.retrieval import nearest_database_images
-    from ..pipeline.localize import match_to_codebook
-
-    codebook, g = localizer.codebook, np.asarray(global_desc, np.float32)
-    if localizer.variant == "heavy":
-        g = codebook.db_global[int(nearest_database_images(g[None], codebook.db_global, 1)[0][0, 0])]
-    rows, points = match_to_codebook(localizer.index, localizer.fuser(local.descriptors, g), localizer.config.ratio)
-    return local.keypoints[rows], codebook.xyz[points]
 
 
 def _figure_query(names: Sequence[str]) -> str:
@@ -96,7 +81,7 @@ def run_demo(out_dir: str | Path = "outputs/demo", scene: str = "tiny", seed: in
         codebook = load_codebook(codebook_file)
         local = FeatureStore(out / FEATURES_DIR / config.feature.tag).get(query)
         qglobal = read_global_descriptors(global_path(out, config.global_descriptor, "queries")).as_dict()[query]
-        keypoints, points3D = matched_points(Localizer(codebook, config=config.localizer), local, qglobal)
+        keypoints, points3D = Localizer(codebook, config=config.localizer).matches(local, qglobal, queries[query].camera, query)
         plot_matched_points(image, queries[query].camera, gt[query], points3D, out / f"matches-{name}.png",
                             keypoints=keypoints, title=f"{name}: {query}")
     logger.info("demo written to %s (comparison.txt, error_cdf.png, matches-*.png)", out)

@@ -79,7 +79,6 @@ def _serve(args) -> int:
     if args.write_config:
         print(write_serve_config(config, args.write_config))
         return 0
-    import ray
     from ray import serve
 
     from ..serving.app import deploy

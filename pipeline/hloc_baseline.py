@@ -21,7 +21,7 @@ import pycolmap
 
 from .errors import ConfigError, ShapeError, UnknownNameError
 from .features.base import LocalFeatures
-from .global_features.retrieval import nearest_database_images
+from .global_features.retrieval import RetrievalIndex
 from .localize import failure, localize_image, pose_result
 from .pose import PoseConfig, estimate_pose
 from .results import LocalizationResult
@@ -69,6 +69,7 @@ class HierarchicalLocalizer:
         if matcher is None:
             raise ConfigError("HierarchicalLocalizer needs a matcher (pipeline.matchers.get_matcher)")
         self.reconstruction, self.feature_store, self.db_global = reconstruction, feature_store, db_global
+        self.retrieval = RetrievalIndex(db_global)
         self.local_extractor, self.global_extractor, self.matcher = local_extractor, global_extractor, matcher
         self.config = config
         self._lifts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -119,7 +120,7 @@ class HierarchicalLocalizer:
             raise ShapeError(f"query {name}: global descriptor has shape {list(global_desc.shape)}, "
                              f"the database [{self.db_global.shape[1]}]")
         t = time.perf_counter()
-        nearest, sims = nearest_database_images(global_desc[None], self.db_global, self.config.num_retrieved)
+        nearest, sims = self.retrieval.search(global_desc[None], self.config.num_retrieved)
         retrieved = [int(j) for j in nearest[0]]
         timings["retrieval"] = time.perf_counter() - t
         info = {"retrieved": [self.db_names[j] for j in retrieved], "num_keypoints": len(local)}

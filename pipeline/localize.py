@@ -24,7 +24,7 @@ import pycolmap
 from .codebook import Codebook
 from .errors import ConfigError, ShapeError, UnknownNameError
 from .features.base import LocalFeatureExtractor, LocalFeatures
-from .global_features.retrieval import nearest_database_images
+from .global_features.retrieval import RetrievalIndex
 from .index import DescriptorIndex, IndexConfig, build_index
 from .pose import PoseConfig, PoseEstimate, estimate_pose
 from .results import LocalizationResult
@@ -132,6 +132,7 @@ class Localizer:
             raise ShapeError(f"index {index} does not belong to a codebook of "
                              f"{codebook.num_points} x {codebook.dim}")
         self.index = index if index is not None else build_index(codebook.descriptors, config.index)
+        self.retrieval = RetrievalIndex(codebook.db_global) if config.variant == "heavy" else None
 
     @property
     def variant(self) -> str:
@@ -164,7 +165,7 @@ class Localizer:
 
         if variant == "heavy":
             t = time.perf_counter()
-            nearest, sims = nearest_database_images(global_desc[None], self.codebook.db_global, 1)
+            nearest, sims = self.retrieval.search(global_desc[None], 1)
             j = int(nearest[0, 0])
             info.update(retrieved=str(self.codebook.db_image_names[j]), retrieved_similarity=float(sims[0, 0]))
             global_desc = self.codebook.db_global[j]
@@ -174,6 +175,16 @@ class Localizer:
         fused = self.fuser(local.descriptors, global_desc) if len(local) else None
         timings["fuse"] = time.perf_counter() - t
         return FusedQuery(name, camera, local.keypoints, fused, timings, info)
+
+    def matches(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
+                name: str = "query") -> tuple[np.ndarray, np.ndarray]:
+        """The 2D-3D matches of one query before RANSAC (figures, diagnostics): (keypoints
+        `[K x 2]`, map points `[K x 3]`), through exactly the path `localize_features` takes."""
+        q = self.fuse_query(local, global_desc, camera, name)
+        if q.fused is None:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 3))
+        rows, points = match_to_codebook(self.index, q.fused, self.config.ratio)
+        return q.keypoints[rows], self.codebook.xyz[points]
 
     def localize_fused(self, queries: "list[FusedQuery]") -> list[LocalizationResult]:
         """Queries from `fuse_query` -> one LocalizationResult each. Their descriptors are

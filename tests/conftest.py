@@ -28,6 +28,18 @@ def strecha_image(strecha_root) -> Path:
     return strecha_root / "fountain-P11" / "images" / "0000.jpg"
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a module: on the shared 2-core CI machine two threads spin
+    against the other jobs (measured: XFeat 0.11 s CPU per image with one thread, 0.99 s with two)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def ray_session(tmp_path_factory):
     """One real local Ray cluster for the whole test run (start-up costs ~4 s and ~2 GB).

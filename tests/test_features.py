@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,14 +20,7 @@ from fuseloc.storage.feature_store import FeatureStore, InvalidImageNameError, M
 RESIZE, KEYPOINTS = 512, 256
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """One intra-op thread: on the shared 2-core CI machine, two threads spin against the other
-    jobs (measured: XFeat 0.11 s CPU per image with one thread, 0.99 s with two under load)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

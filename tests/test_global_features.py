@@ -37,14 +37,7 @@ def load_small(path, size: int = SIZE) -> np.ndarray:
         return np.asarray(im)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Small CNN inputs on a CPU shared with other test runs: one thread is several times
-    faster in wall time than two that wait on each other; restored afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

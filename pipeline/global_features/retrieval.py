@@ -7,26 +7,40 @@ from ..errors import ShapeError
 from ..shapes import check_finite, check_shape
 
 
-def nearest_database_images(query_descs: np.ndarray, db_descs: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """`[Q x G]` queries, `[M x G]` database -> (indices `[Q x k]` int64, similarities `[Q x k]` float32).
+class RetrievalIndex:
+    """Exact inner-product search over database global descriptors `[M x G]`, built once.
 
-    Exact inner-product search (FAISS IndexFlatIP): for L2-normalised descriptors the similarity
-    is the cosine. Rows are sorted best first; `k` larger than M is capped at M.
+    For L2-normalised descriptors the similarity is the cosine. The localizers keep one per map:
+    rebuilding it per query would copy the whole `[M x G]` matrix every time.
     """
-    import faiss
 
-    if db_descs.ndim != 2 or len(db_descs) == 0:
-        raise ShapeError(f"database descriptors: expected a non-empty [M x G] array, got {list(db_descs.shape)}")
-    g = db_descs.shape[1]
-    check_shape("query descriptors", query_descs, (None, g))
-    if k < 1:
-        raise ShapeError(f"k must be at least 1, got {k}")
-    db = np.ascontiguousarray(check_finite("database descriptors", db_descs), dtype=np.float32)
-    q = np.ascontiguousarray(check_finite("query descriptors", query_descs), dtype=np.float32)
-    index = faiss.IndexFlatIP(g)
-    index.add(db)
-    sims, idx = index.search(q, min(k, len(db)))
-    return idx.astype(np.int64), sims.astype(np.float32)
+    def __init__(self, db_descs: np.ndarray):
+        import faiss
+
+        if db_descs.ndim != 2 or len(db_descs) == 0:
+            raise ShapeError(f"database descriptors: expected a non-empty [M x G] array, got {list(db_descs.shape)}")
+        self.dim = db_descs.shape[1]
+        self.index = faiss.IndexFlatIP(self.dim)
+        self.index.add(np.ascontiguousarray(check_finite("database descriptors", db_descs), dtype=np.float32))
+
+    def __len__(self) -> int:
+        return self.index.ntotal
+
+    def search(self, query_descs: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """`[Q x G]` queries -> (indices `[Q x k]` int64, similarities `[Q x k]` float32), best
+        first; `k` larger than M is capped at M."""
+        check_shape("query descriptors", query_descs, (None, self.dim))
+        if k < 1:
+            raise ShapeError(f"k must be at least 1, got {k}")
+        q = np.ascontiguousarray(check_finite("query descriptors", query_descs), dtype=np.float32)
+        sims, idx = self.index.search(q, min(k, len(self)))
+        return idx.astype(np.int64), sims.astype(np.float32)
+
+
+def nearest_database_images(query_descs: np.ndarray, db_descs: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """`[Q x G]` queries, `[M x G]` database -> (indices `[Q x k]` int64, similarities `[Q x k]`
+    float32): a one-off `RetrievalIndex(db_descs).search(query_descs, k)`."""
+    return RetrievalIndex(db_descs).search(query_descs, k)
 
 
 def pose_neighbours(centres: np.ndarray, axes: np.ndarray, groups: np.ndarray, queries, database,
