@@ -16,17 +16,9 @@ from __future__ import annotations
 import argparse
 import logging
 
+from .cli_options import add_local_feature_args, feature_overrides
+
 logger = logging.getLogger(__name__)
-
-
-def _add_feature_args(p: argparse.ArgumentParser, defaults: bool) -> None:
-    """Local-feature overrides; with `defaults`, the flags are required-ish (codebook build)."""
-    p.add_argument("--feature", default="aliked-n16" if defaults else None,
-                   help="local feature (default: " + ("aliked-n16" if defaults else "the preset's") + ")")
-    p.add_argument("--max-keypoints", type=int, default=1024 if defaults else None,
-                   help="keypoint budget (default: " + ("1024" if defaults else "the preset's") + ")")
-    p.add_argument("--resize-max", type=int, default=1024 if defaults else None,
-                   help="longest side for detection, 0 = full size (default: " + ("1024" if defaults else "the preset's") + ")")
 
 
 def _add_fusion_args(p: argparse.ArgumentParser) -> None:
@@ -34,26 +26,6 @@ def _add_fusion_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--truncation", default=None, help="random-K, first, center, last, gaussian-K, pca")
     p.add_argument("--normalize", default=None, help="none, before, after, both")
     p.add_argument("--global-scale", default=None, help="none (paper) or unit")
-
-
-def _feature_overrides(args) -> dict:
-    from ..pipeline.errors import ConfigError
-
-    out = {}
-    if args.feature is not None:
-        from ..pipeline.features.registry import feature_spec
-
-        feature_spec(args.feature)  # unknown names fail here, with the known ones listed
-        out["name"] = args.feature
-    if args.max_keypoints is not None:
-        if args.max_keypoints < 1:
-            raise ConfigError(f"--max-keypoints must be >= 1, got {args.max_keypoints}")
-        out["max_keypoints"] = args.max_keypoints
-    if args.resize_max is not None:
-        if args.resize_max < 0:
-            raise ConfigError(f"--resize-max must be >= 0, got {args.resize_max}")
-        out["resize_max"] = args.resize_max or None
-    return out
 
 
 def _fusion(base, args):
@@ -71,7 +43,7 @@ def _global_extract(args) -> int:
     from .localize_set import extract_global, vlad_for
 
     config = global_config(args.preset)
-    overrides = _feature_overrides(args)
+    overrides = feature_overrides(args)
     if config.name == "vlad" and overrides:  # VLAD over the local features named by the flags
         base = FeatureConfig(config.local, config.local_max_keypoints, config.resize_max)
         config = vlad_for(FeatureConfig(**{**base.__dict__, **overrides}), config.num_clusters)
@@ -88,7 +60,7 @@ def _codebook_build(args) -> int:
     from ..pipeline.fusion import fusion_preset
     from .localize_set import FEATURES_DIR, build_codebook_stage
 
-    feature = default_config(**{"name": "aliked-n16", **_feature_overrides(args)})
+    feature = default_config(**{"name": "aliked-n16", **feature_overrides(args)})
     feature_dir = Path(args.feature_dir) if args.feature_dir else Path(args.out) / FEATURES_DIR
     fusion = _fusion(fusion_preset(args.fusion), args)
     print(build_codebook_stage(args.model, feature, feature_dir, args.global_descriptors, fusion, args.out,
@@ -126,7 +98,7 @@ def _run(args) -> int:
 
         raise ConfigError("fuseloc run needs MANIFEST and --out DIR")
     config = pipeline_preset(args.preset)
-    overrides = _feature_overrides(args)
+    overrides = feature_overrides(args)
     if overrides:
         config = config.with_feature(**overrides)
     if args.num_clusters is not None and config.global_descriptor.name == "vlad":
@@ -161,7 +133,7 @@ def register(subparsers) -> None:
     ge.add_argument("--out", required=True, help="output folder")
     ge.add_argument("--feature-dir", default=None, help="local features folder for VLAD (default: OUT/features)")
     ge.add_argument("--overwrite", action="store_true", help="recompute even if the file exists")
-    _add_feature_args(ge, defaults=False)
+    add_local_feature_args(ge, feature=None, resize_max=None)
     ge.set_defaults(func=_global_extract)
 
     c = subparsers.add_parser("codebook", help="fused codebooks")
@@ -173,7 +145,7 @@ def register(subparsers) -> None:
     cb.add_argument("--out", required=True, help="output folder")
     cb.add_argument("--feature-dir", default=None, help="local features folder (default: OUT/features)")
     cb.add_argument("--overwrite", action="store_true", help="rebuild even if the file exists")
-    _add_feature_args(cb, defaults=True)
+    add_local_feature_args(cb, max_keypoints=1024)
     _add_fusion_args(cb)
     cb.set_defaults(func=_codebook_build)
 
@@ -203,7 +175,7 @@ def register(subparsers) -> None:
     r.add_argument("--num-clusters", type=int, default=None, help="VLAD vocabulary size (default: the preset's)")
     r.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
     r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
-    _add_feature_args(r, defaults=False)
+    add_local_feature_args(r, feature=None, resize_max=None)
     _add_fusion_args(r)
     r.set_defaults(func=_run)
 
