@@ -41,7 +41,7 @@ from fuseloc.jobs.localize_set import (
     FEATURES_DIR, PipelineConfig, build_codebook_stage, extract_global, extract_local, localize_queries,
     map_model, pipeline_preset, records_path,
 )
-from fuseloc.pipeline.evaluation import Evaluation, evaluate, threshold_label
+from fuseloc.pipeline.evaluation import Evaluation, evaluate, format_pose_error, threshold_label
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.localize import LocalizerConfig
 from fuseloc.pipeline.pose import PoseConfig
@@ -240,10 +240,6 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
 # ----------------------------------------------------------------------------- tables
 
 
-def _cm_deg(t: float, r: float) -> str:
-    return "inf" if not np.isfinite(t) else f"{100 * t:.1f} cm / {r:.2f}°"
-
-
 def _mb(n: int) -> str:
     return f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
 
@@ -265,8 +261,8 @@ def format_rows(rows: list[Row]) -> str:
         e = row.evaluation
         lines.append("| " + " | ".join([
             row.method, f"{e.num_localized}/{e.num_queries}", *[f"{p:.1f}" for p in e.recall_percent],
-            _cm_deg(e.median_translation_error_m, e.median_rotation_error_deg),
-            _cm_deg(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
+            format_pose_error(e.median_translation_error_m, e.median_rotation_error_deg),
+            format_pose_error(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
             _inliers(e), f"{row.qps:.1f}", _mb(row.memory_bytes)]) + " |")
     return "\n".join(lines)
 
