@@ -23,8 +23,14 @@ the query's ground-truth pose:
   those, "same spot": facade coordinates (u, v) within 1 m, i.e. the very same texture spot of
   the copy), (c) anything else. Shares are of the keypoints whose true surface is a facade.
 
+- correct, for contrast: the neighbour projects within 8 px (the benchmark's PnP threshold) of
+  the keypoint under the true pose;
+- Strecha only: the neighbour belongs to another site than the query's (the three sites are
+  merged in one map; a point's site is that of its first observing image).
+
 Tables per dataset: one row per codebook/variant (vanilla = lambda 1; light and heavy with the
-paper's scaling and with unit scaling at lambda 0.5 / 0.7), per query condition on the city.
+paper's scaling and with unit scaling at lambda 0.5 / 0.7), per query condition on the city and
+per site on Strecha.
 """
 from __future__ import annotations
 
@@ -40,7 +46,7 @@ from tqdm import tqdm
 
 from fuseloc.jobs.localize_set import FEATURES_DIR, build_codebook_stage, global_path, pipeline_preset
 from fuseloc.pipeline.fusion import FusionConfig
-from fuseloc.pipeline.geometry import to_camera
+from fuseloc.pipeline.geometry import project, to_camera
 from fuseloc.pipeline.localize import Localizer, LocalizerConfig
 from fuseloc.pipeline.viz import in_frustum
 
@@ -58,6 +64,7 @@ FUSIONS: list[tuple[str, FusionConfig]] = [
 SURFACE_TOL_QUERY_M = 0.1  # rendered depth, nearest pixel: the back-projected point is within cm
 SURFACE_TOL_MAP_M = 0.25  # triangulated points: scene_geometry.py finds 82 % of points within 25 cm
 SAME_SPOT_M = 1.0
+CORRECT_PX = 8.0  # the benchmark's RANSAC-PnP threshold: a neighbour PnP could keep as an inlier
 
 
 @dataclass
@@ -78,8 +85,18 @@ class Tally:
 
 
 def condition_of(name: str) -> str:
+    """City: the query condition (`query/<condition>/q.png`); Strecha: the site (`<site>/images/x.jpg`)."""
     parts = name.split("/")
-    return parts[1] if len(parts) > 2 and parts[0] == "query" else "all"
+    return parts[1] if len(parts) > 2 and parts[0] == "query" else parts[0]
+
+
+def point_sites(model_path: Path, point_ids: np.ndarray) -> np.ndarray:
+    """`[P]` site (first folder of its first observing image's name) of each codebook point."""
+    from fuseloc.storage.colmap import read_model
+
+    rec = read_model(model_path)
+    return np.array([rec.images[rec.points3D[int(p)].track.elements[0].image_id].name.split("/")[0]
+                     for p in point_ids])
 
 
 class CityTruth:
@@ -138,11 +155,13 @@ def analyse(dataset: str, out_root: Path, scene: Path | None) -> dict[str, Tally
     local = {q.name: store.get(q.name) for q in queries}
 
     tallies: dict[str, Tally] = {}
-    truth, per_query = None, {}
+    truth, per_query, sites = None, {}, None
     for label, fusion in FUSIONS:
         codebook = load_codebook(build_codebook_stage(model, base.feature, out / FEATURES_DIR, db_globals, fusion, out))
         if scene is not None and truth is None:
             truth = CityTruth(scene, codebook.xyz)
+        if scene is None and sites is None:  # several sites in one map (Strecha): cross-site matches
+            sites = point_sites(model, codebook.point_ids)
         for variant in (("light",) if fusion.lambda_ == 1.0 else ("light", "heavy")):
             method = label if fusion.lambda_ == 1.0 else f"{variant} {label}"
             localizer = Localizer(codebook, config=LocalizerConfig(variant=variant))
@@ -160,7 +179,13 @@ def analyse(dataset: str, out_root: Path, scene: Path | None) -> dict[str, Tally
                     per_query[q.name] = (chance, truth.keypoints(q.name, q.camera, pose, f.keypoints) if truth else None)
                 chance, kp_truth = per_query[q.name]
                 inside = in_frustum(q.camera, pose, codebook.xyz[nn])
-                values = dict(keypoints=len(nn), outside=np.sum(~inside), chance=chance * len(nn))
+                pix, _ = project(q.camera, pose, codebook.xyz[nn])
+                with np.errstate(invalid="ignore"):  # NaN pixels: behind the camera, not correct
+                    correct = np.linalg.norm(pix - f.keypoints, axis=1) <= CORRECT_PX
+                values = dict(keypoints=len(nn), outside=np.sum(~inside), chance=chance * len(nn),
+                              correct=np.sum(correct))
+                if sites is not None:
+                    values["other_site"] = np.sum(sites[nn] != q.name.split("/")[0])
                 if kp_truth is not None:
                     quads, uv, far = kp_truth
                     deep = ~in_frustum(q.camera, pose, codebook.xyz[nn], max_depth=far)
@@ -195,6 +220,14 @@ def format_dataset(dataset: str, tallies: dict[str, Tally]) -> str:
     rows = [[m, *[f"{t.share(c, 'outside', 'keypoints'):.1f}" for c in conds]] for m, t in tallies.items()]
     rows.append(["chance", *[f"{first.share(c, 'chance', 'keypoints'):.1f}" for c in conds]])
     text += [_table(["method", *conds], rows), ""]
+    text += [f"For contrast, the neighbour is correct (projects within {CORRECT_PX:g} px of the keypoint under the "
+             "true pose: a PnP inlier), %:", "",
+             _table(["method", *conds], [[m, *[f"{t.share(c, 'correct', 'keypoints'):.1f}" for c in conds]]
+                                         for m, t in tallies.items()]), ""]
+    if "other_site" in first.counts["all"]:
+        text += ["Nearest neighbour on another site (the three sites share one map), %:", "",
+                 _table(["method", *conds], [[m, *[f"{t.share(c, 'other_site', 'keypoints'):.1f}" for c in conds]]
+                                             for m, t in tallies.items()]), ""]
     if "facade" in first.counts["all"]:
         text += ["Outside the frustum or deeper than the farthest surface the query sees, %:", "",
                  _table(["method", *conds], [[m, *[f"{t.share(c, 'deep', 'keypoints'):.1f}" for c in conds]]

@@ -40,6 +40,8 @@ def register_build(map_subparsers) -> None:
     p.add_argument("--fit-sample", type=int, default=None, help="images the global model is fitted on")
     p.add_argument("--spill-dir", default=None, help="resumable work folder (default: <store>.spill)")
     p.add_argument("--keep-spill", action="store_true", help="keep the spill folder after publishing")
+    p.add_argument("--skip-bad-images", action="store_true",
+                   help="skip unreadable database images (logged and listed in the version's meta) instead of failing")
     p.add_argument("--address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local one)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local cluster (default: all)")
     p.add_argument("--ray-temp-dir", default=None, help="temp folder of a local cluster")
@@ -66,7 +68,8 @@ def config_from_args(args: argparse.Namespace):
         fusion = replace(fusion, lambda_=args.lambda_)
     if args.truncation is not None:
         fusion = replace(fusion, truncation=TruncationConfig(args.truncation))
-    changes = {"feature": feature, "global_": global_, "fusion": fusion, "keep_spill": args.keep_spill}
+    changes = {"feature": feature, "global_": global_, "fusion": fusion, "keep_spill": args.keep_spill,
+               "skip_bad_images": args.skip_bad_images}
     for flag, field in (("chunk_points", "chunk_points"), ("shard_images", "shard_images"), ("actors", "actors_max"),
                         ("gpus_per_actor", "gpus_per_actor"), ("fit_sample", "fit_sample_images")):
         if getattr(args, flag) is not None:

@@ -150,7 +150,7 @@ def run_observation_shards(source: ObservationSource, spill: SpillDir, config: B
     todo = [s for s in wanted if spill.shard_done(s) is None]
     stats = _map_shards(todo, _observation_shards, desc="observations", progress=progress,
                         fn_kwargs={"source": source, "spill_root": str(spill.root), "chunk_points": config.chunk_points},
-                        compute=ray.data.TaskPoolStrategy(), num_cpus=1)
+                        compute=ray.data.TaskPoolStrategy(), num_cpus=1, max_retries=config.worker_retries)
     stats["skipped_shards"] += len(wanted) - len(todo)
     return stats
 
@@ -174,13 +174,35 @@ def _reduce_and_publish(store_url: str, spill: SpillDir, record: dict, config: B
         writer = store.begin(chunk_points=config.chunk_points, **begin)
         record["staging_id"] = writer.staging_id
         spill.write_record(record)
-    record["reduce"] = run_reduce(writer, store_url, spill, config.reduce_tasks, config.cpus_per_reducer, progress)
+    record["reduce"] = run_reduce(writer, store_url, spill, config.reduce_tasks, config.cpus_per_reducer, progress,
+                                  max_retries=config.worker_retries)
     version = writer.publish()
     record["version"] = version
     spill.write_record(record)
     if not config.keep_spill:
         shutil.rmtree(spill.root, ignore_errors=True)
     return version
+
+
+class StoreMismatchError(CodebookError):
+    """The store's published versions hold another feature type or descriptor dimension."""
+
+
+def check_store_compatible(store_url: str | Path, dim: int, feature: str | None) -> None:
+    """Refuse to publish `dim`-D descriptors of local feature `feature` (None: unknown) into a
+    store whose latest version has another dimension or feature type (queries would mix them)."""
+    from ..storage.codebook_store import CodebookStore
+
+    store = CodebookStore(store_url)
+    latest = store.latest()
+    if latest is None:
+        return
+    reader = store.open(latest)
+    theirs = (reader.meta.get("local_features") or {}).get("name")
+    if reader.dim != dim or (feature is not None and theirs is not None and theirs != feature):
+        raise StoreMismatchError(
+            f"store {store_url} holds {theirs or 'unknown'} features of dimension {reader.dim} (version {latest}); "
+            f"this build has {feature or 'unknown'} features of dimension {dim}: use another store")
 
 
 def _published(store_url: str, record: dict) -> str | None:
@@ -205,6 +227,7 @@ def build_from_observations(source: ObservationSource, store_url: str | Path, co
     record = spill.claim(f"obs-{config.fingerprint()}-{source.fingerprint()}", store_url)
     if (done := _published(store_url, record)) is not None:
         return done
+    check_store_compatible(store_url, source.dim, (meta or {}).get("local_features", {}).get("name"))
     t0 = time.perf_counter()
     write_point_tables(spill, source.num_points, config.chunk_points, source.points, source.expected_counts)
     record["map"] = run_observation_shards(source, spill, config, progress=progress)
@@ -330,6 +353,10 @@ def plan_image_build(model_path: str | Path, images_root: str | Path, store_url:
         raise CodebookError(f"the model {model_path} has no 3D points: nothing to build a codebook from")
     image_ids = sorted(rec.images.keys())
     names = [rec.image(i).name for i in image_ids]
+    unposed = [rec.image(i).name for i in image_ids if not rec.image(i).has_pose]
+    if unposed:  # observations are only meaningful for images whose pose the points were triangulated with
+        raise CodebookError(f"{len(unposed)} image(s) of {model_path} have no pose: {', '.join(unposed[:10])}"
+                            f"{' ...' if len(unposed) > 10 else ''} (register them or remove them from the model)")
     point_ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
 
     fitted = _load_fit(spill)
@@ -393,7 +420,9 @@ def run_image_shards(plan: ImageBuildPlan, config: BuildConfig, shards: Sequence
             "truncation_state": plan.truncation_state, "global_state": plan.global_state,
             "images_root": plan.images_root, "feature_dir": plan.feature_dir, "spill_root": str(plan.spill.root),
             "chunk_points": config.chunk_points, "num_points": plan.num_points,
-            "keypoint_tolerance_px": config.keypoint_tolerance_px},
+            "keypoint_tolerance_px": config.keypoint_tolerance_px, "skip_bad_images": config.skip_bad_images},
+        # a killed actor is restarted and its shard retried, a bounded number of times
+        max_restarts=config.worker_retries, max_task_retries=config.worker_retries,
         num_cpus=config.cpus_per_actor, **({"num_gpus": config.gpus_per_actor} if config.gpus_per_actor else {}))
     stats["skipped_shards"] += len(wanted) - len(todo)
     return stats
@@ -405,7 +434,7 @@ def collect_db_globals(plan: ImageBuildPlan) -> tuple[np.ndarray, np.ndarray]:
     if missing:
         raise FuseLocError(f"{len(missing)} of {plan.num_shards} shards are not finished (e.g. shard {missing[0]}): "
                            "run the map stage first")
-    names = np.empty(0, dtype=str)
+    names = np.empty(0, dtype=str)  # images skipped as unreadable (skip_bad_images) are not among them
     db_global = np.zeros((0, plan.global_dim), np.float32)
     parts_n, parts_g = [], []
     for shard in range(plan.num_shards):
@@ -415,6 +444,11 @@ def collect_db_globals(plan: ImageBuildPlan) -> tuple[np.ndarray, np.ndarray]:
     if parts_n:
         names, db_global = np.concatenate(parts_n), np.concatenate(parts_g).astype(np.float32)
     return names, db_global
+
+
+def skipped_images(plan: ImageBuildPlan) -> list[str]:
+    """Names of the images the finished shards skipped as unreadable (`skip_bad_images`)."""
+    return sorted(n for s in range(plan.num_shards) for n in (plan.spill.shard_done(s) or {}).get("skipped_images", []))
 
 
 def build_map(model_path: str | Path, images_root: str | Path, store_url: str | Path,
@@ -438,8 +472,13 @@ def build_map(model_path: str | Path, images_root: str | Path, store_url: str | 
     if (done := _published(plan.store_url, plan.record)) is not None:
         logger.info("this build was published already as %s", done)
         return done
+    check_store_compatible(plan.store_url, plan.dim, config.feature.name)
     plan.record["map"] = run_image_shards(plan, config, progress=progress)
     plan.spill.write_record(plan.record)
+    skipped = skipped_images(plan)
+    if skipped:
+        logger.warning("skipped %d unreadable database image(s) (skip_bad_images): %s", len(skipped), ", ".join(skipped))
+        plan.meta["build"]["skipped_images"] = skipped
     names, db_global = collect_db_globals(plan)
     version = _reduce_and_publish(
         plan.store_url, plan.spill, plan.record, config,

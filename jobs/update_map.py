@@ -189,8 +189,13 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
     parent_version = parent_version or store.latest()
     reader = store.open(parent_version)  # EmptyStoreError / VersionNotFound name the store
     parent_ids = _check_parent_matches_map(reader, rec, changes, paths.root)
+    skipped = (reader.meta.get("build") or {}).get("skipped_images") or []
+    if skipped:  # its counts miss those images' observations, which the map's tracks still hold
+        raise MapUpdateError(f"codebook version {reader.version} skipped {len(skipped)} unreadable image(s) "
+                             f"(e.g. {skipped[0]!r}): it does not match its map's tracks; rebuild it to update it")
     config = build_config_for_parent(reader.meta, config)
-    config = replace(config, chunk_points=reader.chunk_points)
+    # named new images must all join: an unreadable one fails the update instead of being skipped
+    config = replace(config, chunk_points=reader.chunk_points, skip_bad_images=False)
     info = json.loads(paths.info.read_text())
     if info["feature"]["name"] != config.feature.name or Path(info["features"]).name != config.feature.tag:
         raise MapUpdateError(f"the map's features ({Path(info['features']).name}) are not the codebook's "
@@ -234,7 +239,7 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
         fn_kwargs={"spill_root": str(spill.root), "feature_dir": info["features"], "fusion": config.fusion,
                    "truncation_state": truncation_state, "chunk_points": C, "num_points": P + Q,
                    "tolerance": config.keypoint_tolerance_px},
-        compute=ray.data.TaskPoolStrategy(), num_cpus=1)
+        compute=ray.data.TaskPoolStrategy(), num_cpus=1, max_retries=config.worker_retries)
     t_map = time.perf_counter() - t_map
 
     # Database globals: the parent's, then the new images' (image-id order).
@@ -272,7 +277,8 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
                 if not np.array_equal(old.xyz, xyz[: len(old)]):
                     raise MapUpdateError(f"range {k}: the updated map moved old points (update_map_geometry never does)")
                 write_partial(spill.partial(k, parent_shard), np.arange(len(old), dtype=np.int32), old.counts, old.sums)
-        record["reduce"] = run_reduce(writer, store_url, spill, config.reduce_tasks, config.cpus_per_reducer, progress)
+        record["reduce"] = run_reduce(writer, store_url, spill, config.reduce_tasks, config.cpus_per_reducer, progress,
+                                      max_retries=config.worker_retries)
         version = writer.publish()
     except BaseException:
         writer.abort()

@@ -25,12 +25,11 @@ import pytest
 
 from fuseloc.storage.codebook_store import CodebookStore
 
-# The store tests about publishing and reading that take the `store` fixture: collected here
-# again, with the fixture below. (Range validation and gc do not depend on the backend's
-# atomicity and cost ~30 s more over S3 on a loaded 2-core machine: test_codebook_store.py runs
-# them on folders and memory://.)
+# Every store test that takes the `store` fixture is collected here again, with the fixture
+# below: the object-store path passes the same codebook and versioning tests as the local one.
 from test_codebook_store import (CHUNK, _write_worker, assert_codebooks_equal, begin_for, make_codebook,  # noqa: F401
-                                 test_publish_is_atomic_and_abort_leaves_nothing, test_round_trip_to_codebook,
+                                 test_misaligned_and_bad_writes_raise, test_publish_is_atomic_and_abort_leaves_nothing,
+                                 test_remove_and_gc, test_round_trip_to_codebook,
                                  test_unknown_version_and_empty_store, write_ranges)
 
 BUCKET = "fuseloc-test"

@@ -33,6 +33,11 @@ class BuildConfig:
     keypoint_tolerance_px: check that the model's 2D points are the features' keypoints
         (None: off), as the reference builder does.
     keep_spill: keep the spill folder after publishing (else it is deleted).
+    worker_retries: how often a crashed worker's work is redone (a map actor is restarted and
+        its shard retried, a map or reduce task re-run); explicit and finite, because Ray Data's
+        defaults retry forever, which turns a deterministic crash (e.g. out of memory) into a hang.
+    skip_bad_images: skip database images that cannot be read (logged, and listed in the
+        version's meta under build.skipped_images) instead of failing the build naming the image.
     """
 
     feature: FeatureConfig = field(default_factory=lambda: FeatureConfig("aliked-n16", max_keypoints=2048))
@@ -50,6 +55,8 @@ class BuildConfig:
     fit_sample_images: int | None = 64
     keypoint_tolerance_px: float | None = 0.25
     keep_spill: bool = False
+    worker_retries: int = 3
+    skip_bad_images: bool = False
 
     def __post_init__(self):
         for name in ("chunk_points", "shard_images", "actors_min", "actors_max",
@@ -62,6 +69,8 @@ class BuildConfig:
             raise ConfigError("BuildConfig: cpus/gpus per actor must be >= 0 and cpus_per_reducer > 0")
         if self.reduce_tasks is not None and self.reduce_tasks < 1:
             raise ConfigError(f"BuildConfig.reduce_tasks must be >= 1, got {self.reduce_tasks}")
+        if self.worker_retries < 0:
+            raise ConfigError(f"BuildConfig.worker_retries must be >= 0, got {self.worker_retries}")
         if self.fit_sample_images is not None and self.fit_sample_images < 2:
             raise ConfigError(f"BuildConfig.fit_sample_images must be >= 2 (or None), got {self.fit_sample_images}")
 
@@ -78,7 +87,7 @@ class BuildConfig:
         features, global descriptor, fusion, chunking, sharding, fit sample."""
         keys = {k: v for k, v in asdict(self).items()
                 if k in ("feature", "global_", "fusion", "chunk_points", "shard_images", "fit_sample_images",
-                         "keypoint_tolerance_px")}
+                         "keypoint_tolerance_px", "skip_bad_images")}
         keys["feature"].pop("device", None)
         keys["global_"].pop("device", None)
         return hashlib.sha1(json.dumps(keys, sort_keys=True, default=str).encode()).hexdigest()[:16]

@@ -16,9 +16,10 @@ from ...pipeline.codebook import ImageObservations, _check_features
 from ...pipeline.features.base import FeatureConfig, LocalFeatures
 from ...pipeline.fusion import Fuser, FusionConfig, Truncation
 from ...pipeline.global_features.base import GlobalConfig
+from ...pipeline.errors import ImageReadError
 from ...pipeline.images import read_image
 from .rows import shard_rows
-from .spill import SpillDir, spill_partials
+from .spill import SpillDir, spill_partials, spill_skipped
 
 logger = logging.getLogger(__name__)
 
@@ -91,17 +92,21 @@ class ShardEncoder:
     Per image: local features and global descriptor (ImageEncoder), the model's observations'
     local descriptors fused with THE `fuse` (via Fuser), then the shard's per-point partial sums
     written per range, the shard's global descriptors, and the shard's `.done` marker last.
+    An unreadable image fails the shard with its ImageReadError (naming the file), or, with
+    `skip_bad_images`, is left out: it is listed in the marker and its observations are
+    recorded as skipped (so the reduce's track-length check still holds).
     """
 
     def __init__(self, feature: FeatureConfig, global_: GlobalConfig, fusion: FusionConfig,
                  truncation_state: dict[str, np.ndarray], global_state: dict[str, np.ndarray],
                  images_root: str, feature_dir: str | None, spill_root: str, chunk_points: int, num_points: int,
-                 keypoint_tolerance_px: float | None):
+                 keypoint_tolerance_px: float | None, skip_bad_images: bool = False):
         self.encoder = ImageEncoder(feature, global_, images_root, feature_dir, global_state)
         self.fuser = Fuser(fusion, Truncation.from_state(truncation_state))
         self.spill = SpillDir(spill_root)
         self.chunk_points, self.num_points = chunk_points, num_points
         self.tolerance = keypoint_tolerance_px
+        self.skip_bad_images = skip_bad_images
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return shard_rows(batch["shard"], self.encode_shard)
@@ -115,13 +120,22 @@ class ShardEncoder:
         data = self.spill.load_shard_input(shard)
         names, offsets = data["names"], data["offsets"]
         dense, idxs, xy = data["dense_idx"], data["point2D_idxs"], data["xy"]
-        globals_, fused_parts, dense_parts = [], [], []
+        globals_, fused_parts, dense_parts, kept, skipped, skipped_dense = [], [], [], [], [], []
         t_fuse = 0.0
         for j, name in enumerate(names):
             name = str(name)
-            local, g = self.encoder.encode(name)
-            globals_.append(g)
             s, e = offsets[j], offsets[j + 1]
+            try:
+                local, g = self.encoder.encode(name)
+            except ImageReadError as err:
+                if not self.skip_bad_images:
+                    raise
+                logger.warning("shard %d: skipping %s (%s)", shard, name, err)
+                skipped.append(name)
+                skipped_dense.append(dense[s:e])
+                continue
+            globals_.append(g)
+            kept.append(j)
             if e == s:
                 continue  # an image that observes no point still has a global descriptor (heavy variant)
             t0 = time.perf_counter()
@@ -136,11 +150,16 @@ class ShardEncoder:
         fused = np.concatenate(fused_parts) if fused_parts else np.zeros((0, dim), np.float32)
         dense_all = np.concatenate(dense_parts) if dense_parts else np.zeros(0, np.int64)
         ranges = spill_partials(self.spill, shard, dense_all, fused, self.chunk_points, self.num_points)
-        self.spill.save_globals(shard, names, data["image_ids"], np.stack(globals_))
+        if skipped_dense:
+            spill_skipped(self.spill, shard, np.concatenate(skipped_dense), self.chunk_points)
+        g_dim = self.encoder.global_extractor.dim
+        self.spill.save_globals(shard, names[kept], data["image_ids"][kept],
+                                np.stack(globals_) if globals_ else np.zeros((0, g_dim), np.float32))
         t_spill = time.perf_counter() - t0
-        self.spill.mark_shard_done(shard, images=len(names), observations=len(dense_all), ranges=ranges)
+        self.spill.mark_shard_done(shard, images=len(kept), observations=len(dense_all), ranges=ranges,
+                                   skipped_images=skipped)
         spent = {k: self.encoder.seconds[k] - before[k] for k in before}
-        return {"shard": shard, "images": len(names), "observations": len(dense_all), "skipped": False,
+        return {"shard": shard, "images": len(kept), "observations": len(dense_all), "skipped": False,
                 "seconds_read": spent["read"], "seconds_local": spent["local"], "seconds_global": spent["global"],
                 "seconds_fuse": t_fuse, "seconds_spill": t_spill}
 

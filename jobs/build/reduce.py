@@ -40,14 +40,16 @@ def reduce_range(writer, spill: SpillDir, k: int, start: int, stop: int) -> dict
         sums[offsets] += part  # offsets are unique within a file
         counts[offsets] += cnt
     expected = table.get("expected_counts")
-    if expected is not None and not np.array_equal(counts, expected):
+    skipped = spill.skipped_counts(k, n)  # observations of unreadable images the user chose to skip
+    if expected is not None and not np.array_equal(counts + skipped, expected):
         bad = int(np.flatnonzero(counts != expected)[0])
         raise CodebookError(
             f"range {k}: point {table['point_ids'][bad]} has {counts[bad]} fused observations but its track has "
             f"{expected[bad]} (spill folder {spill.root} is inconsistent: delete it and rebuild)")
     if counts.min(initial=1) < 1:
         bad = int(np.argmin(counts))
-        raise CodebookError(f"point {table['point_ids'][bad]} has no observations (range {k})")
+        why = " left: all of them are in skipped images" if skipped[bad] else "s"
+        raise CodebookError(f"point {table['point_ids'][bad]} has no observation{why} (range {k})")
     writer.write_range(start, stop, point_ids=table["point_ids"], xyz=table["xyz"], sums=sums.astype(np.float32),
                        counts=counts.astype(np.int32))
     return {"range": k, "points": n, "observations": int(counts.sum()), "files": len(files),
@@ -64,11 +66,12 @@ def _reduce_task(store_url: str, staging_id: str, spill_root: str, ranges: list[
 
 
 def run_reduce(writer, store_url: str, spill: SpillDir, num_tasks: int | None = None, cpus_per_task: float = 1.0,
-               progress: bool = True) -> dict:
+               progress: bool = True, max_retries: int = 3) -> dict:
     """Reduce every range the staged version lacks, in Ray tasks; returns throughput figures.
 
     The missing ranges are dealt round-robin to `num_tasks` tasks (None: 2 per cluster CPU), so
-    each task owns a disjoint set of whole chunks; Ray runs as many at once as CPUs allow.
+    each task owns a disjoint set of whole chunks; Ray runs as many at once as CPUs allow. A
+    task whose worker dies is re-run up to `max_retries` times (a range write is idempotent).
     """
     import ray
 
@@ -85,7 +88,7 @@ def run_reduce(writer, store_url: str, spill: SpillDir, num_tasks: int | None = 
     # Small tasks (a few ranges each) keep the progress bar moving and a failure cheap to redo.
     num_tasks = max(num_tasks, -(-len(todo) // 8))
     groups = [todo[i::num_tasks] for i in range(min(num_tasks, len(todo)))]
-    task = ray.remote(num_cpus=cpus_per_task, max_retries=1)(_reduce_task)
+    task = ray.remote(num_cpus=cpus_per_task, max_retries=max_retries)(_reduce_task)
     t0 = time.perf_counter()
     pending = [task.remote(store_url, writer.staging_id, str(spill.root), g) for g in groups]
     observations = points = 0

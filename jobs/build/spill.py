@@ -165,6 +165,19 @@ class SpillDir:
         folder = self.root / "partials" / f"range-{k:06d}"
         return sorted(folder.glob(f"shard-*{PARTIAL_SUFFIX}")) if folder.is_dir() else []
 
+    # --- observations of skipped (unreadable) images: counted against the tracks, not summed
+    def skipped(self, k: int, shard: int) -> Path:
+        return self.root / "partials" / f"range-{k:06d}" / f"skipped-shard-{shard:06d}.npz"
+
+    def skipped_counts(self, k: int, n: int) -> np.ndarray:
+        """Observations `[n]` int64 per point of range k that skipped images would have added."""
+        counts = np.zeros(n, np.int64)
+        folder = self.root / "partials" / f"range-{k:06d}"
+        for path in sorted(folder.glob("skipped-shard-*.npz")) if folder.is_dir() else []:
+            data = _load_npz(path)
+            np.add.at(counts, data["offsets"], data["counts"])
+        return counts
+
 
 def preaggregate(dense_idx: np.ndarray, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-point partial sums of one shard's observations.
@@ -212,6 +225,18 @@ def spill_partials(spill: SpillDir, shard: int, dense_idx: np.ndarray, descripto
         k = int(ranges[s])
         write_partial(spill.partial(k, shard), (points[s:e] - k * chunk_points).astype(np.int32), counts[s:e], sums[s:e])
         written.append(k)
+    return written
+
+
+def spill_skipped(spill: SpillDir, shard: int, dense_idx: np.ndarray, chunk_points: int) -> list[int]:
+    """Record per range how many observations `[B]` (dense indices) a shard's skipped images
+    had, so the reduce's track-length check still holds; returns the ranges written."""
+    points, counts = np.unique(np.asarray(dense_idx, np.int64), return_counts=True)
+    written = []
+    for k in np.unique(points // chunk_points):
+        at = points // chunk_points == k
+        _save_npz(spill.skipped(int(k), shard), {"offsets": points[at] - int(k) * chunk_points, "counts": counts[at]})
+        written.append(int(k))
     return written
 
 

@@ -1,0 +1,255 @@
+"""Approximate codebook index vs exact (flat) search: search speed on a >= 1M-point codebook and
+localization recall on the real benchmark codebooks.
+
+    .venv/bin/python bench/index_localization.py speed --points 1000000 --queries 2000 --threads 1
+    .venv/bin/python bench/index_localization.py recall --datasets city-small strecha --threads 1
+
+`speed`: a synthetic codebook of `--points` 128-D descriptors stored as float16, built from real
+SIFT descriptors of the Strecha database images (`bench/index_recall.py`'s cache): each point is
+a real descriptor plus Gaussian noise (norm `--noise` times the median nearest-neighbour distance
+of the real set), clipped at 0 and L2-normalised like RootSIFT, so the set keeps the clustered
+structure of real descriptors instead of uniform noise (on which IVF and HNSW behave very
+differently). Queries are real descriptors of the Strecha query images (never in the codebook).
+Reported: build time, queries/s of the k=1 search, speed-up over flat, and descriptor recall@1
+(the approximate nearest neighbour is the exact one).
+
+`recall`: the codebooks `bench/fuseloc_benchmark.py` built (its caches under outputs/bench/<dataset>),
+every query localized from its precomputed features with each index (same PoseConfig as the
+benchmark), recall at the three thresholds, the ratio approx / flat at (0.25 m, 2 deg), and the
+share of 2D-3D matches identical to flat's. Run the benchmark first for the caches.
+
+Results are in the docstring of the commit that measured them (see the issue-4 note).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from fuseloc.pipeline.index import IndexConfig, build_index
+
+logger = logging.getLogger("index_localization")
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "outputs" / "bench"
+SIFT_CACHE = Path("/tmp/fuseloc-bench/strecha-sift-r1024-k4096.npz")
+
+#: (label, config, search-parameter name, values): one build per structure, parameters swept.
+SPEED_VARIANTS = {
+    "ivf-flat": (IndexConfig(kind="ivf-flat"), "nprobe", [8, 16, 32, 64]),
+    "ivf-fp16": (IndexConfig(kind="ivf-fp16"), "nprobe", [16, 32]),
+    "hnsw": (IndexConfig(kind="hnsw", hnsw_m=32), "ef_search", [32, 64, 128]),
+}
+#: approximate settings compared in `recall` (built per codebook: these maps are small)
+RECALL_INDICES: list[tuple[str, IndexConfig]] = [
+    ("flat", IndexConfig(kind="flat")),
+    ("ivf-flat nprobe=32", IndexConfig(kind="ivf-flat", nprobe=32)),
+    ("ivf-flat nprobe=64", IndexConfig(kind="ivf-flat", nprobe=64)),
+    ("hnsw ef=64", IndexConfig(kind="hnsw", ef_search=64)),
+]
+#: (dataset, codebook fusion tag, variant) localized in `recall`
+RECALL_RUNS = {
+    "city-small": [("fuse-l1-random-0", "light"), ("fuse-l0.7-random-0-gunit", "heavy")],
+    "strecha": [("fuse-l1-random-0", "light"), ("fuse-l0.7-random-0-gunit", "heavy")],
+    "strecha-hard": [("fuse-l1-random-0", "light"), ("fuse-l0.7-random-0-gunit", "heavy")],
+}
+CODEBOOK = "codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+{tag}.npz"
+GLOBAL_QUERIES = "global-vlad64-sift-k1024-r1024-queries.npz"
+
+
+def load_average() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+def set_threads(n: int) -> None:
+    """One thread count for FAISS and torch (the shared machine: fairness between methods)."""
+    import faiss
+    import torch
+
+    faiss.omp_set_num_threads(n)
+    torch.set_num_threads(n)
+
+
+# ----------------------------------------------------------------------------- speed
+
+
+def synthetic_codebook(points: int, noise: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(codebook `[points x 128]` float16, queries `[Q x 128]` float32) from the real SIFT cache."""
+    if not SIFT_CACHE.is_file():
+        sys.exit(f"{SIFT_CACHE} missing: run bench/index_recall.py once (it extracts and caches it)")
+    data = np.load(SIFT_CACHE)
+    real, queries = data["database"].astype(np.float32), data["queries"].astype(np.float32)
+    rng = np.random.default_rng(seed)
+    # scale of the noise: the median distance of a real descriptor to its nearest other one
+    sample = real[rng.choice(len(real), 2000, replace=False)]
+    flat = build_index(real, IndexConfig(kind="flat"))
+    d2, _ = flat.search(sample, 2)
+    nn = float(np.median(np.sqrt(d2[:, 1])))
+    sigma = noise * nn / np.sqrt(real.shape[1])
+    out = np.empty((points, real.shape[1]), np.float16)
+    for lo in range(0, points, 200_000):  # in chunks: float32 temporaries stay small
+        hi = min(points, lo + 200_000)
+        x = real[rng.integers(0, len(real), hi - lo)] + rng.normal(0, sigma, (hi - lo, real.shape[1])).astype(np.float32)
+        np.clip(x, 0, None, out=x)
+        x /= np.linalg.norm(x, axis=1, keepdims=True) + 1e-12
+        out[lo:hi] = x
+    logger.info("synthetic codebook %s from %d real descriptors, noise sigma %.4f (NN distance %.3f)",
+                out.shape, len(real), sigma, nn)
+    return out, queries
+
+
+def timed_search(index, queries: np.ndarray):
+    index.search(queries[:50], 1)  # warm-up
+    t = time.perf_counter()
+    dist, ids = index.search(queries, 1)
+    return dist[:, 0], ids[:, 0], len(queries) / (time.perf_counter() - t)
+
+
+def run_speed(args) -> int:
+    set_threads(args.threads)
+    codebook, queries = synthetic_codebook(args.points, args.noise)
+    rng = np.random.default_rng(1)
+    queries = queries[np.sort(rng.choice(len(queries), min(args.queries, len(queries)), replace=False))]
+    print(f"codebook {codebook.shape} {codebook.dtype}, {len(queries)} real query descriptors, "
+          f"{args.threads} thread(s); {load_average()}", flush=True)
+    t = time.perf_counter()
+    flat = build_index(codebook, IndexConfig(kind="flat", num_threads=args.threads))
+    build = time.perf_counter() - t
+    d_exact, i_exact, flat_qps = timed_search(flat, queries)
+    del flat
+    rows = [("flat (exact)", build, flat_qps, 1.0)]
+    print(f"  flat: {flat_qps:.0f} queries/s", flush=True)
+    for name in args.kinds:
+        config, param, values = SPEED_VARIANTS[name]
+        t = time.perf_counter()
+        index = build_index(codebook, replace(config, num_threads=args.threads))
+        build = time.perf_counter() - t
+        for value in values:
+            index.set_search_parameters(**{param: value})
+            d, i, qps = timed_search(index, queries)
+            hit = (i == i_exact) | np.isclose(d, d_exact, rtol=1e-4, atol=1e-6)
+            rows.append((f"{name} {param}={value}", build, qps, float(hit.mean())))
+            print(f"  {rows[-1][0]}: {qps:.0f} queries/s, recall@1 {hit.mean():.3f}", flush=True)
+        del index
+    print(f"\nafter: {load_average()}")
+    print("\n| index | build s | queries/s | speed-up | descriptor recall@1 |\n|---|---|---|---|---|")
+    for name, build, qps, r in rows:
+        print(f"| {name} | {build:.1f} | {qps:.0f} | {qps / flat_qps:.1f}x | {r:.3f} |")
+    return 0
+
+
+# ----------------------------------------------------------------------------- recall
+
+
+@dataclass
+class QuerySet:
+    """Precomputed query features of a benchmark dataset: query entries, a FeatureStore of their
+    local features, their global descriptors by name, and the ground truth."""
+
+    queries: list
+    store: object
+    globals: dict
+    ground_truth: dict
+
+
+def load_queries(dataset: str) -> QuerySet:
+    from fuseloc.storage.codebook_file import read_global_descriptors
+    from fuseloc.storage.feature_store import FeatureStore
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses
+    from fuseloc.storage.queries import read_query_list
+
+    out = BENCH / dataset
+    manifest = out / "data" / "dataset.json"
+    if dataset == "strecha-hard":  # same queries (and feature store) as strecha
+        out = BENCH / "strecha"
+    if not manifest.is_file() or not (out / GLOBAL_QUERIES).is_file():
+        sys.exit(f"{out}: benchmark caches missing; run bench/fuseloc_benchmark.py --datasets {dataset} first")
+    m = load_manifest(manifest).resolve()
+    return QuerySet(read_query_list(m.queries), FeatureStore(out / "features" / "sift-k1024-r1024"),
+                    read_global_descriptors(out / GLOBAL_QUERIES).as_dict(), read_poses(m.ground_truth))
+
+
+def localize_all(localizer, qs: QuerySet):
+    """Every query localized from its precomputed features -> (results, matches per query)."""
+    results, matches = [], {}
+    for q in qs.queries:
+        local = qs.store.get(q.name)
+        results.append(localizer.localize_features(local, qs.globals[q.name], q.camera, q.name))
+        matches[q.name] = localizer.matches(local, qs.globals[q.name], q.camera, q.name)[1]
+    return results, matches
+
+
+def run_recall(args) -> int:
+    from fuseloc.pipeline.evaluation import estimates_from_records, evaluate, threshold_label
+    from fuseloc.pipeline.localize import Localizer, LocalizerConfig
+    from fuseloc.storage.codebook_file import load_codebook
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from fuseloc_benchmark import POSE
+
+    set_threads(args.threads)
+    print(f"{args.threads} thread(s); {load_average()}", flush=True)
+    lines = []
+    for dataset in args.datasets:
+        qs = load_queries(dataset)
+        for tag, variant in RECALL_RUNS[dataset]:
+            path = BENCH / dataset / CODEBOOK.format(tag=tag)
+            codebook = load_codebook(path)
+            flat_recall, flat_matches = None, None
+            for label, config in RECALL_INDICES:
+                t = time.perf_counter()
+                index = build_index(codebook.descriptors, replace(config, num_threads=args.threads))
+                build = time.perf_counter() - t
+                localizer = Localizer(codebook, config=LocalizerConfig(variant=variant, pose=POSE), index=index)
+                t = time.perf_counter()
+                results, matches = localize_all(localizer, qs)
+                seconds = time.perf_counter() - t
+                e = evaluate(estimates_from_records(results), qs.ground_truth)
+                search_s = sum(r.timings.get("search", 0.0) for r in results)
+                if flat_recall is None:
+                    flat_recall, flat_matches = e.recall, matches
+                same = np.mean(np.concatenate([
+                    (matches[n] == flat_matches[n]) for n in matches]).astype(float)) if matches else 1.0
+                ratio = e.recall[0] / flat_recall[0] if flat_recall[0] > 0 else float("nan")
+                row = (f"| {dataset} | {variant} {tag} ({codebook.num_points} pts) | {label} | "
+                       + " | ".join(f"{100 * r:.1f}" for r in e.recall)
+                       + f" | {ratio:.3f} | {same:.3f} | {1000 * search_s / len(results):.1f} | {build:.1f} |")
+                lines.append(row)
+                print(row, f"({seconds:.0f} s)", flush=True)
+    th = " | ".join(threshold_label(t, r) for t, r in ((0.25, 2), (0.5, 5), (5, 10)))
+    print(f"\nafter: {load_average()}")
+    print(f"\n| dataset | codebook | index | {th} | recall ratio (0.25m/2°) | matches = flat | search ms/query | build s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(lines))
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("speed", help="search speed on a synthetic >= 1M-point codebook")
+    s.add_argument("--points", type=int, default=1_000_000)
+    s.add_argument("--queries", type=int, default=2000)
+    s.add_argument("--noise", type=float, default=0.5, help="noise norm / median real NN distance")
+    s.add_argument("--kinds", nargs="+", default=["ivf-flat"], choices=list(SPEED_VARIANTS))
+    s.add_argument("--threads", type=int, default=1)
+    s.set_defaults(func=run_speed)
+    r = sub.add_parser("recall", help="localization recall, approximate vs flat, on the benchmark codebooks")
+    r.add_argument("--datasets", nargs="+", default=["city-small", "strecha"], choices=list(RECALL_RUNS))
+    r.add_argument("--threads", type=int, default=1)
+    r.set_defaults(func=run_recall)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logger.setLevel(logging.INFO)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""Time per query of matching + PnP for light, heavy and hierarchical localization, in one run on
+the same queries (feature extraction excluded, as in the paper).
+
+    .venv/bin/python bench/query_speed.py --dataset city-small --threads 1 [--index auto|exact|ivf|hnsw]
+
+Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset> (precomputed query
+local features and global descriptors, codebooks, the map). light and heavy use the codebook
+`--fusion` (default the benchmark's best heavy, unit l0.7) with the index preset `--index`
+(default `auto`, i.e. the pipeline default for the map's size); hloc uses the vanilla codebook's database global descriptors and the map and
+database features that codebook records (top-10 retrieval, mutual-NN 2D-2D matching with ratio
+0.8, lifting, PnP). All three share one PoseConfig (the benchmark's: 8 px, at most 10k
+iterations). What is timed per query (wall clock around `localize_features`):
+light = fusion + codebook search + PnP; heavy = retrieval of the nearest database image +
+fusion + search + PnP; hloc = retrieval + matching to the k images + lifting to 3D + PnP.
+
+For hloc the database features are preloaded into memory and the per-image 2D->3D lifting
+tables are built before timing (steady state of a service; favourable to hloc: otherwise it
+would also read ~k feature files per query). Methods run interleaved per query, in a rotating
+order, so load changes on the shared machine hit all three alike; FAISS and torch get
+`--threads` threads. Reported: median and mean ms per query, the breakdown of the medians
+(search/match vs pose), localized counts, and the ratios to hloc.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fuseloc_benchmark import POSE  # noqa: E402  (one pose setup for the whole benchmark)
+from index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads  # noqa: E402
+
+METHODS = ("light", "heavy", "hloc")
+
+
+class InMemoryStore:
+    """A FeatureStore's features held in memory: `.get(name) -> LocalFeatures`."""
+
+    def __init__(self, store, names):
+        self._features = {n: store.get(n) for n in names}
+
+    def get(self, name):
+        return self._features[name]
+
+
+def build_localizers(dataset: str, fusion_tag: str, index_preset: str):
+    from fuseloc.jobs.localize_set import _localizer
+    from fuseloc.pipeline.hloc_baseline import HierarchicalConfig
+    from fuseloc.pipeline.index import INDEX_PRESETS
+    from fuseloc.pipeline.localize import Localizer, LocalizerConfig
+    from fuseloc.pipeline.matchers import MatcherConfig
+    from fuseloc.storage.codebook_file import load_codebook
+    from fuseloc.storage.feature_store import FeatureStore
+
+    fused = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion_tag))
+    vanilla = load_codebook(BENCH / dataset / CODEBOOK.format(tag="fuse-l1-random-0"))
+    meta = vanilla.meta["local_features"]
+    hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=POSE), MatcherConfig(),
+                      meta["model"], meta["store"])
+    hloc.feature_store = InMemoryStore(FeatureStore(meta["store"]), hloc.db_names)
+    for image_id in hloc.image_ids:
+        hloc.lift(image_id)
+    index = INDEX_PRESETS[index_preset]
+    return {
+        "light": Localizer(fused, config=LocalizerConfig(variant="light", index=index, pose=POSE)),
+        "heavy": Localizer(fused, config=LocalizerConfig(variant="heavy", index=index, pose=POSE)),
+        "hloc": hloc,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", default="city-small", choices=["city-small", "strecha", "strecha-hard"])
+    ap.add_argument("--fusion", default="fuse-l0.7-random-0-gunit", help="codebook tag for light and heavy")
+    ap.add_argument("--index", default="auto", help="index preset (pipeline.index.INDEX_PRESETS) for light/heavy")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-queries", type=int, default=None)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    set_threads(args.threads)
+    qs = load_queries(args.dataset)
+    queries = qs.queries[: args.max_queries]
+    localizers = build_localizers(args.dataset, args.fusion, args.index)
+    index_kind = localizers["light"].index.kind
+    print(f"{args.dataset}: {len(queries)} queries, light/heavy codebook {args.fusion} "
+          f"({localizers['light'].codebook.num_points} points, {index_kind} index), {args.threads} thread(s)")
+    print(f"before: {load_average()}", flush=True)
+    warm = queries[0]  # untimed: first-call costs (BLAS/OpenMP start-up, allocations)
+    for m in METHODS:
+        localizers[m].localize_features(qs.store.get(warm.name), qs.globals[warm.name], warm.camera, warm.name)
+    times = {m: [] for m in METHODS}
+    parts = {m: {"search": [], "pose": []} for m in METHODS}
+    localized = {m: 0 for m in METHODS}
+    for k, q in enumerate(queries):
+        local, g = qs.store.get(q.name), qs.globals[q.name]
+        for m in METHODS[k % 3:] + METHODS[: k % 3]:  # rotating order
+            t = time.perf_counter()
+            r = localizers[m].localize_features(local, g, q.camera, q.name)
+            times[m].append(time.perf_counter() - t)
+            localized[m] += r.localized
+            parts[m]["search"].append(r.timings.get("search", r.timings.get("match", 0.0)))
+            parts[m]["pose"].append(r.timings.get("pose", 0.0))
+    print(f"after: {load_average()}\n")
+    ms = {m: 1000 * np.asarray(times[m]) for m in METHODS}
+    print("| method | localized | median ms | mean ms | median search/match ms | median PnP ms | "
+          "hloc / method (median) | hloc / method (mean) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for m in METHODS:
+        print(f"| {m} | {localized[m]}/{len(queries)} | {np.median(ms[m]):.1f} | {ms[m].mean():.1f} | "
+              f"{1000 * np.median(parts[m]['search']):.1f} | {1000 * np.median(parts[m]['pose']):.1f} | "
+              f"{np.median(ms['hloc']) / np.median(ms[m]):.2f}x | {ms['hloc'].mean() / ms[m].mean():.2f}x |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
