@@ -47,7 +47,7 @@ def _points_in_front(cam_file, n, seed):
 
 def test_split_names_and_manifest(fountain, strecha_root):
     m, rec, queries, gt = fountain
-    assert m.images == strecha_root and m.world_offsets == {}
+    assert m.images.resolve() == strecha_root.resolve() and m.world_offsets == {}
     db = sorted(img.name for img in rec.images.values())
     assert db == [f"{SCENE}/images/{i:04d}.jpg" for i in range(11) if i % 3 != 1]
     assert [q.name for q in queries] == [f"{SCENE}/images/{i:04d}.jpg" for i in (1, 4, 7, 10)]
