@@ -227,7 +227,7 @@ def build_from_observations(source: ObservationSource, store_url: str | Path, co
     record = spill.claim(f"obs-{config.fingerprint()}-{source.fingerprint()}", store_url)
     if (done := _published(store_url, record)) is not None:
         return done
-    check_store_compatible(store_url, source.dim, (meta or {}).get("local_features", {}).get("name"))
+    check_store_compatible(store_url, source.dim, ((meta or {}).get("local_features") or {}).get("name"))
     t0 = time.perf_counter()
     write_point_tables(spill, source.num_points, config.chunk_points, source.points, source.expected_counts)
     record["map"] = run_observation_shards(source, spill, config, progress=progress)

@@ -22,15 +22,17 @@ import numpy as np
 import psutil
 import pytest
 
+import test_build_map
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.spill import SpillDir
 from fuseloc.jobs.build_map import StoreMismatchError, build_from_observations, build_map
 from fuseloc.pipeline.errors import FuseLocError
 from fuseloc.storage.codebook_store import CodebookStore
 from fuseloc.storage.feature_store import FeatureStore
+from test_build_map import _assert_equal_codebooks, _config, _numpy_sums, _reference
 
-# the triangulated fountain map (module fixture) and the reference comparison of the build tests
-from test_build_map import _assert_equal_codebooks, _config, _numpy_sums, _reference, fountain  # noqa: F401
+# the triangulated fountain map of the build tests (a module fixture, registered here too)
+fountain = test_build_map.fountain
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -187,7 +189,7 @@ def test_unreadable_image_fails_naming_it_or_is_skipped_when_asked(ray_session, 
 
 def test_store_of_another_dimension_or_feature_type_is_refused(ray_session, fountain, tmp_path):
     store_url = tmp_path / "store"
-    small = dict(num_points=300, observations_per_point=2, shard_observations=300, integer_values=True)
+    small = {"num_points": 300, "observations_per_point": 2, "shard_observations": 300, "integer_values": True}
     v1 = build_from_observations(SyntheticObservations(dim=8, **small), store_url, BuildConfig(chunk_points=128),
                                  tmp_path / "s1", progress=False, meta={"local_features": {"name": "sift"}})
     with pytest.raises(StoreMismatchError, match="dimension 8 .*dimension 4"):

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from ...pipeline.codebook import ImageObservations, _check_features
+from ...pipeline.errors import ImageReadError
 from ...pipeline.features.base import FeatureConfig, LocalFeatures
 from ...pipeline.fusion import Fuser, FusionConfig, Truncation
 from ...pipeline.global_features.base import GlobalConfig
-from ...pipeline.errors import ImageReadError
 from ...pipeline.images import read_image
 from .rows import shard_rows
 from .spill import SpillDir, spill_partials, spill_skipped

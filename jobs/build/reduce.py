@@ -37,8 +37,13 @@ def reduce_range(writer, spill: SpillDir, k: int, start: int, stop: int) -> dict
     counts = np.zeros(n, np.int64)
     files = spill.partial_files(k)
     for offsets, cnt, part in read_partials(files, dim):
-        sums[offsets] += part  # offsets are unique within a file
-        counts[offsets] += cnt
+        if len(offsets) and offsets[-1] - offsets[0] + 1 == len(offsets) and np.all(np.diff(offsets) == 1):
+            # a run of consecutive points (offsets increase): a slice add, no gather/scatter
+            sums[offsets[0]:offsets[-1] + 1] += part
+            counts[offsets[0]:offsets[-1] + 1] += cnt
+        else:
+            sums[offsets] += part  # offsets are unique within a file
+            counts[offsets] += cnt
     expected = table.get("expected_counts")
     skipped = spill.skipped_counts(k, n)  # observations of unreadable images the user chose to skip
     if expected is not None and not np.array_equal(counts + skipped, expected):

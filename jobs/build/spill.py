@@ -258,7 +258,9 @@ def read_partials(paths: list[Path], dim: int) -> Iterator[tuple[np.ndarray, np.
     """(offsets `[U]`, counts `[U]`, sums `[U x D]`) of each partial file, one file at a time."""
     for path in paths:
         try:
-            with pa.OSFile(str(path), "rb") as source:  # read into memory: the arrays outlive the file
+            # memory-mapped: the numpy views below read the page cache without a copy, and
+            # keep the mapping alive for as long as they are referenced
+            with pa.memory_map(str(path), "r") as source:
                 table = pa.ipc.open_file(source).read_all()
                 offsets = table.column("offset").to_numpy()
                 counts = table.column("count").to_numpy()

@@ -55,7 +55,9 @@ class SyntheticObservations(ObservationSource):
     pre-aggregation merges nothing (its worst case: everything observed is spilled).
     Point ids are sparse (3 * dense + 1) so the dense mapping is exercised. Descriptors are
     N(0, 0.1) float32 drawn per shard from (seed, shard), or small integers (`integer_values`),
-    whose float32 sums are exact in any order (for tests against numpy).
+    whose float32 sums are exact in any order (for tests against numpy). With `point_stride`
+    s (coprime with num_points) observation k belongs to point (k * s) % P instead: a shard's
+    points are scattered over the ranges as real images' are, not consecutive runs.
     """
 
     num_points: int
@@ -64,10 +66,13 @@ class SyntheticObservations(ObservationSource):
     seed: int = 0
     shard_observations: int = 65536
     integer_values: bool = False
+    point_stride: int = 1
 
     def __post_init__(self):
         if min(self.num_points, self.observations_per_point, self.dim, self.shard_observations) < 1:
             raise ConfigError(f"synthetic observations need positive sizes, got {self}")
+        if self.point_stride < 1 or np.gcd(self.point_stride, self.num_points) != 1:
+            raise ConfigError(f"point_stride {self.point_stride} must be >= 1 and coprime with {self.num_points}")
 
     @property
     def num_observations(self) -> int:
@@ -96,7 +101,7 @@ class SyntheticObservations(ObservationSource):
         else:
             desc = rng.standard_normal((len(k), self.dim), dtype=np.float32)
             desc *= np.float32(0.1)  # in place: a shard is the largest array a worker holds
-        return 3 * (k % self.num_points) + 1, desc
+        return 3 * ((k * self.point_stride) % self.num_points) + 1, desc
 
     def dense_index(self, point_ids):
         ids = np.asarray(point_ids, dtype=np.int64)
