@@ -18,7 +18,34 @@ every query localized from its precomputed features with each index (same PoseCo
 benchmark), recall at the three thresholds, the ratio approx / flat at (0.25 m, 2 deg), and the
 share of 2D-3D matches identical to flat's. Run the benchmark first for the caches.
 
-Results are in the docstring of the commit that measured them (see the issue-4 note).
+Measured 2026-12-14 on the shared 2-core machine (load average 7-17 while it ran: absolute
+rates are inflated several-fold and flat was timed at the higher load, so read ratios loosely):
+
+speed, `speed --points 1000000 --queries 1000 --threads 2 --kinds ivf-flat` (nlist 4000):
+
+| index | build s | queries/s | speed-up | descriptor recall@1 |
+|---|---|---|---|---|
+| flat (exact) | 6.9 | 10 | 1.0x | 1.000 |
+| ivf-flat nprobe=8 | 934.5 | 3368 | 340x | 0.880 |
+| ivf-flat nprobe=16 | 934.5 | 1642 | 166x | 0.917 |
+| ivf-flat nprobe=32 | 934.5 | 836 | 84x | 0.952 |
+| ivf-flat nprobe=64 | 934.5 | 573 | 58x | 0.984 |
+
+recall, `recall --datasets strecha --threads 1` and `recall --datasets city-small --indices nprobe=32
+--threads 1` (city: the 96 queries of 4 conditions; strecha: 5,568-point codebooks, nlist 142):
+
+| dataset | codebook | index | 0.25m/2° | 0.5m/5° | 5m/10° | ratio | matches = flat |
+|---|---|---|---|---|---|---|---|
+| strecha | light l1 | ivf-flat nprobe=32 | 100.0 | 100.0 | 100.0 | 1.000 | 0.998 |
+| strecha | light l1 | ivf-flat nprobe=64 / hnsw ef=64 | 100.0 | 100.0 | 100.0 | 1.000 | 1.000 / 0.999 |
+| strecha | heavy unit l0.7 | ivf-flat nprobe=32 | 100.0 | 100.0 | 100.0 | 1.000 | 0.997 |
+| city-small | light l1 (25,405 pts) | flat | 30.2 | 30.2 | 30.2 | 1.000 | 1.000 |
+| city-small | light l1 | ivf-flat nprobe=32 | 30.2 | 30.2 | 30.2 | 1.000 | 0.987 |
+| city-small | heavy unit l0.7 | flat | 37.5 | 37.5 | 38.5 | 1.000 | 1.000 |
+| city-small | heavy unit l0.7 | ivf-flat nprobe=32 | 37.5 | 37.5 | 38.5 | 1.000 | 0.946 |
+
+So the default approximate setting (ivf-flat, nlist 4 sqrt(P), nprobe 32) meets both bars:
+localization recall unchanged (ratio 1.000) and 84x faster search at 1M points.
 """
 from __future__ import annotations
 
@@ -200,10 +227,14 @@ def run_recall(args) -> int:
     for dataset in args.datasets:
         qs = load_queries(dataset)
         for tag, variant in RECALL_RUNS[dataset]:
+            if args.variants and variant not in args.variants:
+                continue
             path = BENCH / dataset / CODEBOOK.format(tag=tag)
             codebook = load_codebook(path)
             flat_recall, flat_matches = None, None
             for label, config in RECALL_INDICES:
+                if args.indices and label != "flat" and not any(x in label for x in args.indices):
+                    continue
                 t = time.perf_counter()
                 index = build_index(codebook.descriptors, replace(config, num_threads=args.threads))
                 build = time.perf_counter() - t
@@ -243,6 +274,8 @@ def main(argv=None) -> int:
     s.set_defaults(func=run_speed)
     r = sub.add_parser("recall", help="localization recall, approximate vs flat, on the benchmark codebooks")
     r.add_argument("--datasets", nargs="+", default=["city-small", "strecha"], choices=list(RECALL_RUNS))
+    r.add_argument("--indices", nargs="*", default=[], help="substrings of RECALL_INDICES labels (flat always runs)")
+    r.add_argument("--variants", nargs="*", default=[], help="light and/or heavy (default both)")
     r.add_argument("--threads", type=int, default=1)
     r.set_defaults(func=run_recall)
     args = ap.parse_args(argv)

@@ -1,36 +1,48 @@
 """Load test of the localization service: throughput and p50/p95/p99 latency against the number
 of replicas and of concurrent clients, from precomputed query descriptors, over loopback HTTP.
 
-    .venv/bin/python bench/load_test.py                       # scene picked as below
-    .venv/bin/python bench/load_test.py --replicas 1 2 --clients 1 2 4 8 --seconds 8 --requests 400
+    .venv/bin/python bench/load_test.py                       # city-small from the benchmark's caches
+    .venv/bin/python bench/load_test.py --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
+    .venv/bin/python bench/load_test.py --codebook X.npz --query-features FEATURES/ \
+        --query-globals Q.npz --queries queries.txt [--ground-truth queries_gt.txt]
 
-The map: the rendered `small` city under outputs/city-small when it is complete, else the
-`tiny` city under outputs/city-tiny, else Strecha fountain-P11; its codebook and query features
-are built once with the project's job stages (SIFT, VLAD-16, lambda 0.5) into
-outputs/serve-bench/<scene>/ and reused. Or pass `--codebook X.npz --query-dir D` yourself.
+The map: by default the benchmark's caches of the rendered `small` city under
+outputs/bench/city-small (bench/fuseloc_benchmark.py: light lambda-0.5 codebook of 25,405
+points, SIFT 1024 query features, VLAD-64 query globals, 96 queries), used as they are (no
+rebuild); or the four paths above; else (no cache) the first rendered scene of outputs/city-small,
+outputs/city-tiny, Strecha fountain-P11, whose codebook and query features are built once into
+outputs/serve-bench/<scene>/. With a ground truth (the cache's by default, `--no-score` skips it)
+every query is first sent once and scored, so the recall of the settings under test can be set
+beside the batch benchmark's. The service settings default to the "city" serve preset
+(`serving.config.SERVE_PRESETS`): pose preset "capped" (8 px, RANSAC <= 10^4 iterations, the
+benchmark's), IVF index with nprobe 12.
 
 Bounded: every (replicas, clients) cell stops after `--seconds` or `--requests`, whichever
 comes first, and the whole run after the grid; Serve binds 127.0.0.1 only. The issue's bar:
 >= 15 localizations/s with p99 < 300 ms at 4 concurrent clients on this machine (2 cores).
 
-Measured 2026-12-14 on the shared 2-core machine while ~7 people worked on it (load average
-11-19, so every stage ran ~5-7x slower than idle), Strecha fountain-P11 map (594 points, 4
-queries, 1024 SIFT keypoints each, pose preset default), 6 s or 300 requests per cell:
+Measured 2026-12-14 13:20 UTC on the shared 2-core machine while others ran benchmarks (1-min
+load average 7-8 during the run), city-small, 8 s or 300 requests per cell:
 
-    .venv/bin/python bench/load_test.py --scene strecha-fountain --replicas 1 2 --clients 1 4 8 --seconds 6
+    .venv/bin/python bench/load_test.py --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
 
-    replicas clients requests errors   loc/s  p50 ms  p95 ms  p99 ms batch
-           1       1       75      0    12.5    71.2   123.1   167.2  1.00
-           1       4       82      0    13.2   287.6   392.7   642.9  2.71
-           1       8       90      0    14.2   426.3  1233.3  1244.6  5.20
-           2       1       66      0    10.8    89.6   129.5   150.5  1.00
-           2       4       90      0    14.4   238.2   447.7   603.1  1.40
-           2       8       88      0    13.6   371.0  1091.8  1602.4  2.39
+    scored 96 of 96 queries: localized 73, recall 0.25m/2deg 30.2% 0.5m/5deg 30.2% 5m/10deg 32.3%
+    (the batch benchmark, outputs/bench/city-small/partial.md "light paper l0.5": 71/96 localized,
+    30.2 / 30.2 / 32.3 %; with nprobe 32 the service gives exactly 71 and the same recall)
+    replicas clients requests errors   loc/s  p50 ms  p95 ms  p99 ms batch  queue search   pose pose99   http  load
+           1       1       92      0    11.4    80.0   154.1   166.3  1.00    5.7   14.6   43.0    116    8.7   7.5
+           1       4      103      0    12.6   301.9   442.5   516.9  2.08  112.4   43.7   49.9    115   22.0   7.7
+           1       8      104      0    12.3   628.9   868.1   906.6  3.94  238.4   96.8   48.8    111   35.0   7.5
+           2       1       91      0    11.3    82.5   160.6   167.2  1.00    5.7   17.5   44.3    112    8.7   7.0
+           2       4      159      0    19.5   181.5   360.1   458.5  1.42   24.0   33.8   55.3    151   16.7   7.0
+           2       8      150      0    18.3   412.9   708.2   819.6  2.37  120.3   62.1   59.7    172   33.3   6.9
 
-The bar was not met under that load: the CPU was the limit (server-side FAISS search of 1024 x
-594 took 17-50 ms and PoseLib 12-34 ms per query, against ~2 ms and ~5 ms idle). Rerun it on
-a quiet machine before quoting it against the bar. city-tiny (SIFT at 320 x 240) is harder:
-its queries keep 5-25% inliers, so RANSAC runs 10^4-10^5 iterations (`--pose fast` caps them).
+Throughput passes the bar at 4 clients with 2 replicas, p99 does not (459 ms): under that load
+the tail is one slow RANSAC (p99 pose 150 ms) plus waiting behind another request's; the same
+cell with the service defaults (`--pose default --index auto`: flat search, 10^5 iterations,
+load 12.6) gave 2.2/s, p99 3305 ms (flat search of 1024 x 25,405 took ~530 ms there); nprobe 32
+gave 9-12/s (load 11-13). Batching (batch 1, no wait: 16.5/s, p99 542 ms) does not move it; the
+Serve proxy + HTTP + JSON cost 9-35 ms. Rerun on a quiet machine before quoting it as met.
 """
 from __future__ import annotations
 
@@ -102,6 +114,42 @@ def build_inputs(scene: str, source: Path, out: Path):
     return codebook, bodies
 
 
+BENCH_CODEBOOK = "codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+fuse-l0.5-random-0.npz"
+BENCH_FEATURES = "features/sift-k1024-r1024"
+BENCH_GLOBALS = "global-vlad64-sift-k1024-r1024-queries.npz"
+
+
+def bench_cache(scene: str) -> dict | None:
+    """The benchmark's caches of `scene` under outputs/bench/<scene> (bench/fuseloc_benchmark.py:
+    the light l0.5 codebook, query features and query globals, its query list and ground
+    truth), or None when they are not all there. Saves rebuilding the map (> 8 min for city-small)."""
+    root = ROOT / "outputs" / "bench" / scene
+    paths = {"codebook": root / BENCH_CODEBOOK, "query_features": root / BENCH_FEATURES,
+             "query_globals": root / BENCH_GLOBALS, "queries": root / "data" / "queries.txt",
+             "ground_truth": root / "data" / "queries_gt.txt"}
+    return paths if all(p.exists() for p in paths.values()) else None
+
+
+def cached_inputs(query_features: Path, query_globals: Path, queries: Path):
+    """Encoded query bodies from precomputed features: a FeatureStore folder, a global
+    descriptor .npz and an hloc query list (name, camera)."""
+    from fuseloc.pipeline.errors import FuseLocError
+    from fuseloc.serving.codec import encode_features
+    from fuseloc.storage.codebook_file import read_global_descriptors
+    from fuseloc.storage.feature_store import FeatureStore
+    from fuseloc.storage.queries import read_query_list
+
+    store = FeatureStore(query_features)
+    qglobal = read_global_descriptors(query_globals).as_dict()
+    bodies, names = [], []
+    for q in read_query_list(queries):
+        if q.name not in qglobal:
+            raise FuseLocError(f"{query_globals}: no global descriptor for query {q.name}")
+        bodies.append(encode_features(store.get(q.name), qglobal[q.name], q.camera, q.name))
+        names.append(q.name)
+    return bodies, names
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -109,22 +157,23 @@ def free_port() -> int:
 
 
 def run_cell(url: str, bodies: list[bytes], clients: int, seconds: float, max_requests: int) -> dict:
-    """`clients` threads send bodies round-robin until the time or request budget is spent."""
+    """`clients` threads send bodies round-robin until the time or request budget is spent.
+    Returns rates, latency percentiles, median per-stage timings and the first response per query."""
     import httpx
 
     from fuseloc.serving.codec import FEATURES_CONTENT_TYPE
 
-    latencies, batch_sizes, errors = [], [], []
+    latencies, batch_sizes, errors, stages, poses = [], [], [], [], {}
     lock, issued = threading.Lock(), [0]
     deadline = time.monotonic() + seconds
 
     def worker(k: int):
         with httpx.Client(base_url=url, timeout=30) as http:
-            i = k
             while time.monotonic() < deadline:
-                with lock:
+                with lock:  # one shared round-robin: the first len(bodies) requests send each body once
                     if issued[0] >= max_requests:
                         return
+                    i = issued[0]
                     issued[0] += 1
                 t = time.perf_counter()
                 r = http.post("/localize", content=bodies[i % len(bodies)],
@@ -132,11 +181,13 @@ def run_cell(url: str, bodies: list[bytes], clients: int, seconds: float, max_re
                 dt = time.perf_counter() - t
                 with lock:
                     if r.status_code == 200:
+                        d = r.json()
                         latencies.append(dt)
-                        batch_sizes.append(r.json()["info"].get("batch_size", 1))
+                        batch_sizes.append(d["info"].get("batch_size", 1))
+                        stages.append({**d["timings"], "client": dt})
+                        poses.setdefault(d["name"], d)
                     else:
-                        errors.append(r.status_code)
-                i += clients
+                        errors.append(f"{r.status_code} {r.text[:200]}")
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
@@ -146,9 +197,35 @@ def run_cell(url: str, bodies: list[bytes], clients: int, seconds: float, max_re
         t.join()
     wall = time.perf_counter() - t0
     lat = np.array(latencies) * 1000 if latencies else np.array([np.nan])
-    return {"requests": len(latencies), "errors": len(errors), "rate": len(latencies) / wall,
+    # Median ms per stage: queue/search/pose inside the replica, "http" = what the client waited
+    # beyond the replica's own total (proxy, routing, HTTP and JSON on both ends).
+    stage = {k: float(np.median([t.get(k, 0.0) for t in stages])) * 1000 if stages else float("nan")
+             for k in ("queue", "search", "pose", "total", "client")}
+    stage["http"] = stage["client"] - stage["total"]
+    p99_pose = float(np.percentile([t.get("pose", 0.0) for t in stages], 99)) * 1000 if stages else float("nan")
+    if errors:
+        logger.warning("%d failed request(s), first: %s", len(errors), errors[0])
+    return {"stage": stage, "p99_pose": p99_pose, "error_details": errors, "poses": poses, "load": os.getloadavg()[0],
+            "requests": len(latencies), "errors": len(errors), "rate": len(latencies) / wall,
             "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)),
             "p99": float(np.percentile(lat, 99)), "batch": float(np.mean(batch_sizes)) if batch_sizes else 0.0}
+
+
+def score_pass(url: str, bodies: list[bytes], ground_truth: str | Path) -> str:
+    """Every query once through the service (2 clients), scored against the ground truth: the
+    recall the chosen settings give, to set beside the batch benchmark's."""
+    from fuseloc.pipeline.evaluation import evaluate
+    from fuseloc.serving.codec import result_from_dict
+    from fuseloc.storage.poses import read_poses
+
+    cell = run_cell(url, bodies, 2, 600.0, len(bodies))
+    results = [result_from_dict(d) for d in cell["poses"].values()]
+    gt = read_poses(ground_truth)
+    ev = evaluate({r.name: r.cam_from_world for r in results}, {n: gt[n] for n in gt if n in cell["poses"]})
+    recall = " ".join(f"{t:g}m/{r:g}deg {100 * np.mean((ev.translation_errors_m < t) & (ev.rotation_errors_deg < r)):.1f}%"
+                      for t, r in ev.thresholds)
+    failed = f" ({len(cell['error_details'])} failed: {cell['error_details'][:2]})" if cell["error_details"] else ""
+    return f"scored {len(results)} of {len(bodies)} queries{failed}: localized {int(ev.localized.sum())}, recall {recall}"
 
 
 def main(argv=None) -> int:
@@ -158,9 +235,18 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=8.0, help="time budget per cell")
     p.add_argument("--requests", type=int, default=400, help="request budget per cell")
     p.add_argument("--scene", default=None, choices=SCENES, help="map to test against (default: the first present)")
-    p.add_argument("--codebook", default=None, help="a .npz codebook (else built for the picked scene)")
+    p.add_argument("--codebook", default=None, help="a .npz codebook (else the benchmark's or one built for the scene)")
+    p.add_argument("--query-features", default=None, help="FeatureStore folder with the queries' local features")
+    p.add_argument("--query-globals", default=None, help=".npz of the queries' global descriptors")
+    p.add_argument("--queries", default=None, help="hloc query list (name, camera) of the queries to send")
+    p.add_argument("--ground-truth", default=None, help="query poses: score one pass over all queries first")
+    p.add_argument("--no-score", action="store_true", help="skip the scored pass over all queries")
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--pose", default="default", help="pose preset (default, fast, strict, hloc)")
+    p.add_argument("--batch-wait", type=float, default=0.005, help="batch_wait_timeout_s")
+    p.add_argument("--pose", default="capped", help="pose preset (default, capped, fast, strict, hloc)")
+    p.add_argument("--index", default="ivf", help="index preset (auto, exact, ivf, ...)")
+    p.add_argument("--nprobe", type=int, default=12, help="IVF cells visited (0: the preset's, 32)")
+    p.add_argument("--variant", default="light", choices=("light", "heavy"))
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -170,11 +256,24 @@ def main(argv=None) -> int:
     from fuseloc.serving.app import deploy
     from fuseloc.serving.config import ServeConfig
 
-    scene, source = pick_scene(args.scene)
-    out = ROOT / "outputs" / "serve-bench" / scene
-    codebook, bodies = build_inputs(scene, source, out)
-    if args.codebook:
-        codebook = Path(args.codebook)
+    given = [args.codebook, args.query_features, args.query_globals, args.queries]
+    cache = bench_cache(args.scene or "city-small") if not any(given) else None
+    if cache is None and any(given[1:]) and not all(given):
+        raise SystemExit("--codebook, --query-features, --query-globals and --queries go together")
+    if cache is not None or all(given):
+        # Precomputed inputs (the benchmark's caches by default): no map build.
+        scene = args.scene or "city-small"
+        cache = cache or {"ground_truth": args.ground_truth}
+        codebook = Path(args.codebook or cache["codebook"])
+        bodies, _ = cached_inputs(Path(args.query_features or cache["query_features"]),
+                                  Path(args.query_globals or cache["query_globals"]),
+                                  Path(args.queries or cache["queries"]))
+        ground_truth = args.ground_truth or cache["ground_truth"]
+    else:
+        scene, source = pick_scene(args.scene)
+        codebook, bodies = build_inputs(scene, source, ROOT / "outputs" / "serve-bench" / scene)
+        codebook = Path(args.codebook) if args.codebook else codebook
+        ground_truth = args.ground_truth
     tmp = tempfile.mkdtemp(prefix="ray-load-")
     ray.init(num_cpus=2, include_dashboard=False, _temp_dir=tmp, log_to_driver=False,
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
@@ -184,9 +283,12 @@ def main(argv=None) -> int:
         for replicas in args.replicas:
             config = ServeConfig(map=str(codebook), port=port, num_replicas=replicas, extract=False,
                                  replica_cpus=2.0 / max(args.replicas), max_batch_size=args.batch_size,
-                                 max_ongoing_requests=max(32, args.batch_size), pose=args.pose)
+                                 max_ongoing_requests=max(32, args.batch_size), pose=args.pose,
+                                 index=args.index, nprobe=args.nprobe or None, variant=args.variant, batch_wait_timeout_s=args.batch_wait)
             url = deploy(config)
             run_cell(url, bodies, 1, 1.0, 10)  # warm-up
+            if ground_truth and not args.no_score and replicas == args.replicas[0]:
+                print("  " + score_pass(url, bodies, ground_truth), flush=True)
             for clients in args.clients:
                 row = {"replicas": replicas, "clients": clients,
                        **run_cell(url, bodies, clients, args.seconds, args.requests)}
@@ -197,12 +299,18 @@ def main(argv=None) -> int:
         serve.shutdown()
         ray.shutdown()
 
-    print(f"\nscene {scene}: {len(bodies)} queries, codebook {codebook.name}, batch {args.batch_size}, pose {args.pose}")
+    print(f"\nscene {scene}: {len(bodies)} queries, codebook {codebook.name}, variant {args.variant}, "
+          f"batch {args.batch_size} wait {args.batch_wait * 1000:g} ms, pose {args.pose}, index {args.index} nprobe {args.nprobe or 'preset'}")
+    print("stage columns: median ms in the replica (queue, search, pose), http = client latency - replica total; "
+          "load = 1-min load average at the end of the cell")
     print(f"{'replicas':>8} {'clients':>7} {'requests':>8} {'errors':>6} {'loc/s':>7} {'p50 ms':>7} "
-          f"{'p95 ms':>7} {'p99 ms':>7} {'batch':>5}")
+          f"{'p95 ms':>7} {'p99 ms':>7} {'batch':>5} {'queue':>6} {'search':>6} {'pose':>6} {'pose99':>6} "
+          f"{'http':>6} {'load':>5}")
     for r in rows:
+        st = r["stage"]
         print(f"{r['replicas']:>8} {r['clients']:>7} {r['requests']:>8} {r['errors']:>6} {r['rate']:>7.1f} "
-              f"{r['p50']:>7.1f} {r['p95']:>7.1f} {r['p99']:>7.1f} {r['batch']:>5.2f}")
+              f"{r['p50']:>7.1f} {r['p95']:>7.1f} {r['p99']:>7.1f} {r['batch']:>5.2f} {st['queue']:>6.1f} "
+              f"{st['search']:>6.1f} {st['pose']:>6.1f} {r['p99_pose']:>6.0f} {st['http']:>6.1f} {r['load']:>5.1f}")
     bar = [r for r in rows if r["clients"] == BAR_CLIENTS]
     ok = any(r["rate"] >= BAR_RATE and r["p99"] < BAR_P99_MS and r["errors"] == 0 for r in bar)
     print(f"bar (>= {BAR_RATE:g}/s, p99 < {BAR_P99_MS:g} ms at {BAR_CLIENTS} clients): "

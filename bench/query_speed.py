@@ -6,9 +6,9 @@ the same queries (feature extraction excluded, as in the paper).
 Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset> (precomputed query
 local features and global descriptors, codebooks, the map). light and heavy use the codebook
 `--fusion` (default the benchmark's best heavy, unit l0.7) with the index preset `--index`
-(default `auto`, i.e. the pipeline default for the map's size); hloc uses the vanilla codebook's database global descriptors and the map and
-database features that codebook records (top-10 retrieval, mutual-NN 2D-2D matching with ratio
-0.8, lifting, PnP). All three share one PoseConfig (the benchmark's: 8 px, at most 10k
+(default `auto`, the pipeline default for the map's size); hloc uses the vanilla codebook's
+database global descriptors and the map and database features that codebook records (top-10
+retrieval, mutual-NN 2D-2D matching with ratio 0.8, lifting, PnP). All three share one PoseConfig (the benchmark's: 8 px, at most 10k
 iterations). What is timed per query (wall clock around `localize_features`):
 light = fusion + codebook search + PnP; heavy = retrieval of the nearest database image +
 fusion + search + PnP; hloc = retrieval + matching to the k images + lifting to 3D + PnP.
@@ -19,6 +19,20 @@ would also read ~k feature files per query). Methods run interleaved per query, 
 order, so load changes on the shared machine hit all three alike; FAISS and torch get
 `--threads` threads. Reported: median and mean ms per query, the breakdown of the medians
 (search/match vs pose), localized counts, and the ratios to hloc.
+
+Measured 2026-12-14 on the shared 2-core machine, 24 evenly spaced city-small queries, 1 thread,
+codebook unit l0.7 (25,405 points); each table is one run (load average in brackets):
+
+| run | light median / mean ms | heavy | hloc | hloc / light (median, mean) |
+|---|---|---|---|---|
+| `--index auto` (= flat here) [12-13] | 2550 / 2984 | 2194 / 3079 | 636 / 1100 | 0.25x, 0.37x |
+| `--index ivf` (nprobe 32) [7-8] | 260 / 376 | 304 / 309 | 382 / 675 | 1.47x, 1.80x |
+| `--index ivf --ratio 0.9` [8] | 111 / 130 | 93 / 105 | 253 / 384 | 2.29x, 2.96x |
+
+Localized (of 24): light 18 / 19 / 11, heavy 18 / 17 / 12, hloc 13. Flat search of 1,024
+descriptors in 25k points costs more than hloc's ten 1k x 1k matchings; with IVF the rest is
+PnP: light's 1-NN matches have ~10% inliers, so RANSAC runs its 10k iterations (~120 ms) while
+hloc's mutual-NN + ratio matches let it stop after a few (~10 ms).
 """
 from __future__ import annotations
 
@@ -47,7 +61,7 @@ class InMemoryStore:
         return self._features[name]
 
 
-def build_localizers(dataset: str, fusion_tag: str, index_preset: str):
+def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None):
     from fuseloc.jobs.localize_set import _localizer
     from fuseloc.pipeline.hloc_baseline import HierarchicalConfig
     from fuseloc.pipeline.index import INDEX_PRESETS
@@ -66,8 +80,8 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str):
         hloc.lift(image_id)
     index = INDEX_PRESETS[index_preset]
     return {
-        "light": Localizer(fused, config=LocalizerConfig(variant="light", index=index, pose=POSE)),
-        "heavy": Localizer(fused, config=LocalizerConfig(variant="heavy", index=index, pose=POSE)),
+        "light": Localizer(fused, config=LocalizerConfig(variant="light", ratio=ratio, index=index, pose=POSE)),
+        "heavy": Localizer(fused, config=LocalizerConfig(variant="heavy", ratio=ratio, index=index, pose=POSE)),
         "hloc": hloc,
     }
 
@@ -77,14 +91,17 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", default="city-small", choices=["city-small", "strecha", "strecha-hard"])
     ap.add_argument("--fusion", default="fuse-l0.7-random-0-gunit", help="codebook tag for light and heavy")
     ap.add_argument("--index", default="auto", help="index preset (pipeline.index.INDEX_PRESETS) for light/heavy")
+    ap.add_argument("--ratio", type=float, default=None, help="ratio test for light/heavy (default off, the paper's)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-queries", type=int, default=None)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     set_threads(args.threads)
     qs = load_queries(args.dataset)
-    queries = qs.queries[: args.max_queries]
-    localizers = build_localizers(args.dataset, args.fusion, args.index)
+    queries = qs.queries
+    if args.max_queries and args.max_queries < len(queries):  # evenly spaced: every condition
+        queries = [queries[i] for i in np.linspace(0, len(queries) - 1, args.max_queries).round().astype(int)]
+    localizers = build_localizers(args.dataset, args.fusion, args.index, args.ratio)
     index_kind = localizers["light"].index.kind
     print(f"{args.dataset}: {len(queries)} queries, light/heavy codebook {args.fusion} "
           f"({localizers['light'].codebook.num_points} points, {index_kind} index), {args.threads} thread(s)")

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__)
     p.add_argument("map", nargs="?", default=None, help="codebook store folder or .npz codebook (or in --config)")
     p.add_argument("--config", default=None, help="Serve config YAML (as written by --write-config)")
-    p.add_argument("--preset", default=None, help="service preset: default, autoscaling, features-only")
+    p.add_argument("--preset", default=None, help="service preset: default, autoscaling, features-only, city")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1: loopback only)")
     p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     p.add_argument("--replicas", type=int, default=None, help="number of replicas (turns autoscaling off)")

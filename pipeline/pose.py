@@ -95,6 +95,10 @@ POSE_PRESETS: dict[str, PoseConfig] = {
     "hloc": PoseConfig(max_reproj_error=12.0),
     "strict": PoseConfig(max_reproj_error=8.0),
     "fast": PoseConfig(min_iterations=100, max_iterations=10_000),
+    # The benchmark's (bench/fuseloc_benchmark.py POSE) and the service's on city maps: "strict"
+    # with RANSAC capped at 10^4 iterations, which bounds the p99 latency on low-inlier (~9%)
+    # city queries; bench/load_test.py checks the service's recall equals the benchmark's.
+    "capped": PoseConfig(max_reproj_error=8.0, max_iterations=10_000),
 }
 
 

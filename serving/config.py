@@ -35,7 +35,8 @@ class ServeConfig:
         replicas poll the store every `poll_interval_s` and hot-swap to a newly published one.
     variant: default FUSELOC variant (light|heavy; a request's `variant` overrides it).
     pose / index: PoseConfig and IndexConfig preset names (`pipeline.pose.POSE_PRESETS`,
-        `pipeline.index.INDEX_PRESETS`); ratio: Lowe ratio at query time (None: plain NN).
+        `pipeline.index.INDEX_PRESETS`); nprobe: IVF cells visited (None: the preset's);
+        ratio: Lowe ratio at query time (None: plain NN).
     extract: load the map's local and global networks in each replica so clients may send
         images; without it only precomputed features are accepted.
     Limits (checked before any heavy work): max_body_bytes (413), max_keypoints (413),
@@ -54,6 +55,7 @@ class ServeConfig:
     variant: str = "light"
     pose: str = "default"
     index: str = "auto"
+    nprobe: int | None = None
     ratio: float | None = None
     extract: bool = True
     max_body_bytes: int = 32 << 20
@@ -83,6 +85,8 @@ class ServeConfig:
             raise UnknownNameError("pose preset", self.pose, POSE_PRESETS)
         if self.index not in INDEX_PRESETS:
             raise UnknownNameError("index preset", self.index, INDEX_PRESETS)
+        if self.nprobe is not None and self.nprobe < 1:
+            raise ConfigError(f"ServeConfig.nprobe must be >= 1, got {self.nprobe}")
         if self.ratio is not None and not 0 < self.ratio <= 1:
             raise ConfigError(f"ServeConfig.ratio must be in (0, 1], got {self.ratio}")
         for name in ("max_body_bytes", "max_keypoints", "max_image_side", "max_image_pixels", "max_batch_size",
@@ -137,6 +141,10 @@ SERVE_PRESETS: dict[str, ServeConfig] = {
     "autoscaling": ServeConfig(autoscaling=True, min_replicas=1, max_replicas=4),
     # precomputed features only: no networks in the replicas (smaller, faster to start)
     "features-only": ServeConfig(extract=False),
+    # city-scale maps (10^4+ points, ~10% inliers): IVF search visiting 12 cells (~20x less work
+    # than flat) and the benchmark's pose setup with RANSAC capped at 10^4 iterations; on
+    # city-small the recall equals the batch benchmark's (bench/load_test.py).
+    "city": ServeConfig(pose="capped", index="ivf", nprobe=12),
 }
 
 

@@ -133,7 +133,8 @@ def load_map(config: ServeConfig, local_cache: dict | None = None) -> LoadedMap:
     version, codebook = open_codebook(config.map, config.version)
     t = time.perf_counter()
     # One FAISS thread: replicas are the unit of parallelism (see ServeConfig.replica_cpus).
-    index_config = replace(INDEX_PRESETS[config.index], num_threads=1)
+    index_config = replace(INDEX_PRESETS[config.index], num_threads=1,
+                           **({} if config.nprobe is None else {"nprobe": config.nprobe}))
     index = build_index(codebook.descriptors, index_config)
     variants = ["light"] + (["heavy"] if len(codebook.db_global) else [])
     extractors, reason = None, "the service runs with extract=False: send precomputed features"
