@@ -48,8 +48,8 @@ from tqdm import tqdm
 from .errors import FuseLocError
 from .features.base import FeatureConfig
 from .pairs import CovisibilityConfig, Pair, exhaustive_pairs, pairs_from_covisibility
-from .triangulation import (MapPaths, TriangulationConfig, _load_reference, _pipeline_options, relative_pose,
-                            essential_matrix, verify_matches)
+from .triangulation import (MapPaths, TriangulationConfig, _load_reference, _pipeline_options,
+                            calibrated_two_view_geometry, verify_matches)
 
 logger = logging.getLogger(__name__)
 
@@ -186,16 +186,6 @@ def pairs_for_new_images(union: pycolmap.Reconstruction, new_names: list[str],
 
 # -- triangulation -----------------------------------------------------------------------------
 
-def _two_view_geometry(image0: pycolmap.Image, image1: pycolmap.Image, inliers: np.ndarray) -> pycolmap.TwoViewGeometry:
-    rel = relative_pose(image0.cam_from_world(), image1.cam_from_world())
-    geometry = pycolmap.TwoViewGeometry()
-    geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-    geometry.cam2_from_cam1 = rel
-    geometry.E = essential_matrix(rel)
-    geometry.inlier_matches = np.ascontiguousarray(inliers, dtype=np.uint32)
-    return geometry
-
-
 def _filter_new_observations(rec: pycolmap.Reconstruction, manager: pycolmap.ObservationManager,
                              new_image_ids: set[int], max_old_id: int, max_error_px: float) -> int:
     """Delete new images' observations of old points that reproject worse than `max_error_px`
@@ -238,7 +228,7 @@ def triangulate_new_images(union: pycolmap.Reconstruction, new_image_ids: list[i
     for image_id in sorted(union.reg_image_ids()):
         graph.add_image(image_id, union.image(image_id).num_points2D())
     for (id0, id1), inliers in verified.items():
-        graph.add_two_view_geometry(id0, id1, _two_view_geometry(union.image(id0), union.image(id1), inliers))
+        graph.add_two_view_geometry(id0, id1, calibrated_two_view_geometry(union.image(id0), union.image(id1), inliers))
     graph.finalize()
     manager = pycolmap.ObservationManager(union, graph)
     triangulator = pycolmap.IncrementalTriangulator(graph, union, manager)
