@@ -129,17 +129,19 @@ def main(argv=None) -> int:
     features = json.loads(MapPaths(model0.parent).info.read_text())["features"]
     v1 = build_map(model0, manifest.images, out / "store", config, feature_dir=features, progress=False)
 
-    t = time.perf_counter()
+    # CPU time of this process beside the wall time: the geometry runs here (the codebook on Ray
+    # workers, so it has wall time only), and on a shared machine wall time follows the load
+    t, c = time.perf_counter(), time.process_time()
     update_map_geometry(model0.parent, _subset(reference, batch), manifest.images, out / "map1")
-    t_geometry = time.perf_counter() - t
+    t_geometry, c_geometry = time.perf_counter() - t, time.process_time() - c
     t = time.perf_counter()
     v2 = update_codebook(out / "map1", manifest.images, out / "store", v1, config, progress=False)
     t_codebook = time.perf_counter() - t
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     union = triangulate_map(manifest.images, _subset(reference, names), feature, matcher,
                             out / "rebuild", config=triangulation, feature_dir=feature_dir)
-    t_rebuild_geometry = time.perf_counter() - t
+    t_rebuild_geometry, c_rebuild_geometry = time.perf_counter() - t, time.process_time() - c
     t = time.perf_counter()
     build_map(union, manifest.images, out / "rebuild_store", config, feature_dir=features, progress=False)
     t_rebuild_codebook = time.perf_counter() - t
@@ -173,6 +175,8 @@ def main(argv=None) -> int:
     print(f"update / rebuild: {100 * total / rebuild:.1f}% (geometry {100 * t_geometry / t_rebuild_geometry:.1f}%, "
           f"codebook {100 * t_codebook / t_rebuild_codebook:.1f}%; with the warm codebook "
           f"{100 * (t_geometry + t_codebook_warm) / rebuild:.1f}%)")
+    print(f"geometry CPU time (this process): update {c_geometry:.1f} s, rebuild {c_rebuild_geometry:.1f} s "
+          f"({100 * c_geometry / c_rebuild_geometry:.1f}%)")
     print(f"update: {update['touched_points']} touched + {update['new_points']} new points, "
           f"{update['new_observations']} new observations; {shared} of {chunks} chunks shared with v1")
     print(f"points: update {len(tu)}, rebuild {len(ts)}, identical tracks {len(tu & ts)} "

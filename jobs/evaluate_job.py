@@ -169,7 +169,7 @@ class QueryFeatureActor:
         from ..pipeline.global_features.base import GlobalConfig
         from ..storage.codebook_file import read_global_descriptors
         from ..storage.feature_store import FeatureStore
-        from .localize_set import config_from_dict
+        from ..pipeline.configs import config_from_dict
 
         self.images_root = Path(images_root)
         self.feature_config = config_from_dict(FeatureConfig, feature_config)

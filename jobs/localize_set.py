@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..pipeline.codebook import CodebookError
+from ..pipeline.configs import config_from_dict  # noqa: F401  (re-exported: jobs import it from here)
 from ..pipeline.errors import ConfigError, FuseLocError, UnknownNameError
 from ..pipeline.features.base import FeatureConfig
 from ..pipeline.fusion import FusionConfig, TruncationConfig
@@ -148,19 +149,6 @@ def global_tag(config: GlobalConfig) -> str:
     if c.name == "hub":
         return f"hub-{Path(str(c.hub_repo)).name}-{c.hub_entry}" + size
     return f"{c.name}-{c.backbone}-{c.num_clusters}-{Path(str(c.weights)).stem}" + size
-
-
-def _tuples(x):
-    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
-
-
-def config_from_dict(cls, d: dict):
-    """A frozen config dataclass from `asdict` output read back from JSON (lists -> tuples)."""
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise FuseLocError(f"{cls.__name__}: unknown field(s) {unknown}")
-    return cls(**{k: _tuples(v) for k, v in d.items()})
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -346,12 +334,11 @@ def localize_queries(manifest, codebook_path: str | Path, localizer_config: Loca
         raise FuseLocError(f"dataset {m.name} ({m.source}) has no query list")
     codebook_path = Path(codebook_path)
     codebook = load_codebook(codebook_path)
-    local_meta, global_meta = codebook.meta.get("local_features", {}), codebook.meta.get("global_descriptor", {})
-    if "config" not in local_meta or "config" not in global_meta:
+    local_meta = codebook.meta.get("local_features", {})
+    feature_config, global_config = codebook.local_feature_config(), codebook.global_config()
+    if feature_config is None or global_config is None:
         raise FuseLocError(f"codebook {codebook_path} does not record its feature and global configurations "
                            "(build it with build_codebook_stage / `fuseloc codebook build`)")
-    feature_config = config_from_dict(FeatureConfig, local_meta["config"])
-    global_config = config_from_dict(GlobalConfig, global_meta["config"])
     feature_dir = Path(feature_dir) if feature_dir is not None else codebook_path.parent / FEATURES_DIR
     global_dir = Path(global_dir) if global_dir is not None else codebook_path.parent
 

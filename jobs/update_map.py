@@ -60,7 +60,7 @@ def build_config_for_parent(meta: dict, base=None):
     from ..pipeline.fusion import FusionConfig
     from ..pipeline.global_features.base import GlobalConfig
     from .build.config import BuildConfig
-    from .localize_set import config_from_dict
+    from ..pipeline.configs import config_from_dict
 
     try:
         feature = config_from_dict(FeatureConfig, meta["local_features"]["config"])

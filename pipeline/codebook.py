@@ -20,6 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm import tqdm
 
+from .configs import config_from_dict
 from .errors import FuseLocError, ShapeError
 from .features.base import LocalFeatures
 from .fusion import FusionConfig, Fuser, Truncation, make_truncation
@@ -108,6 +109,22 @@ class Codebook:
 
     def truncation(self) -> Truncation:
         return Truncation.from_state(self.truncation_state)
+
+    def local_feature_config(self):
+        """The FeatureConfig the map's local features were extracted with (None if unrecorded):
+        queries must be extracted the same way."""
+        from .features.base import FeatureConfig
+
+        config = self.meta.get("local_features", {}).get("config")
+        return None if config is None else config_from_dict(FeatureConfig, config)
+
+    def global_config(self):
+        """The GlobalConfig of the map's global descriptor (None if unrecorded); its fitted state
+        is `global_state`."""
+        from .global_features.base import GlobalConfig
+
+        config = self.meta.get("global_descriptor", {}).get("config")
+        return None if config is None else config_from_dict(GlobalConfig, config)
 
     def fuser(self) -> Fuser:
         """The exact transform the map was built with, for the query side."""

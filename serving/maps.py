@@ -80,7 +80,7 @@ def open_codebook(path: str | Path, version: str | None = None) -> tuple[str, Co
 
 
 def _recorded_config(codebook: Codebook, key: str, cls):
-    from ..jobs.localize_set import config_from_dict
+    from ..pipeline.configs import config_from_dict
 
     config = codebook.meta.get(key, {}).get("config")
     return None if config is None else config_from_dict(cls, config)

@@ -1,0 +1,125 @@
+"""The service and the batch job give the same poses on the rendered tiny city (seed 0).
+
+The scene is rendered here (no shared data needed), the map triangulated from SIFT at full size
+(the demo's features, 256 keypoints to stay quick), VLAD-16 over the same SIFT descriptors (the
+real offline global descriptor; no published place-recognition weights can be had here), and the
+fused codebook published into a codebook store. Then the batch job (`evaluate_queries`, Ray Data,
+features extracted from the images by its stage-1 actors) localizes every query, and the real Ray
+Serve application on 127.0.0.1 serving the same store gets every query image over HTTP (extracted
+on the server with the networks the codebook records). Both use the same pose settings (the
+pipeline's 8 px RANSAC, seed 0) and the flat index, so poses must agree to 1e-6. One real local
+Ray session (`ray_session`); Serve is shut down at the end, Ray stays up.
+"""
+from __future__ import annotations
+
+import dataclasses
+import socket
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fuseloc.jobs.demo import DEMO_FEATURES
+from fuseloc.jobs.evaluate_job import BATCH_PRESETS, evaluate_queries
+from fuseloc.jobs.localize_set import (build_codebook_stage, extract_global, extract_local, map_model,
+                                       pipeline_preset)
+from fuseloc.pipeline.index import INDEX_PRESETS
+from fuseloc.pipeline.pose import POSE_PRESETS
+from fuseloc.pipeline.scene import make_scene
+from fuseloc.serving.config import ServeConfig
+from fuseloc.storage.codebook_store import import_codebook
+from fuseloc.storage.manifest import load_manifest
+from fuseloc.storage.queries import read_query_list
+from fuseloc.storage.records import read_records
+
+CONFIG = pipeline_preset("fuseloc-heavy").with_feature(**{**DEMO_FEATURES, "max_keypoints": 256})
+CONFIG = replace(CONFIG, global_descriptor=replace(CONFIG.global_descriptor, num_clusters=16))
+# Two 0.5-CPU actors fit the test session's 2 CPUs beside the Serve replica (0.5 CPU).
+BATCH = replace(BATCH_PRESETS["heavy"], batch_size=4, extract_cpus=0.5, match_cpus=0.5)
+# The service's pose preset equal to the batch job's (PIPELINE_POSE: 8 px, seed 0).
+SERVE_POSE = "strict"
+# Measured on seed 0 (256 SIFT keypoints, VLAD-16, heavy): 6 of the 8 queries (0.75) localized,
+# the same 6 by both paths (512 keypoints: 7 of 8, ~15 s slower); the floor leaves room for one
+# query lost to platform differences.
+MIN_LOCALIZED = 5 / 8
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The rendered tiny city, its map and fused codebook (a .npz and a store holding it)."""
+    out = tmp_path_factory.mktemp("service_vs_batch")
+    manifest = make_scene(out / "scene", preset="tiny", seed=0)
+    m = load_manifest(manifest).check().resolve()
+    features = out / "features"
+    model = map_model(m, CONFIG, out)
+    extract_local(m, CONFIG.feature, features, "db")
+    db_global = extract_global(m, CONFIG.global_descriptor, out, "db", features)
+    codebook = build_codebook_stage(model, CONFIG.feature, features, db_global, CONFIG.fusion, out)
+    store = out / "store"
+    assert import_codebook(codebook, store) == "v000001"
+    return {"out": out, "manifest": m, "store": store, "queries": read_query_list(m.queries)}
+
+
+@pytest.fixture(scope="module")
+def batch(ray_session, tiny):
+    """The batch job's records, by query name (images extracted by its stage-1 actors)."""
+    evaluate_queries(tiny["manifest"], tiny["store"], BATCH, tiny["out"] / "batch")
+    return {r.name: r for r in read_records(tiny["out"] / "batch" / "records-heavy.parquet")}
+
+
+@pytest.fixture(scope="module")
+def service(ray_session, tiny, batch):
+    """The real Serve application on a free loopback port; shut down at the end (Ray stays up).
+    Depends on `batch` so the batch job's actors are gone before the replica takes its CPU."""
+    from ray import serve
+
+    from fuseloc.serving.app import deploy
+    from fuseloc.serving.client import LocalizationClient
+
+    port = free_port()
+    serve.start(http_options={"host": "127.0.0.1", "port": port})
+    config = ServeConfig(map=str(tiny["store"]), port=port, variant="heavy", pose=SERVE_POSE, index="auto",
+                         replica_cpus=0.5, health_check_period_s=2.0, follow_latest=False)
+    try:
+        with LocalizationClient(deploy(config), timeout=120) as client:
+            yield {"client": client, "config": config}
+    finally:
+        serve.shutdown()
+
+
+def test_both_paths_use_the_same_localizer_settings(service):
+    served = service["config"]
+    assert POSE_PRESETS[served.pose] == BATCH.localizer.pose  # same RANSAC threshold, iterations, seed
+    assert BATCH.localizer.pose.seed == POSE_PRESETS[served.pose].seed == 0
+    assert served.ratio == BATCH.localizer.ratio is None
+    # both set FAISS to one thread; everything else of the index is the same preset
+    assert dataclasses.replace(INDEX_PRESETS[served.index], num_threads=None) == \
+        dataclasses.replace(BATCH.localizer.index, num_threads=None)
+    assert served.variant == BATCH.localizer.variant == "heavy"
+
+
+def test_images_over_http_give_the_batch_poses(tiny, batch, service):
+    client, queries = service["client"], tiny["queries"]
+    assert sorted(batch) == sorted(q.name for q in queries) and len(queries) == 8
+    remote = {q.name: client.localize_image(tiny["manifest"].images / q.name, q.camera, name=q.name)
+              for q in queries}
+    assert {n for n, r in remote.items() if r.localized} == {n for n, r in batch.items() if r.localized}
+    for name, r in remote.items():
+        b = batch[name]
+        assert r.variant == b.variant == "heavy" and r.info["map"]["version"] == "v000001", name
+        assert (r.num_matches, r.num_inliers) == (b.num_matches, b.num_inliers), name
+        assert r.info["retrieved"] == b.info["retrieved"], name
+        if b.localized:
+            np.testing.assert_allclose(r.cam_from_world.rotation.matrix(), b.cam_from_world.rotation.matrix(),
+                                       atol=1e-6, rtol=0, err_msg=name)
+            np.testing.assert_allclose(r.cam_from_world.translation, b.cam_from_world.translation,
+                                       atol=1e-6, rtol=0, err_msg=name)
+    localized = sum(r.localized for r in remote.values()) / len(remote)
+    print(f"localized fraction (service = batch): {localized:.3f}")
+    assert localized >= MIN_LOCALIZED
