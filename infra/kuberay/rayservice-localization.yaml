@@ -27,6 +27,7 @@ spec:
           variant: light
           pose: default
           index: auto
+          nprobe: null
           ratio: null
           extract: true
           max_body_bytes: 33554432
