@@ -42,21 +42,12 @@ def one_torch_thread():
 
 @pytest.fixture(scope="session")
 def ray_session(tmp_path_factory):
-    """One real local Ray cluster for the whole test run (start-up costs ~4 s and ~2 GB).
-
-    Its temp files (and the auth token Ray would write under ~/.ray) stay in the test's temp dir.
-    """
+    """One real local Ray cluster for the whole test run (start-up costs ~4 s and ~2 GB), started
+    the way the jobs start one (`init_ray`), with its temp files in the test's temp dir."""
     import ray
 
-    tmp = tmp_path_factory.mktemp("ray")
-    os.environ["RAY_TMPDIR"] = str(tmp)
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        _temp_dir=str(tmp),
-        log_to_driver=False,
-        object_store_memory=1 << 30,
-        runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}},
-    )
+    from fuseloc.jobs.ray_runtime import init_ray
+
+    init_ray(num_cpus=2, temp_dir=tmp_path_factory.mktemp("ray"), object_store_memory=1 << 30)
     yield ray
     ray.shutdown()
