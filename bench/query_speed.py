@@ -44,11 +44,13 @@ from pathlib import Path
 
 import numpy as np
 
+from fuseloc.pipeline.evaluation import pose_error
+
 sys.path.insert(0, str(Path(__file__).parent))
 from fuseloc_benchmark import POSE  # noqa: E402  (one pose setup for the whole benchmark)
 from index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads  # noqa: E402
 
-METHODS = ("light", "heavy", "hloc")
+METHODS = ("light", "heavy", "light-covis", "heavy-covis", "hloc")
 
 
 class InMemoryStore:
@@ -61,8 +63,13 @@ class InMemoryStore:
         return self._features[name]
 
 
-def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None):
+def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None,
+                     covisibility: int = 10, nprobe: int | None = None, hloc_features: str = "memory"):
+    from dataclasses import replace
+
     from fuseloc.jobs.localize_set import _localizer
+    from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
+    from fuseloc.pipeline.index import build_index
     from fuseloc.pipeline.hloc_baseline import HierarchicalConfig
     from fuseloc.pipeline.index import INDEX_PRESETS
     from fuseloc.pipeline.localize import Localizer, LocalizerConfig
@@ -75,15 +82,23 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: fl
     meta = vanilla.meta["local_features"]
     hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=POSE), MatcherConfig(),
                       meta["model"], meta["store"])
-    hloc.feature_store = InMemoryStore(FeatureStore(meta["store"]), hloc.db_names)
+    if hloc_features == "memory":
+        hloc.feature_store = InMemoryStore(FeatureStore(meta["store"]), hloc.db_names)
     for image_id in hloc.image_ids:
         hloc.lift(image_id)
-    index = INDEX_PRESETS[index_preset]
-    return {
-        "light": Localizer(fused, config=LocalizerConfig(variant="light", ratio=ratio, index=index, pose=POSE)),
-        "heavy": Localizer(fused, config=LocalizerConfig(variant="heavy", ratio=ratio, index=index, pose=POSE)),
-        "hloc": hloc,
-    }
+    index_config = INDEX_PRESETS[index_preset]
+    if nprobe is not None:
+        index_config = replace(index_config, nprobe=nprobe)
+    index = build_index(fused.descriptors, index_config)  # one index, shared by the FUSELOC variants
+    visibility = PointVisibility.from_model(fused.meta["local_features"]["model"], fused)
+    covis = CovisibilityFilterConfig(top_images=covisibility)
+    localizers = {"hloc": hloc}
+    for variant in ("light", "heavy"):
+        config = LocalizerConfig(variant=variant, ratio=ratio, index=index_config, pose=POSE)
+        localizers[variant] = Localizer(fused, config=config, index=index)
+        localizers[f"{variant}-covis"] = Localizer(fused, config=replace(config, covisibility=covis), index=index,
+                                                   visibility=visibility)
+    return localizers, visibility.nbytes
 
 
 def main(argv=None) -> int:
@@ -92,6 +107,10 @@ def main(argv=None) -> int:
     ap.add_argument("--fusion", default="fuse-l0.7-random-0-gunit", help="codebook tag for light and heavy")
     ap.add_argument("--index", default="auto", help="index preset (pipeline.index.INDEX_PRESETS) for light/heavy")
     ap.add_argument("--ratio", type=float, default=None, help="ratio test for light/heavy (default off, the paper's)")
+    ap.add_argument("--nprobe", type=int, default=None, help="IVF cells visited (default: the index preset's)")
+    ap.add_argument("--covisibility", type=int, default=10, help="top images of the *-covis variants (default: 10)")
+    ap.add_argument("--hloc-features", default="memory", choices=["memory", "disk"],
+                    help="hloc's database features preloaded (default) or read from the feature store per query")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-queries", type=int, default=None)
     args = ap.parse_args(argv)
@@ -101,10 +120,13 @@ def main(argv=None) -> int:
     queries = qs.queries
     if args.max_queries and args.max_queries < len(queries):  # evenly spaced: every condition
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, args.max_queries).round().astype(int)]
-    localizers = build_localizers(args.dataset, args.fusion, args.index, args.ratio)
-    index_kind = localizers["light"].index.kind
+    localizers, visibility_bytes = build_localizers(args.dataset, args.fusion, args.index, args.ratio,
+                                                    args.covisibility, args.nprobe, args.hloc_features)
+    index = localizers["light"].index
     print(f"{args.dataset}: {len(queries)} queries, light/heavy codebook {args.fusion} "
-          f"({localizers['light'].codebook.num_points} points, {index_kind} index), {args.threads} thread(s)")
+          f"({localizers['light'].codebook.num_points} points, {index}), *-covis: top {args.covisibility} "
+          f"images ({visibility_bytes / 1e6:.2f} MB of point visibility); hloc features in {args.hloc_features}; "
+          f"{args.threads} thread(s)")
     print(f"before: {load_average()}", flush=True)
     warm = queries[0]  # untimed: first-call costs (BLAS/OpenMP start-up, allocations)
     for m in METHODS:
@@ -112,22 +134,27 @@ def main(argv=None) -> int:
     times = {m: [] for m in METHODS}
     parts = {m: {"search": [], "pose": []} for m in METHODS}
     localized = {m: 0 for m in METHODS}
+    accurate = {m: 0 for m in METHODS}  # within (0.25 m, 2 deg) of the ground truth
     for k, q in enumerate(queries):
         local, g = qs.store.get(q.name), qs.globals[q.name]
-        for m in METHODS[k % 3:] + METHODS[: k % 3]:  # rotating order
+        j = k % len(METHODS)
+        for m in METHODS[j:] + METHODS[:j]:  # rotating order
             t = time.perf_counter()
             r = localizers[m].localize_features(local, g, q.camera, q.name)
             times[m].append(time.perf_counter() - t)
             localized[m] += r.localized
+            if r.localized:
+                dt, dr = pose_error(r.cam_from_world, qs.ground_truth[q.name])
+                accurate[m] += dt < 0.25 and dr < 2.0
             parts[m]["search"].append(r.timings.get("search", r.timings.get("match", 0.0)))
-            parts[m]["pose"].append(r.timings.get("pose", 0.0))
+            parts[m]["pose"].append(r.timings.get("pose", 0.0) + r.timings.get("covisibility", 0.0))
     print(f"after: {load_average()}\n")
     ms = {m: 1000 * np.asarray(times[m]) for m in METHODS}
-    print("| method | localized | median ms | mean ms | median search/match ms | median PnP ms | "
+    print("| method | localized | (0.25 m, 2 deg) | median ms | mean ms | median search/match ms | median PnP ms | "
           "hloc / method (median) | hloc / method (mean) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for m in METHODS:
-        print(f"| {m} | {localized[m]}/{len(queries)} | {np.median(ms[m]):.1f} | {ms[m].mean():.1f} | "
+        print(f"| {m} | {localized[m]}/{len(queries)} | {accurate[m]} | {np.median(ms[m]):.1f} | {ms[m].mean():.1f} | "
               f"{1000 * np.median(parts[m]['search']):.1f} | {1000 * np.median(parts[m]['pose']):.1f} | "
               f"{np.median(ms['hloc']) / np.median(ms[m]):.2f}x | {ms['hloc'].mean() / ms[m].mean():.2f}x |")
     return 0

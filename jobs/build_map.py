@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -49,6 +50,9 @@ from .build.reduce import run_reduce
 from .build.rows import raise_row_error, shard_rows
 from .build.spill import SpillDir, spill_partials
 from .build.synthetic import ObservationSource
+
+if TYPE_CHECKING:
+    import pycolmap
 
 logger = logging.getLogger(__name__)
 
@@ -82,15 +86,25 @@ def write_point_tables(spill: SpillDir, num_points: int, chunk_points: int,
 # ----------------------------------------------------------------------------- map stage (Ray Data)
 
 
-def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwargs) -> dict:
-    """Stream the shard ids through `map_batches(fn, **map_kwargs)`; sums the stats rows."""
+def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, worker_retries: int, **map_kwargs) -> dict:
+    """Stream the shard ids through `map_batches(fn, **map_kwargs)`; sums the stats rows.
+
+    Fault tolerance: Ray Data re-runs the task of a worker that died and restarts a dead map
+    actor (its defaults; the retry bound is the shard's attempt count, `SpillDir.start_attempt`,
+    which `fn` checks); an actor that dies while loading its networks is replaced at most
+    `worker_retries` times in a row (DataContext.max_consecutive_actor_init_deaths)."""
     import ray
 
     totals = {"shards": 0, "skipped_shards": 0, "images": 0, "observations": 0}
     if not todo:
         return {**totals, "seconds": 0.0}
     context = ray.data.DataContext.get_current()
-    ray_bars, context.enable_progress_bars = context.enable_progress_bars, False  # ours below is per shard
+    changes = {"enable_progress_bars": False}  # ours below is per shard
+    if hasattr(context, "max_consecutive_actor_init_deaths"):  # Ray >= 2.61
+        changes["max_consecutive_actor_init_deaths"] = worker_retries
+    saved = {key: getattr(context, key) for key in changes}
+    for key, value in changes.items():
+        setattr(context, key, value)
     try:
         ds = ray.data.from_items([{"shard": int(s)} for s in todo], override_num_blocks=len(todo))
         ds = ds.map_batches(fn, batch_size=1, **map_kwargs)
@@ -107,7 +121,8 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
                         totals[key] = totals.get(key, 0.0) + float(value)
                 bar.update(1)
     finally:
-        context.enable_progress_bars = ray_bars
+        for key, value in saved.items():
+            setattr(context, key, value)
     totals["seconds"] = seconds = time.perf_counter() - t0
     logger.info("%s: %d shards, %d images (%.2f images/s), %d observations (%.0f observations/s) in %.1f s",
                 desc, totals["shards"], totals["images"], totals["images"] / max(seconds, 1e-9),
@@ -119,8 +134,9 @@ def _map_shards(todo: Sequence[int], fn, *, desc: str, progress: bool, **map_kwa
 
 
 def _observation_shards(batch: dict[str, np.ndarray], source: ObservationSource, spill_root: str,
-                        chunk_points: int) -> dict[str, np.ndarray]:
-    """Ray Data task body for observation sources: generate, pre-aggregate, spill, mark."""
+                        chunk_points: int, worker_retries: int) -> dict[str, np.ndarray]:
+    """Ray Data task body for observation sources: count the attempt, generate, pre-aggregate,
+    spill, mark."""
     spill = SpillDir(spill_root)
 
     def encode(shard: int) -> dict:
@@ -128,6 +144,7 @@ def _observation_shards(batch: dict[str, np.ndarray], source: ObservationSource,
         if done is not None:
             return {"shard": shard, "observations": done["observations"], "skipped": True,
                     "seconds_generate": 0.0, "seconds_spill": 0.0}
+        spill.start_attempt(shard, worker_retries)
         t0 = time.perf_counter()
         point_ids, descriptors = source.shard(shard)
         t1 = time.perf_counter()
@@ -148,9 +165,12 @@ def run_observation_shards(source: ObservationSource, spill: SpillDir, config: B
 
     wanted = range(source.num_shards) if shards is None else shards
     todo = [s for s in wanted if spill.shard_done(s) is None]
+    spill.reset_attempts()
     stats = _map_shards(todo, _observation_shards, desc="observations", progress=progress,
-                        fn_kwargs={"source": source, "spill_root": str(spill.root), "chunk_points": config.chunk_points},
-                        compute=ray.data.TaskPoolStrategy(), num_cpus=1, max_retries=config.worker_retries)
+                        worker_retries=config.worker_retries,
+                        fn_kwargs={"source": source, "spill_root": str(spill.root), "chunk_points": config.chunk_points,
+                                   "worker_retries": config.worker_retries},
+                        compute=ray.data.TaskPoolStrategy(), num_cpus=1)
     stats["skipped_shards"] += len(wanted) - len(todo)
     return stats
 
@@ -336,6 +356,19 @@ def _write_shard_inputs(spill: SpillDir, rec, image_ids: list[int], point_ids: n
     return num_shards
 
 
+def check_build_model(rec: pycolmap.Reconstruction, model_path: str | Path) -> None:
+    """Refuse a model (pycolmap.Reconstruction read from `model_path`) that no codebook can be
+    built from: one without 3D points, or with images without a pose (observations are only
+    meaningful for images whose pose the points were triangulated with). Raises CodebookError
+    naming the model and the unposed images (the first 10)."""
+    if rec.num_points3D() == 0:
+        raise CodebookError(f"the model {model_path} has no 3D points: nothing to build a codebook from")
+    unposed = [rec.image(i).name for i in sorted(rec.images) if not rec.image(i).has_pose]
+    if unposed:
+        raise CodebookError(f"{len(unposed)} image(s) of {model_path} have no pose: {', '.join(unposed[:10])}"
+                            f"{' ...' if len(unposed) > 10 else ''} (register them or remove them from the model)")
+
+
 def plan_image_build(model_path: str | Path, images_root: str | Path, store_url: str | Path,
                      config: BuildConfig = BuildConfig(), feature_dir: str | Path | None = None,
                      spill_dir: str | Path | None = None) -> ImageBuildPlan:
@@ -349,14 +382,9 @@ def plan_image_build(model_path: str | Path, images_root: str | Path, store_url:
     record = spill.claim(f"img-{config.fingerprint()}-{identity}", store_url)
 
     rec = read_model(model_path)
-    if rec.num_points3D() == 0:
-        raise CodebookError(f"the model {model_path} has no 3D points: nothing to build a codebook from")
+    check_build_model(rec, model_path)
     image_ids = sorted(rec.images.keys())
     names = [rec.image(i).name for i in image_ids]
-    unposed = [rec.image(i).name for i in image_ids if not rec.image(i).has_pose]
-    if unposed:  # observations are only meaningful for images whose pose the points were triangulated with
-        raise CodebookError(f"{len(unposed)} image(s) of {model_path} have no pose: {', '.join(unposed[:10])}"
-                            f"{' ...' if len(unposed) > 10 else ''} (register them or remove them from the model)")
     point_ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
 
     fitted = _load_fit(spill)
@@ -409,20 +437,20 @@ def run_image_shards(plan: ImageBuildPlan, config: BuildConfig, shards: Sequence
 
     wanted = range(plan.num_shards) if shards is None else shards
     todo = [s for s in wanted if plan.spill.shard_done(s) is None]
+    plan.spill.reset_attempts()
     feature, global_ = config.for_actor()
     pool = ray.data.ActorPoolStrategy(min_size=min(config.actors_min, max(1, len(todo))),
                                       max_size=min(config.actors_max, max(1, len(todo))),
                                       max_tasks_in_flight_per_actor=config.max_shards_per_actor)
     stats = _map_shards(
-        todo, ShardEncoder, desc="images", progress=progress, compute=pool,
+        todo, ShardEncoder, desc="images", progress=progress, compute=pool, worker_retries=config.worker_retries,
         fn_constructor_kwargs={
             "feature": feature, "global_": global_, "fusion": config.fusion,
             "truncation_state": plan.truncation_state, "global_state": plan.global_state,
             "images_root": plan.images_root, "feature_dir": plan.feature_dir, "spill_root": str(plan.spill.root),
             "chunk_points": config.chunk_points, "num_points": plan.num_points,
-            "keypoint_tolerance_px": config.keypoint_tolerance_px, "skip_bad_images": config.skip_bad_images},
-        # a killed actor is restarted and its shard retried, a bounded number of times
-        max_restarts=config.worker_retries, max_task_retries=config.worker_retries,
+            "keypoint_tolerance_px": config.keypoint_tolerance_px, "skip_bad_images": config.skip_bad_images,
+            "worker_retries": config.worker_retries},  # a killed actor is restarted, its shard retried (bounded)
         num_cpus=config.cpus_per_actor, **({"num_gpus": config.gpus_per_actor} if config.gpus_per_actor else {}))
     stats["skipped_shards"] += len(wanted) - len(todo)
     return stats

@@ -98,10 +98,12 @@ class PipelineConfig:
 
 def localization_label(method: str, localizer: LocalizerConfig, hloc: HierarchicalConfig,
                        matcher: MatcherConfig) -> str:
-    """Short name of a localization for output files: `light`, `heavy-ratio0.9`, `hloc-top10-mnn`."""
+    """Short name of a localization for output files: `light`, `heavy-ratio0.9`, `heavy-covis10`,
+    `hloc-top10-mnn`."""
     if method == "hloc":
         return f"hloc-top{hloc.num_retrieved}-{matcher.name}"
-    return localizer.variant + (f"-ratio{localizer.ratio:g}" if localizer.ratio is not None else "")
+    return (localizer.variant + (f"-ratio{localizer.ratio:g}" if localizer.ratio is not None else "")
+            + (f"-covis{localizer.covisibility.top_images}" if localizer.covisibility is not None else ""))
 
 
 def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:

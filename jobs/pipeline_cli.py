@@ -76,12 +76,28 @@ def _localize(args) -> int:
 
     pose = pose_config(PIPELINE_POSE, args.pose_threshold)
     method = "hloc" if args.variant == "hloc" else "fuseloc"
-    localizer = LocalizerConfig(variant="light" if method == "hloc" else args.variant, ratio=args.ratio, pose=pose)
+    localizer = LocalizerConfig(variant="light" if method == "hloc" else args.variant, ratio=args.ratio, pose=pose,
+                                covisibility=_covisibility(args, None))
     hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=pose)
     path = localize_queries(args.manifest, args.codebook, localizer, args.out, method, feature_dir=args.feature_dir,
                             global_dir=args.global_dir, hloc_config=hloc, matcher_config=MatcherConfig(args.matcher))
     print(path)
     return 0
+
+
+def _covisibility(args, default):
+    """--covisibility N -> CovisibilityFilterConfig(top_images=N); 0 turns a preset's off."""
+    from ..pipeline.covisibility import CovisibilityFilterConfig
+
+    if args.covisibility is None:
+        return default
+    return CovisibilityFilterConfig(top_images=args.covisibility) if args.covisibility > 0 else None
+
+
+def _add_covisibility_arg(p) -> None:
+    p.add_argument("--covisibility", type=int, default=None, metavar="N",
+                   help="keep only matches whose point one of the N database images with the most match votes "
+                        "observes, before RANSAC (pipeline.covisibility; 0: off; default: the preset's, off)")
 
 
 def _run(args) -> int:
@@ -105,7 +121,8 @@ def _run(args) -> int:
         config = replace(config, global_descriptor=replace(config.global_descriptor, num_clusters=args.num_clusters))
     pose = pose_config(config.localizer.pose, args.pose_threshold)
     config = replace(config, fusion=_fusion(config.fusion, args),
-                     localizer=replace(config.localizer, pose=pose, ratio=args.ratio if args.ratio else config.localizer.ratio),
+                     localizer=replace(config.localizer, pose=pose, ratio=args.ratio if args.ratio else config.localizer.ratio,
+                                       covisibility=_covisibility(args, config.localizer.covisibility)),
                      hloc=replace(config.hloc, pose=pose))
     print(run_pipeline(args.manifest, config, args.out, triangulate=not args.no_triangulate, plots=not args.no_plots))
     return 0
@@ -154,6 +171,7 @@ def register(subparsers) -> None:
     lo.add_argument("codebook", help="codebook .npz (records its feature and global configurations)")
     lo.add_argument("--variant", default="light", choices=["light", "heavy", "hloc"], help="(default: light)")
     lo.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
+    _add_covisibility_arg(lo)
     lo.add_argument("--num-retrieved", type=int, default=10, help="hloc: database images matched (default: 10)")
     lo.add_argument("--matcher", default="mnn", help="hloc: 2D-2D matcher, mnn or lightglue (default: mnn)")
     lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
@@ -175,6 +193,7 @@ def register(subparsers) -> None:
     r.add_argument("--num-clusters", type=int, default=None, help="VLAD vocabulary size (default: the preset's)")
     r.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
     r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
+    _add_covisibility_arg(r)
     add_local_feature_args(r, feature=None, resize_max=None)
     _add_fusion_args(r)
     r.set_defaults(func=_run)

@@ -123,7 +123,8 @@ def _write_shard_inputs(spill, rec, changes, image_ids: list[int], dense_of, sha
 
 
 def _stored_shards(batch: dict[str, np.ndarray], spill_root: str, feature_dir: str, fusion, truncation_state: dict,
-                   chunk_points: int, num_points: int, tolerance: float | None) -> dict[str, np.ndarray]:
+                   chunk_points: int, num_points: int, tolerance: float | None,
+                   worker_retries: int) -> dict[str, np.ndarray]:
     """Ray Data task body for old images' new observations: their local features come from the
     map's FeatureStore and their global descriptor from the parent version, so no network runs
     and no pixels are read (fused with THE fuse, spilled with the build's `spill_partials`)."""
@@ -140,6 +141,7 @@ def _stored_shards(batch: dict[str, np.ndarray], spill_root: str, feature_dir: s
         done = spill.shard_done(shard)
         if done is None:
             data = spill.load_shard_input(shard)
+            spill.start_attempt(shard, worker_retries, f"images {', '.join(map(str, data['names']))}")
             offsets, dense, idxs, xy = data["offsets"], data["dense_idx"], data["point2D_idxs"], data["xy"]
             fused = []
             for j, name in enumerate(map(str, data["names"])):
@@ -236,10 +238,11 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
     record["map"] = run_image_shards(plan, config, progress=progress)
     record["map_stored"] = _map_shards(
         old_shards, _stored_shards, desc="old images (stored features)", progress=progress,
+        worker_retries=config.worker_retries,
         fn_kwargs={"spill_root": str(spill.root), "feature_dir": info["features"], "fusion": config.fusion,
                    "truncation_state": truncation_state, "chunk_points": C, "num_points": P + Q,
-                   "tolerance": config.keypoint_tolerance_px},
-        compute=ray.data.TaskPoolStrategy(), num_cpus=1, max_retries=config.worker_retries)
+                   "tolerance": config.keypoint_tolerance_px, "worker_retries": config.worker_retries},
+        compute=ray.data.TaskPoolStrategy(), num_cpus=1)
     t_map = time.perf_counter() - t_map
 
     # Database globals: the parent's, then the new images' (image-id order).

@@ -38,7 +38,9 @@ class IndexConfig:
     """How to index the codebook descriptors.
 
     kind: "flat" (exact), "ivf-flat", "ivf-fp16" (IVF with float16 codes), "hnsw", "ivf-pq",
-        or "auto": flat up to `auto_flat_max` points, `auto_approximate` above.
+        or "auto": flat up to `auto_flat_max` points, `auto_approximate` above. The switch is at
+        10^4 points: on the rendered city (25k points) IVF visiting 32 cells localizes exactly
+        the queries flat search does, searching ~10x faster (bench/index_localization.py).
     nlist: IVF cells; None = 4 * sqrt(P) (FAISS's rule of thumb), capped so every cell gets
         at least 39 training points. nprobe: cells visited per query.
     hnsw_m / ef_construction / ef_search: HNSW graph degree and beam widths.
@@ -50,7 +52,7 @@ class IndexConfig:
     """
 
     kind: str = "auto"
-    auto_flat_max: int = 50_000
+    auto_flat_max: int = 10_000
     auto_approximate: str = "ivf-flat"
     nlist: int | None = None
     nprobe: int = 32

@@ -22,6 +22,7 @@ import numpy as np
 import pycolmap
 
 from .codebook import Codebook
+from .covisibility import CovisibilityFilterConfig, PointVisibility
 from .errors import ConfigError, ShapeError, UnknownNameError
 from .features.base import LocalFeatureExtractor, LocalFeatures
 from .global_features.retrieval import RetrievalIndex
@@ -39,10 +40,13 @@ VARIANTS = ("light", "heavy")
 class LocalizerConfig:
     """variant: "light" | "heavy". ratio: Lowe's ratio test on L2 distances to the two nearest
     codebook points (k=2 search; None: plain nearest neighbour, as in the paper).
+    covisibility: vote the matches down to those the best-supported database views observe
+    before RANSAC (`pipeline.covisibility`; None: every match goes to RANSAC, as in the paper).
     """
 
     variant: str = "light"
     ratio: float | None = None
+    covisibility: CovisibilityFilterConfig | None = None
     index: IndexConfig = field(default_factory=IndexConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
 
@@ -59,6 +63,8 @@ LOCALIZER_PRESETS: dict[str, LocalizerConfig] = {
     "heavy": LocalizerConfig(variant="heavy"),
     "light-ratio": LocalizerConfig(variant="light", ratio=0.9),
     "heavy-ratio": LocalizerConfig(variant="heavy", ratio=0.9),
+    "light-covis": LocalizerConfig(variant="light", covisibility=CovisibilityFilterConfig()),
+    "heavy-covis": LocalizerConfig(variant="heavy", covisibility=CovisibilityFilterConfig()),
 }
 
 
@@ -115,11 +121,14 @@ def localize_image(localizer, image: np.ndarray, camera: pycolmap.Camera, name: 
 
 
 class Localizer:
-    """Localizes query images against a codebook. The index is built once, here (or passed in)."""
+    """Localizes query images against a codebook. The index is built once, here (or passed in).
+
+    With `config.covisibility`, the point-to-image incidence comes from `visibility` or, when
+    None, from the COLMAP model the codebook records (`meta["local_features"]["model"]`)."""
 
     def __init__(self, codebook: Codebook, local_extractor: LocalFeatureExtractor | None = None,
                  global_extractor=None, config: LocalizerConfig = LocalizerConfig(),
-                 index: DescriptorIndex | None = None):
+                 index: DescriptorIndex | None = None, visibility: PointVisibility | None = None):
         self.codebook, self.config = codebook, config
         self.local_extractor, self.global_extractor = local_extractor, global_extractor
         self.fuser = codebook.fuser()
@@ -133,6 +142,18 @@ class Localizer:
                              f"{codebook.num_points} x {codebook.dim}")
         self.index = index if index is not None else build_index(codebook.descriptors, config.index)
         self.retrieval = RetrievalIndex(codebook.db_global) if config.variant == "heavy" else None
+        self.visibility = None
+        if config.covisibility is not None:
+            if visibility is None:
+                model = codebook.meta.get("local_features", {}).get("model")
+                if model is None:
+                    raise ConfigError("covisibility filter: the codebook records no map model; pass visibility=")
+                visibility = PointVisibility.from_model(model, codebook)
+            if visibility.num_points != codebook.num_points or visibility.num_images != len(codebook.db_image_names):
+                raise ShapeError(f"visibility of {visibility.num_points} points / {visibility.num_images} images "
+                                 f"does not belong to a codebook of {codebook.num_points} / "
+                                 f"{len(codebook.db_image_names)}")
+            self.visibility = visibility
 
     @property
     def variant(self) -> str:
@@ -184,7 +205,20 @@ class Localizer:
         if q.fused is None:
             return np.zeros((0, 2), np.float32), np.zeros((0, 3))
         rows, points = match_to_codebook(self.index, q.fused, self.config.ratio)
+        rows, points = self.filter_matches(rows, points, {})
         return q.keypoints[rows], self.codebook.xyz[points]
+
+    def filter_matches(self, rows: np.ndarray, points: np.ndarray, info: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Query rows `[K]` and codebook rows `[K]` after the covisibility vote (unchanged
+        without one); records how many were kept in `info`."""
+        cov = self.config.covisibility
+        if cov is None:
+            return rows, points
+        keep = self.visibility.filter(points, cov.top_images)
+        if keep.sum() < cov.min_matches:
+            return rows, points
+        info["covisibility_kept"] = int(keep.sum())
+        return rows[keep], points[keep]
 
     def localize_fused(self, queries: "list[FusedQuery]") -> list[LocalizationResult]:
         """Queries from `fuse_query` -> one LocalizationResult each. Their descriptors are
@@ -211,10 +245,15 @@ class Localizer:
             timings["search"] = t_search
             if len(queries) > 1:
                 info["batch_size"] = len(queries)
+            num_matches = len(rows)
+            if self.visibility is not None:
+                t = time.perf_counter()
+                rows, points = self.filter_matches(rows, points, info)
+                timings["covisibility"] = time.perf_counter() - t
             t = time.perf_counter()
             estimate = estimate_pose(q.keypoints[rows], self.codebook.xyz[points], q.camera, self.config.pose)
             timings["pose"] = time.perf_counter() - t
-            results.append(pose_result(q.name, variant, estimate, len(rows), self.config.pose, timings, info))
+            results.append(pose_result(q.name, variant, estimate, num_matches, self.config.pose, timings, info))
         return results
 
 

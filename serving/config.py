@@ -36,7 +36,9 @@ class ServeConfig:
     variant: default FUSELOC variant (light|heavy; a request's `variant` overrides it).
     pose / index: PoseConfig and IndexConfig preset names (`pipeline.pose.POSE_PRESETS`,
         `pipeline.index.INDEX_PRESETS`); nprobe: IVF cells visited (None: the preset's);
-        ratio: Lowe ratio at query time (None: plain NN).
+        ratio: Lowe ratio at query time (None: plain NN); covisibility: keep the matches the
+        N most-voted database views observe before RANSAC (`pipeline.covisibility`; needs the
+        map model the codebook records, read once per replica; None: off).
     extract: load the map's local and global networks in each replica so clients may send
         images; without it only precomputed features are accepted.
     Limits (checked before any heavy work): max_body_bytes (413), max_keypoints (413),
@@ -57,6 +59,7 @@ class ServeConfig:
     index: str = "auto"
     nprobe: int | None = None
     ratio: float | None = None
+    covisibility: int | None = None
     extract: bool = True
     max_body_bytes: int = 32 << 20
     max_keypoints: int = 16384
@@ -89,6 +92,8 @@ class ServeConfig:
             raise ConfigError(f"ServeConfig.nprobe must be >= 1, got {self.nprobe}")
         if self.ratio is not None and not 0 < self.ratio <= 1:
             raise ConfigError(f"ServeConfig.ratio must be in (0, 1], got {self.ratio}")
+        if self.covisibility is not None and self.covisibility < 1:
+            raise ConfigError(f"ServeConfig.covisibility must be >= 1 (or None), got {self.covisibility}")
         for name in ("max_body_bytes", "max_keypoints", "max_image_side", "max_image_pixels", "max_batch_size",
                      "max_ongoing_requests", "num_replicas", "min_replicas", "max_replicas"):
             if getattr(self, name) < 1:

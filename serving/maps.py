@@ -21,6 +21,7 @@ from ..pipeline.errors import FormatError, FuseLocError
 from ..pipeline.features.base import FeatureConfig
 from ..pipeline.global_features.base import GlobalConfig
 from ..pipeline.index import INDEX_PRESETS, build_index
+from ..pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
 from ..pipeline.localize import Localizer, LocalizerConfig
 from ..pipeline.pose import POSE_PRESETS
 from .config import ServeConfig
@@ -140,8 +141,14 @@ def load_map(config: ServeConfig, local_cache: dict | None = None) -> LoadedMap:
     extractors, reason = None, "the service runs with extract=False: send precomputed features"
     if config.extract:
         extractors, reason = _extractors(codebook, local_cache)
+    covisibility, visibility = None, None
+    if config.covisibility is not None:  # one incidence table for both variants
+        covisibility = CovisibilityFilterConfig(top_images=config.covisibility)
+        visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model", ""), codebook)
     localizers = {v: Localizer(codebook, config=LocalizerConfig(variant=v, ratio=config.ratio, index=index_config,
-                                                                pose=POSE_PRESETS[config.pose]), index=index)
+                                                                pose=POSE_PRESETS[config.pose],
+                                                                covisibility=covisibility),
+                               index=index, visibility=visibility)
                   for v in variants}
     logger.info("map %s version %s: %d points x %d, %s index, variants %s, extraction %s (%.1f s)",
                 map_name(config.map), version, codebook.num_points, codebook.dim, index.kind, variants,

@@ -36,6 +36,8 @@ class BuildConfig:
     worker_retries: how often a crashed worker's work is redone (a map actor is restarted and
         its shard retried, a map or reduce task re-run); explicit and finite, because Ray Data's
         defaults retry forever, which turns a deterministic crash (e.g. out of memory) into a hang.
+        The map stage counts each shard's starts in the spill folder (`SpillDir.start_attempt`:
+        Ray 2.61 deprecates the per-transform retry arguments), the reduce passes `max_retries`.
     skip_bad_images: skip database images that cannot be read (logged, and listed in the
         version's meta under build.skipped_images) instead of failing the build naming the image.
     """

@@ -94,19 +94,21 @@ class ShardEncoder:
     written per range, the shard's global descriptors, and the shard's `.done` marker last.
     An unreadable image fails the shard with its ImageReadError (naming the file), or, with
     `skip_bad_images`, is left out: it is listed in the marker and its observations are
-    recorded as skipped (so the reduce's track-length check still holds).
+    recorded as skipped (so the reduce's track-length check still holds). A shard whose worker
+    died on `worker_retries + 1` starts fails with WorkerRetriesExceeded (`SpillDir.start_attempt`).
     """
 
     def __init__(self, feature: FeatureConfig, global_: GlobalConfig, fusion: FusionConfig,
                  truncation_state: dict[str, np.ndarray], global_state: dict[str, np.ndarray],
                  images_root: str, feature_dir: str | None, spill_root: str, chunk_points: int, num_points: int,
-                 keypoint_tolerance_px: float | None, skip_bad_images: bool = False):
+                 keypoint_tolerance_px: float | None, skip_bad_images: bool = False, worker_retries: int = 3):
         self.encoder = ImageEncoder(feature, global_, images_root, feature_dir, global_state)
         self.fuser = Fuser(fusion, Truncation.from_state(truncation_state))
         self.spill = SpillDir(spill_root)
         self.chunk_points, self.num_points = chunk_points, num_points
         self.tolerance = keypoint_tolerance_px
         self.skip_bad_images = skip_bad_images
+        self.worker_retries = worker_retries
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return shard_rows(batch["shard"], self.encode_shard)
@@ -119,6 +121,7 @@ class ShardEncoder:
         before = dict(self.encoder.seconds)
         data = self.spill.load_shard_input(shard)
         names, offsets = data["names"], data["offsets"]
+        self.spill.start_attempt(shard, self.worker_retries, f"images {', '.join(map(str, names))}")
         dense, idxs, xy = data["dense_idx"], data["point2D_idxs"], data["xy"]
         globals_, fused_parts, dense_parts, kept, skipped, skipped_dense = [], [], [], [], [], []
         t_fuse = 0.0

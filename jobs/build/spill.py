@@ -4,6 +4,7 @@
     <spill>/fit.npz                             the fitted global model and truncation state
     <spill>/shards/shard-000042.npz             a shard's input (image path: names, observations)
     <spill>/shards/shard-000042.done            marker: the shard's partials are all in place
+    <spill>/attempts/shard-000042.2             the shard's 2nd start in this run (`start_attempt`)
     <spill>/globals/shard-000042.npz            the shard's database global descriptors (image path)
     <spill>/points/range-000007.npz             point_ids, xyz (and expected counts) of one range
     <spill>/partials/range-000007/shard-000042.arrow     shard 42's partial sums for range 7
@@ -19,6 +20,8 @@ shard is simply redone: shards are deterministic, so the redo overwrites the sam
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import time
 import uuid
 from collections.abc import Iterator
@@ -38,6 +41,10 @@ PARTIAL_SUFFIX = ".arrow"
 
 class SpillMismatchError(FuseLocError):
     """The spill folder belongs to another build (other inputs or configuration)."""
+
+
+class WorkerRetriesExceeded(FuseLocError):
+    """A shard's worker died on every attempt `BuildConfig.worker_retries` allows."""
 
 
 def _atomic(path: Path, write) -> Path:
@@ -115,6 +122,42 @@ class SpillDir:
         record = {"shard": shard, "token": uuid.uuid4().hex, "finished": time.time(), **info}
         _atomic(self.shard_marker(shard), lambda tmp: Path(tmp).write_text(json.dumps(record)))
         return record
+
+    # --- attempts: the retry bound of the map stage. Ray Data retries a map task whose worker
+    # died (and restarts a dead actor) without limit by default, and Ray 2.61 deprecates the
+    # per-transform `ray_remote_args` (max_retries, max_restarts, max_task_retries) that bounded
+    # it; so each start of an unfinished shard is counted here, in the folder every worker
+    # shares, and a shard started more than `worker_retries + 1` times fails with a clear error
+    # instead of crashing its worker forever (e.g. out of memory).
+    def attempt_path(self, shard: int, attempt: int) -> Path:
+        return self.root / "attempts" / f"shard-{shard:06d}.{attempt}"
+
+    def reset_attempts(self) -> None:
+        """Forget the starts counted by an earlier run (a re-run gets the whole retry budget)."""
+        shutil.rmtree(self.root / "attempts", ignore_errors=True)
+
+    def start_attempt(self, shard: int, worker_retries: int, what: str = "") -> int:
+        """Count one more start of unfinished `shard`; returns its number (1: the first start).
+
+        Every earlier start of this run ended without the shard's marker, so its worker died
+        (a FuseLocError is reported, not retried). Raises WorkerRetriesExceeded, naming the
+        shard and `what` it holds, for a start beyond `worker_retries` retries."""
+        (self.root / "attempts").mkdir(parents=True, exist_ok=True)
+        attempt = 1
+        while True:  # O_EXCL: two workers never get the same number, a killed one leaves no partial count
+            try:
+                os.close(os.open(self.attempt_path(shard, attempt), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                break
+            except FileExistsError:
+                attempt += 1
+        if attempt > worker_retries + 1:
+            given = self.shard_input(shard)
+            raise WorkerRetriesExceeded(
+                f"shard {shard}{f' ({what})' if what else ''}: its worker died on all {attempt - 1} attempts "
+                f"(worker_retries={worker_retries}); a crash that repeats is not transient, e.g. out of memory "
+                f"(give workers more memory or put fewer images in a shard)"
+                f"{f'; shard input {given}' if given.is_file() else ''}")
+        return attempt
 
     def save_shard_input(self, shard: int, arrays: dict[str, np.ndarray]) -> Path:
         return _save_npz(self.shard_input(shard), arrays)
