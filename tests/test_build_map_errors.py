@@ -93,7 +93,7 @@ def test_shard_attempts_are_counted_per_run_and_bounded(tmp_path):
     spill = SpillDir(tmp_path / "spill")
     assert [spill.start_attempt(7, worker_retries=2) for _ in range(3)] == [1, 2, 3]
     assert spill.start_attempt(8, worker_retries=2) == 1  # per shard
-    with pytest.raises(WorkerRetriesExceeded, match=r"shard 7 \(images x.jpg\): its worker died on all 3 attempts "
+    with pytest.raises(WorkerRetriesExceeded, match=r"shard 7 \(images x.jpg\): its worker died on each of its 3 attempt\(s\) "
                                                      r"\(worker_retries=2\)"):
         spill.start_attempt(7, worker_retries=2, what="images x.jpg")
     spill.reset_attempts()  # a re-run of the build starts with the whole budget
@@ -117,16 +117,19 @@ def test_a_shard_whose_worker_always_dies_fails_after_worker_retries(ray_session
     from ray import cloudpickle
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
-    source = _CrashingObservations(num_points=400, observations_per_point=2, dim=4, seed=5, shard_observations=200,
-                                   integer_values=True, crash_shard=2)
+    source = _CrashingObservations(num_points=200, observations_per_point=1, dim=4, seed=5, shard_observations=100,
+                                   integer_values=True, crash_shard=1)
     spill = SpillDir(tmp_path / "spill")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        with pytest.raises(WorkerRetriesExceeded, match=r"shard 2: its worker died on all 2 attempts \(worker_retries=1\)"):
-            build_from_observations(source, tmp_path / "store", BuildConfig(chunk_points=128, worker_retries=1),
+        # worker_retries=0: Ray Data would re-run the task without end; the second start is refused
+        with pytest.raises(WorkerRetriesExceeded,
+                           match=r"shard 1: its worker died on each of its 1 attempt\(s\) \(worker_retries=0\)"):
+            build_from_observations(source, tmp_path / "store", BuildConfig(chunk_points=128, worker_retries=0),
                                     spill.root, progress=False)
     # the retry bound is not passed as Ray Data's deprecated per-transform remote args
     assert not [w for w in caught if "ray_remote_args" in str(w.message)]
-    assert sorted(p.name for p in (spill.root / "attempts").glob("shard-000002.*")) == \
-        ["shard-000002.1", "shard-000002.2", "shard-000002.3"]  # two deaths, then the refused third start
-    assert spill.shard_done(2) is None and CodebookStore(tmp_path / "store").versions() == []
+    attempts = sorted(p.name for p in (spill.root / "attempts").iterdir())
+    assert attempts == ["shard-000000.1", "shard-000001.1", "shard-000001.2"]  # shard 1: a death, the refused restart
+    assert spill.shard_done(0) is not None and spill.shard_done(1) is None  # the healthy shard finished
+    assert CodebookStore(tmp_path / "store").versions() == []

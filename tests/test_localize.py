@@ -13,7 +13,8 @@ import pycolmap
 import pytest
 
 from fuseloc.pipeline.codebook import build_codebook_from
-from fuseloc.pipeline.errors import ShapeError, UnknownNameError
+from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
+from fuseloc.pipeline.errors import ConfigError, ShapeError, UnknownNameError
 from fuseloc.pipeline.evaluation import pose_error
 from fuseloc.pipeline.features.base import FeatureConfig, LocalFeatures
 from fuseloc.pipeline.features.registry import get_extractor
@@ -165,6 +166,28 @@ def test_fused_codebook_localizes_real_query(fountain, variant):
         assert "retrieval" in result.timings
     assert_accurate(result, fountain["truth"])
     assert result.num_inliers >= 50
+
+
+@pytest.mark.parametrize("variant", ["light", "heavy"])
+def test_covisibility_vote_keeps_the_inliers(fountain, variant):
+    """The vote drops matches before RANSAC, not the pose: the filtered matches still give an
+    accurate pose, the unfiltered count is still reported, diagnostics follow the same path."""
+    codebook = codebook_for(fountain, 0.5)
+    visibility = PointVisibility.from_reconstruction(fountain["rec"], codebook.point_ids, codebook.db_image_names)
+    assert len(visibility.images) == int(codebook.counts.sum())  # one image per observation
+    config = LocalizerConfig(variant=variant, pose=POSE, covisibility=CovisibilityFilterConfig(top_images=2))
+    plain = Localizer(codebook, config=LocalizerConfig(variant=variant, pose=POSE))
+    voted = Localizer(codebook, config=config, index=plain.index, visibility=visibility)
+    args = fountain["query_local"], fountain["query_global"], fountain["camera"], QUERY
+    result = voted.localize_features(*args)
+    assert_accurate(result, fountain["truth"])
+    kept = result.info["covisibility_kept"]
+    assert 50 <= kept < result.num_matches == plain.localize_features(*args).num_matches
+    assert len(voted.matches(*args)[0]) == kept  # diagnostics take the localization's path
+    with pytest.raises(ConfigError, match="records no map model"):
+        Localizer(codebook, config=config)  # built in memory: no model recorded, none passed
+    with pytest.raises(ShapeError, match="does not belong"):
+        Localizer(codebook, config=config, visibility=PointVisibility(np.zeros(2, np.int64), np.zeros(0), 4))
 
 
 def test_hloc_baseline_localizes_real_query(fountain, tmp_path):

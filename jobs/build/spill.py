@@ -153,7 +153,7 @@ class SpillDir:
         if attempt > worker_retries + 1:
             given = self.shard_input(shard)
             raise WorkerRetriesExceeded(
-                f"shard {shard}{f' ({what})' if what else ''}: its worker died on all {attempt - 1} attempts "
+                f"shard {shard}{f' ({what})' if what else ''}: its worker died on each of its {attempt - 1} attempt(s) "
                 f"(worker_retries={worker_retries}); a crash that repeats is not transient, e.g. out of memory "
                 f"(give workers more memory or put fewer images in a shard)"
                 f"{f'; shard input {given}' if given.is_file() else ''}")
