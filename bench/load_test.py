@@ -247,6 +247,8 @@ def main(argv=None) -> int:
     p.add_argument("--index", default="ivf", help="index preset (auto, exact, ivf, ...)")
     p.add_argument("--nprobe", type=int, default=12, help="IVF cells visited (0: the preset's, 32)")
     p.add_argument("--variant", default="light", choices=("light", "heavy"))
+    p.add_argument("--covisibility", type=int, default=10,
+                   help="covisibility vote: top database images kept before RANSAC (0: off; default 10, the city preset's)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -284,7 +286,8 @@ def main(argv=None) -> int:
             config = ServeConfig(map=str(codebook), port=port, num_replicas=replicas, extract=False,
                                  replica_cpus=2.0 / max(args.replicas), max_batch_size=args.batch_size,
                                  max_ongoing_requests=max(32, args.batch_size), pose=args.pose,
-                                 index=args.index, nprobe=args.nprobe or None, variant=args.variant, batch_wait_timeout_s=args.batch_wait)
+                                 index=args.index, nprobe=args.nprobe or None, variant=args.variant, batch_wait_timeout_s=args.batch_wait,
+                                 covisibility=args.covisibility or None)
             url = deploy(config)
             run_cell(url, bodies, 1, 1.0, 10)  # warm-up
             if ground_truth and not args.no_score and replicas == args.replicas[0]:
@@ -300,7 +303,8 @@ def main(argv=None) -> int:
         ray.shutdown()
 
     print(f"\nscene {scene}: {len(bodies)} queries, codebook {codebook.name}, variant {args.variant}, "
-          f"batch {args.batch_size} wait {args.batch_wait * 1000:g} ms, pose {args.pose}, index {args.index} nprobe {args.nprobe or 'preset'}")
+          f"batch {args.batch_size} wait {args.batch_wait * 1000:g} ms, pose {args.pose}, index {args.index} nprobe {args.nprobe or 'preset'}, "
+          f"covisibility {args.covisibility or 'off'}")
     print("stage columns: median ms in the replica (queue, search, pose), http = client latency - replica total; "
           "load = 1-min load average at the end of the cell")
     print(f"{'replicas':>8} {'clients':>7} {'requests':>8} {'errors':>6} {'loc/s':>7} {'p50 ms':>7} "

@@ -20,9 +20,29 @@ the share of queries whose retrieved image (`result.info["retrieved"]`) is withi
 of the query's GT pose (and in brackets the share that is the oracle image itself).
 
 Measured 2026-12-14 on the shared 2-core machine, 1 thread, 96 queries (24 per condition), load
-average 3.5-4.4 while it ran (313 s):
+average 7.5 before, 10.8 after (199 s); ivf-flat nprobe 32; the oracle image is 4.7 m from the
+query's centre at the median (34.3 m at most), no query fell back to nearest centre:
 
-RESULTS_PLACEHOLDER
+| method | codebook | 0.25m/2° | 0.5m/5° | 5m/10° | blur 0.25m/2° | day 0.25m/2° | night 0.25m/2° | underexposed 0.25m/2° | retrieval R@1 (10 m, 45°) [= oracle image] | R@1 per condition (blur/day/night/underexposed) |
+|---|---|---|---|---|---|---|---|---|---|---|
+| local-only | fuse-l1-random-0 | 30.2 | 30.2 | 30.2 | 41.7 | 41.7 | 0.0 | 37.5 |  |  |
+| heavy | fuse-l0.7-random-0-gunit | 37.5 | 37.5 | 38.5 | 45.8 | 58.3 | 0.0 | 45.8 | 0.44 [0.35] | 0.54 / 0.67 / 0.00 / 0.54 |
+| heavy-oracle | fuse-l0.7-random-0-gunit | 41.7 | 42.7 | 43.8 | 54.2 | 58.3 | 0.0 | 54.2 | 1.00 (by definition) |  |
+| light | fuse-l0.7-random-0-gunit | 29.2 | 29.2 | 32.3 | 37.5 | 41.7 | 0.0 | 37.5 |  |  |
+| heavy | fuse-l0.5-random-0-gunit | 31.2 | 31.2 | 33.3 | 37.5 | 50.0 | 0.0 | 37.5 | 0.44 [0.35] | 0.54 / 0.67 / 0.00 / 0.54 |
+| heavy-oracle | fuse-l0.5-random-0-gunit | 33.3 | 34.4 | 36.5 | 41.7 | 50.0 | 0.0 | 41.7 | 1.00 (by definition) |  |
+| light | fuse-l0.5-random-0-gunit | 20.8 | 20.8 | 22.9 | 16.7 | 41.7 | 0.0 | 25.0 |  |  |
+| heavy | fuse-l0.5-random-0 | 31.2 | 31.2 | 33.3 | 41.7 | 45.8 | 0.0 | 37.5 | 0.44 [0.35] | 0.54 / 0.67 / 0.00 / 0.54 |
+| heavy-oracle | fuse-l0.5-random-0 | 32.3 | 32.3 | 34.4 | 45.8 | 45.8 | 0.0 | 37.5 | 1.00 (by definition) |  |
+| light | fuse-l0.5-random-0 | 30.2 | 30.2 | 32.3 | 41.7 | 41.7 | 0.0 | 37.5 |  |  |
+
+Reading: with oracle retrieval heavy unit l0.7 reaches 41.7% at (0.25 m, 2 deg), local-only + 11.5
+points (issue 4's bar is + 10); the real retrieval gets 37.5% (+ 7.3): it picks a database image
+within 10 m / 45 deg for only 44% of the queries (none at night). Night stays at 0% for every
+method, oracle included, so there the bottleneck is the local (SIFT) matching, not retrieval. One
+query is 1.04 points: the oracle clears the bar by about one query.
+The retrieval columns are the same for the three codebooks: retrieval uses the untruncated
+`db_global`, which they share.
 """
 from __future__ import annotations
 

@@ -221,40 +221,59 @@ class Localizer:
         return rows[keep], points[keep]
 
     def localize_fused(self, queries: "list[FusedQuery]") -> list[LocalizationResult]:
-        """Queries from `fuse_query` -> one LocalizationResult each. Their descriptors are
-        searched in ONE index call (the batch's search time is each query's "search" timing);
-        row by row this is the same search, so each result equals its query localized alone."""
-        variant = self.config.variant
-        todo = [q for q in queries if q.fused is not None and len(q.fused)]
-        matches: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        """Queries from `fuse_query` -> one LocalizationResult each: `search_fused` (ONE index
+        call for all, the batch's search time is each query's "search" timing) then
+        `estimate_fused` per query. Row by row this is the same search, so each result equals
+        its query localized alone."""
+        return [self.estimate_fused(q, m) for q, m in zip(queries, self.search_fused(queries))]
+
+    def search_fused(self, queries: "list[FusedQuery]") -> "list[FusedMatches | None]":
+        """The codebook search of a batch of queries in one index call -> their 2D-3D matches
+        (None for a query without keypoints). Callers may then run `estimate_fused` per query
+        concurrently (the service answers each query as soon as its own pose is done)."""
+        todo = [k for k, q in enumerate(queries) if q.fused is not None and len(q.fused)]
+        out: list[FusedMatches | None] = [None] * len(queries)
+        if not todo:
+            return out
         t = time.perf_counter()
-        if todo:
-            rows, points = match_to_codebook(self.index, np.concatenate([q.fused for q in todo]), self.config.ratio)
-            bounds = np.cumsum([0] + [len(q.fused) for q in todo])
-            for k, q in enumerate(todo):  # split the concatenated matches back per query
-                lo, hi = np.searchsorted(rows, bounds[k]), np.searchsorted(rows, bounds[k + 1])
-                matches[id(q)] = rows[lo:hi] - bounds[k], points[lo:hi]
+        fused = [queries[k].fused for k in todo]
+        rows, points = match_to_codebook(self.index, np.concatenate(fused), self.config.ratio)
         t_search = time.perf_counter() - t
-        results = []
-        for q in queries:
-            timings, info = dict(q.timings), dict(q.info)
-            if id(q) not in matches:
-                results.append(failure(q.name, variant, "no keypoints in the query image", timings=timings, info=info))
-                continue
-            rows, points = matches[id(q)]
-            timings["search"] = t_search
-            if len(queries) > 1:
-                info["batch_size"] = len(queries)
-            num_matches = len(rows)
-            if self.visibility is not None:
-                t = time.perf_counter()
-                rows, points = self.filter_matches(rows, points, info)
-                timings["covisibility"] = time.perf_counter() - t
+        bounds = np.cumsum([0] + [len(f) for f in fused])
+        for j, k in enumerate(todo):  # split the concatenated matches back per query
+            lo, hi = np.searchsorted(rows, bounds[j]), np.searchsorted(rows, bounds[j + 1])
+            out[k] = FusedMatches(rows[lo:hi] - bounds[j], points[lo:hi], t_search, len(queries))
+        return out
+
+    def estimate_fused(self, query: "FusedQuery", matches: "FusedMatches | None") -> LocalizationResult:
+        """One query's matches from `search_fused` -> covisibility vote -> RANSAC-PnP -> result."""
+        variant, timings, info = self.config.variant, dict(query.timings), dict(query.info)
+        if matches is None:
+            return failure(query.name, variant, "no keypoints in the query image", timings=timings, info=info)
+        rows, points = matches.rows, matches.points
+        timings["search"] = matches.search_time
+        if matches.batch_size > 1:
+            info["batch_size"] = matches.batch_size
+        num_matches = len(rows)
+        if self.visibility is not None:
             t = time.perf_counter()
-            estimate = estimate_pose(q.keypoints[rows], self.codebook.xyz[points], q.camera, self.config.pose)
-            timings["pose"] = time.perf_counter() - t
-            results.append(pose_result(q.name, variant, estimate, num_matches, self.config.pose, timings, info))
-        return results
+            rows, points = self.filter_matches(rows, points, info)
+            timings["covisibility"] = time.perf_counter() - t
+        t = time.perf_counter()
+        estimate = estimate_pose(query.keypoints[rows], self.codebook.xyz[points], query.camera, self.config.pose)
+        timings["pose"] = time.perf_counter() - t
+        return pose_result(query.name, variant, estimate, num_matches, self.config.pose, timings, info)
+
+
+@dataclass
+class FusedMatches:
+    """One query's 2D-3D matches from `Localizer.search_fused`: query rows `[K]`, codebook rows
+    `[K]`, the time of the (batched) search and how many queries shared it."""
+
+    rows: np.ndarray
+    points: np.ndarray
+    search_time: float
+    batch_size: int
 
 
 @dataclass

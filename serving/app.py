@@ -155,7 +155,10 @@ class _Job:
 # (Helpers the deployment class uses are defined above it: Serve serialises the class when
 # the decorator runs.)
 def _run_batch(jobs: list[_Job]) -> list:
-    """Results (or the exception for that query) of one dynamic batch, in order."""
+    """The codebook search of one dynamic batch, one index call per (map, variant) group ->
+    per job `(FusedMatches | None, seconds queued)` or the exception for that query, in order.
+    RANSAC-PnP is not done here: each request runs its own (`estimate_fused`), so a query
+    answers as soon as its pose is done instead of after the whole batch's."""
     now = time.perf_counter()
     out: list = [None] * len(jobs)
     groups: dict[tuple[int, str], list[int]] = {}
@@ -164,21 +167,19 @@ def _run_batch(jobs: list[_Job]) -> list:
     for rows in groups.values():
         localizer = jobs[rows[0]].state.localizers[jobs[rows[0]].variant]
         try:
-            results = localizer.localize_fused([jobs[i].query for i in rows])
+            results = localizer.search_fused([jobs[i].query for i in rows])
         except Exception:  # noqa: BLE001 (isolate the failing query; the others still get answers)
             results = []
             for i in rows:
                 try:
-                    results.append(localizer.localize_fused([jobs[i].query])[0])
+                    results.append(localizer.search_fused([jobs[i].query])[0])
                 except FuseLocError as e:
                     results.append(e)
                 except Exception as e:  # noqa: BLE001
                     logger.exception("query %s failed", jobs[i].query.name)
                     results.append(RuntimeError(f"internal error localizing {jobs[i].query.name}: {e}"))
         for i, r in zip(rows, results):
-            if not isinstance(r, Exception):
-                r.timings["queue"] = now - jobs[i].enqueued
-            out[i] = r
+            out[i] = r if isinstance(r, Exception) else (r, now - jobs[i].enqueued)
     return out
 
 
@@ -313,9 +314,12 @@ class LocalizationService:
         camera_to_poselib(query_camera)  # unsupported models fail here (422), not inside a batch
         query = localizer.fuse_query(local, global_desc, query_camera, name)
         query.timings = {**timings, **query.timings}
-        result = await self._match_batch(_Job(state, variant, query, time.perf_counter()))
-        if isinstance(result, Exception):
-            raise result
+        searched = await self._match_batch(_Job(state, variant, query, time.perf_counter()))
+        if isinstance(searched, Exception):
+            raise searched
+        matches, queued = searched
+        result = await asyncio.to_thread(localizer.estimate_fused, query, matches)
+        result.timings["queue"] = queued
         result.timings["total"] = time.perf_counter() - t0
         return result_to_dict(result, state.name, state.version)
 
@@ -347,8 +351,8 @@ class LocalizationService:
 
     @serve.batch(max_batch_size=8, batch_wait_timeout_s=0.005)
     async def _match_batch(self, jobs: list[_Job]) -> list:
-        """One codebook search per (map, variant) group of the batch, then RANSAC-PnP per query;
-        the work runs in a thread so the event loop keeps admitting requests."""
+        """One codebook search per (map, variant) group of the batch (`_run_batch`), in a thread
+        so the event loop keeps admitting requests."""
         return await asyncio.to_thread(_run_batch, jobs)
 
 

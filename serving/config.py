@@ -147,9 +147,10 @@ SERVE_PRESETS: dict[str, ServeConfig] = {
     # precomputed features only: no networks in the replicas (smaller, faster to start)
     "features-only": ServeConfig(extract=False),
     # city-scale maps (10^4+ points, ~10% inliers): IVF search visiting 12 cells (~20x less work
-    # than flat) and the benchmark's pose setup with RANSAC capped at 10^4 iterations; on
-    # city-small the recall equals the batch benchmark's (bench/load_test.py).
-    "city": ServeConfig(pose="capped", index="ivf", nprobe=12),
+    # than flat), the benchmark's pose setup with RANSAC capped at 10^4 iterations, and the
+    # covisibility vote (top 10 database views) so RANSAC sees mostly inliers and stops early;
+    # bench/load_test.py scores the service's recall beside the batch benchmark's.
+    "city": ServeConfig(pose="capped", index="ivf", nprobe=12, covisibility=10),
 }
 
 

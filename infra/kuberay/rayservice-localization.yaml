@@ -29,6 +29,7 @@ spec:
           index: auto
           nprobe: null
           ratio: null
+          covisibility: null
           extract: true
           max_body_bytes: 33554432
           max_keypoints: 16384
