@@ -43,6 +43,8 @@ from fuseloc.jobs.localize_set import (
 )
 from fuseloc.pipeline.evaluation import Evaluation, evaluate, format_pose_error, threshold_label
 from fuseloc.pipeline.fusion import FusionConfig
+from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
+from fuseloc.pipeline.index import IndexConfig
 from fuseloc.pipeline.localize import LocalizerConfig
 from fuseloc.pipeline.pose import PoseConfig
 
@@ -56,6 +58,9 @@ DATASETS = ("strecha", "strecha-hard", "city-small")
 # One pose setup for every method. 10k iterations at most: with ~10 % inliers PoseLib otherwise
 # runs up to 100k iterations (~1-2 s a query here), and the sweep has ~20 localizations.
 POSE = PoseConfig(max_reproj_error=8.0, max_iterations=10_000)
+# Exact search: the recall tables compare fusions, not indexes (bench/index_localization.py does that).
+INDEX = IndexConfig(kind="flat")
+COVIS_TOP = 10
 # SIFT: ALIKED costs 5-10x more CPU per image on this shared machine (city: ~500 images).
 FEATURE = dict(name="sift", max_keypoints=1024, resize_max=1024)
 
@@ -71,6 +76,9 @@ FUSIONS: list[tuple[str, FusionConfig]] = [
 #: shared 2-core machine spends ~4 s per image on SIFT alone at this load
 CITY_FUSIONS = ("vanilla", "paper l0.5", "unit l0.5", "unit l0.7", "norm l0.5")
 CITY_CONDITIONS = ("day", "underexposed", "blur", "night")
+#: fusions also run with the covisibility vote before RANSAC (pipeline.covisibility)
+COVIS_FUSIONS = ("vanilla", "paper l0.5", "unit l0.7")
+COVIS = CovisibilityFilterConfig(top_images=COVIS_TOP)
 
 
 @dataclass
@@ -214,15 +222,21 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
         codebook_file = build_codebook_stage(model, base.feature, features, db_globals, fusion, out)
         codebook = load_codebook(codebook_file)
         vanilla_codebook = vanilla_codebook or codebook_file
-        for variant in (("light",) if fusion.lambda_ == 1.0 else ("light", "heavy")):
-            run_dir = out / f"{variant}-{fusion.tag}"
+        variants = ("light",) if fusion.lambda_ == 1.0 else ("light", "heavy")
+        for variant, covis in [(v, None) for v in variants] + [(v, COVIS) for v in variants if label in COVIS_FUSIONS]:
+            suffix = "" if covis is None else f"-covis{covis.top_images}"
+            run_dir = out / f"{variant}{suffix}-{fusion.tag}"
             results = run_dir / f"results-{variant}.txt"
             if not records_path(results).is_file():
-                localize_queries(manifest, codebook_file, LocalizerConfig(variant=variant, pose=POSE), run_dir,
-                                 feature_dir=features, global_dir=out, label=variant)
+                config = LocalizerConfig(variant=variant, pose=POSE, index=INDEX, covisibility=covis)
+                localize_queries(manifest, codebook_file, config, run_dir, feature_dir=features, global_dir=out,
+                                 label=variant)
             e, qps = _score(manifest, results)
-            method = label if fusion.lambda_ == 1.0 else f"{variant} {label}"
-            rows.append(Row(method, e, qps, codebook_memory_bytes(codebook, variant == "heavy"), per_condition(e)))
+            method = (label if fusion.lambda_ == 1.0 else f"{variant} {label}") + (" +covis" if covis else "")
+            memory = codebook_memory_bytes(codebook, variant == "heavy")
+            if covis is not None:  # the point-to-image incidence the vote reads
+                memory += PointVisibility.from_model(model, codebook).nbytes
+            rows.append(Row(method, e, qps, memory, per_condition(e)))
             logger.info("%s %s: recall %s", name, method, [f"{x:.1f}" for x in e.recall_percent])
             (out / "partial.md").write_text(format_rows(rows) + "\n")  # interim numbers while the sweep runs
 
@@ -322,7 +336,9 @@ descriptor VLAD-64 over the same SIFT descriptors (8192-D, vocabulary fitted on 
 truncation `random-0` (8192 -> 128); exact (flat) FAISS search, k = 1, no ratio test (the
 paper's matching); PoseLib RANSAC-PnP, 8 px, at most 10k iterations, refinement on. Method
 names: `paper lX` is the paper's formula with lambda = X; `unit` rescales the truncated global to
-unit norm before mixing; `norm` L2-normalises the fused descriptors (`normalize="after"`).
+unit norm before mixing; `norm` L2-normalises the fused descriptors (`normalize="after"`);
+`+covis` votes the matches down to those whose point one of the 10 most-voted database images
+observes before RANSAC (`pipeline.covisibility`; its memory adds the point-to-image incidence).
 Columns: recall (%) at the benchmark thresholds; median errors over all queries (failures are
 infinite) and over localized ones; queries/s of matching + pose only (feature extraction
 excluded; the machine was shared by 7 people, load 10-20, so rates are indicative and noisy);

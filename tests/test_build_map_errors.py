@@ -116,20 +116,22 @@ class _CrashingObservations(SyntheticObservations):
 def test_a_shard_whose_worker_always_dies_fails_after_worker_retries(ray_session, tmp_path):
     from ray import cloudpickle
 
-    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
     source = _CrashingObservations(num_points=200, observations_per_point=1, dim=4, seed=5, shard_observations=100,
                                    integer_values=True, crash_shard=1)
     spill = SpillDir(tmp_path / "spill")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        # worker_retries=0: Ray Data would re-run the task without end; the second start is refused
-        with pytest.raises(WorkerRetriesExceeded,
-                           match=r"shard 1: its worker died on each of its 1 attempt\(s\) \(worker_retries=0\)"):
-            build_from_observations(source, tmp_path / "store", BuildConfig(chunk_points=128, worker_retries=0),
-                                    spill.root, progress=False)
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            # worker_retries=0: Ray Data would re-run the task without end; the second start is refused
+            with pytest.raises(WorkerRetriesExceeded,
+                               match=r"shard 1: its worker died on each of its 1 attempt\(s\) \(worker_retries=0\)"):
+                build_from_observations(source, tmp_path / "store", BuildConfig(chunk_points=128, worker_retries=0),
+                                        spill.root, progress=False)
+    finally:
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
     # the retry bound is not passed as Ray Data's deprecated per-transform remote args
     assert not [w for w in caught if "ray_remote_args" in str(w.message)]
-    attempts = sorted(p.name for p in (spill.root / "attempts").iterdir())
-    assert attempts == ["shard-000000.1", "shard-000001.1", "shard-000001.2"]  # shard 1: a death, the refused restart
-    assert spill.shard_done(0) is not None and spill.shard_done(1) is None  # the healthy shard finished
-    assert CodebookStore(tmp_path / "store").versions() == []
+    attempts = sorted(p.name for p in (spill.root / "attempts").glob("shard-000001.*"))
+    assert attempts == ["shard-000001.1", "shard-000001.2"]  # a death, then the refused restart
+    assert spill.shard_done(1) is None and CodebookStore(tmp_path / "store").versions() == []

@@ -198,7 +198,7 @@ def test_update_with_missing_pose_or_mismatched_camera_publishes_nothing(fountai
     # a pose-less image (its frame not registered)
     new = _subset(fountain["reference"], fountain["batch"][:1])
     new.deregister_frame(next(iter(new.images.values())).frame_id)
-    with pytest.raises(MapUpdateError, match="has no pose"):
+    with pytest.raises(MapUpdateError, match=f"'{fountain['batch'][0]}' has no pose"):  # names the image
         update_map(fountain["map0"], new, fountain["images"], fountain["store"], tmp_path / "nopose", fountain["v1"],
                    config=CONFIG)
 
