@@ -120,11 +120,15 @@ def main(argv=None) -> int:
     p.add_argument("--pose", default="default", help="pose preset, as the load test's --pose (default: default)")
     p.add_argument("--scene", default=None, choices=["city-small", "city-tiny", "strecha-fountain"],
                    help="map to measure (default: city-small if its map is built, else strecha-fountain)")
+    p.add_argument("--bench-cache", action="store_true",
+                   help="the benchmark's caches of the small city (outputs/bench/city-small), as the load test's default")
+    p.add_argument("--serve-preset", default=None,
+                   help="take pose, index, nprobe and covisibility from this serve preset (e.g. city, the load test's)")
     p.add_argument("--service-rate", type=float, default=None, help="the service's best loc/s from bench/load_test.py")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     sys.path.insert(0, str(ROOT / "bench"))
-    from load_test import build_inputs, pick_scene
+    from load_test import bench_cache, build_inputs, pick_scene
 
     from fuseloc.jobs.evaluate_job import BatchConfig
     from fuseloc.jobs.ray_runtime import init_ray
@@ -133,15 +137,33 @@ def main(argv=None) -> int:
     from fuseloc.pipeline.pose import POSE_PRESETS
     from fuseloc.storage.records import read_records
 
-    scene, source = choose_scene(args.scene, pick_scene)
-    work = ROOT / "outputs" / "serve-bench" / scene
-    codebook, _ = build_inputs(scene, source, work)
-    scene_manifest = work / "data" / "dataset.json" if scene.startswith("strecha") else source  # as build_inputs
+    if args.bench_cache:  # the load test's default inputs: the same codebook and queries
+        cache = bench_cache("city-small")
+        if cache is None:
+            raise SystemExit("outputs/bench/city-small: run bench/fuseloc_benchmark.py --datasets city-small first")
+        scene, codebook = "city-small-bench", Path(cache["codebook"])
+        scene_manifest = codebook.parent / "data" / "dataset.json"
+    else:
+        scene, source = choose_scene(args.scene, pick_scene)
+        work = ROOT / "outputs" / "serve-bench" / scene
+        codebook, _ = build_inputs(scene, source, work)
+        scene_manifest = work / "data" / "dataset.json" if scene.startswith("strecha") else source  # as build_inputs
     out = ROOT / "outputs" / "batch-bench" / scene
     localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[args.pose])
+    if args.serve_preset:  # exactly the service's query-side settings
+        from fuseloc.pipeline.covisibility import CovisibilityFilterConfig
+        from fuseloc.pipeline.index import INDEX_PRESETS
+        from fuseloc.serving.config import serve_preset
+
+        sc = serve_preset(args.serve_preset)
+        index = INDEX_PRESETS[sc.index] if sc.nprobe is None else replace(INDEX_PRESETS[sc.index], nprobe=sc.nprobe)
+        localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[sc.pose], index=index,
+                                    covisibility=None if sc.covisibility is None else
+                                    CovisibilityFilterConfig(top_images=sc.covisibility))
+        args.pose = f"{sc.pose} (serve preset {args.serve_preset}: {sc.index} nprobe {sc.nprobe}, covisibility {sc.covisibility})"
     # One FAISS thread, as in the actors and the service's replicas (OpenMP spinning on shared cores
     # would otherwise make the reference look slow).
-    single_config = replace(localizer, index=IndexConfig(num_threads=1))
+    single_config = replace(localizer, index=replace(localizer.index, num_threads=1))
 
     init_ray(num_cpus=2, temp_dir=tempfile.mkdtemp(prefix="ray-batch-"))
     rows = []

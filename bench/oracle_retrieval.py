@@ -56,8 +56,8 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from fuseloc_benchmark import POSE, condition_of, per_condition  # noqa: E402  (one pose setup for the benchmark)
-from index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads  # noqa: E402
+from fuseloc_benchmark import POSE, condition_of, per_condition
+from index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads
 
 LOCAL_ONLY = "fuse-l1-random-0"
 FUSIONS = ("fuse-l0.7-random-0-gunit", "fuse-l0.5-random-0-gunit", "fuse-l0.5-random-0")
@@ -118,7 +118,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
-    from fuseloc.pipeline.evaluation import estimates_from_records, evaluate, threshold_label
+    from fuseloc.pipeline.evaluation import (
+        estimates_from_records,
+        evaluate,
+        threshold_label,
+    )
     from fuseloc.pipeline.index import IndexConfig, build_index
     from fuseloc.pipeline.localize import Localizer, LocalizerConfig
     from fuseloc.storage.codebook_file import load_codebook

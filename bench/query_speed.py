@@ -43,6 +43,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from dataclasses import replace
 
 from fuseloc.pipeline.evaluation import pose_error
 
@@ -64,7 +65,8 @@ class InMemoryStore:
 
 
 def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None,
-                     covisibility: int = 10, nprobe: int | None = None, hloc_features: str = "memory"):
+                     covisibility: int = 10, nprobe: int | None = None, hloc_features: str = "memory",
+                     pose=POSE):
     from dataclasses import replace
 
     from fuseloc.jobs.localize_set import _localizer
@@ -80,7 +82,7 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: fl
     fused = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion_tag))
     vanilla = load_codebook(BENCH / dataset / CODEBOOK.format(tag="fuse-l1-random-0"))
     meta = vanilla.meta["local_features"]
-    hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=POSE), MatcherConfig(),
+    hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=pose), MatcherConfig(),
                       meta["model"], meta["store"])
     if hloc_features == "memory":
         hloc.feature_store = InMemoryStore(FeatureStore(meta["store"]), hloc.db_names)
@@ -94,7 +96,7 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: fl
     covis = CovisibilityFilterConfig(top_images=covisibility)
     localizers = {"hloc": hloc}
     for variant in ("light", "heavy"):
-        config = LocalizerConfig(variant=variant, ratio=ratio, index=index_config, pose=POSE)
+        config = LocalizerConfig(variant=variant, ratio=ratio, index=index_config, pose=pose)
         localizers[variant] = Localizer(fused, config=config, index=index)
         localizers[f"{variant}-covis"] = Localizer(fused, config=replace(config, covisibility=covis), index=index,
                                                    visibility=visibility)
@@ -111,17 +113,21 @@ def main(argv=None) -> int:
     ap.add_argument("--covisibility", type=int, default=10, help="top images of the *-covis variants (default: 10)")
     ap.add_argument("--hloc-features", default="memory", choices=["memory", "disk"],
                     help="hloc's database features preloaded (default) or read from the feature store per query")
+    ap.add_argument("--min-iterations", type=int, default=None,
+                    help="RANSAC minimum iterations for every method (default: the benchmark's, PoseLib's 1000)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-queries", type=int, default=None)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     set_threads(args.threads)
     qs = load_queries(args.dataset)
+    pose = POSE if args.min_iterations is None else replace(POSE, min_iterations=args.min_iterations)
     queries = qs.queries
     if args.max_queries and args.max_queries < len(queries):  # evenly spaced: every condition
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, args.max_queries).round().astype(int)]
     localizers, visibility_bytes = build_localizers(args.dataset, args.fusion, args.index, args.ratio,
-                                                    args.covisibility, args.nprobe, args.hloc_features)
+                                                    args.covisibility, args.nprobe, args.hloc_features,
+                                                    pose)
     index = localizers["light"].index
     print(f"{args.dataset}: {len(queries)} queries, light/heavy codebook {args.fusion} "
           f"({localizers['light'].codebook.num_points} points, {index}), *-covis: top {args.covisibility} "

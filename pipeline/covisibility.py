@@ -72,7 +72,7 @@ class PointVisibility:
 
     @classmethod
     def from_reconstruction(cls, rec: pycolmap.Reconstruction, point_ids: np.ndarray,
-                            db_image_names: np.ndarray) -> "PointVisibility":
+                            db_image_names: np.ndarray) -> PointVisibility:
         """Tracks of `rec` for the codebook rows `point_ids` `[P]`, image rows by name in
         `db_image_names` `[M]`. A point id missing from the model raises ShapeError: the model
         is not the one the codebook was built from."""
@@ -95,7 +95,7 @@ class PointVisibility:
         return cls(offsets, images, len(db_image_names))
 
     @classmethod
-    def from_model(cls, model_path: str | Path, codebook) -> "PointVisibility":
+    def from_model(cls, model_path: str | Path, codebook) -> PointVisibility:
         """The visibility of `codebook`'s points from the COLMAP model at `model_path`."""
         model_path = Path(model_path)
         if not model_path.is_dir():

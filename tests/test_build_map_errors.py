@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 import pytest
-
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.spill import SpillDir, WorkerRetriesExceeded
 from fuseloc.jobs.build_map import build_from_observations, check_build_model

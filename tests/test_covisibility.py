@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
-
 from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
 from fuseloc.pipeline.errors import ConfigError, ShapeError
 from fuseloc.storage.colmap import add_posed_image
