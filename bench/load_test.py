@@ -21,28 +21,26 @@ Bounded: every (replicas, clients) cell stops after `--seconds` or `--requests`,
 comes first, and the whole run after the grid; Serve binds 127.0.0.1 only. The issue's bar:
 >= 15 localizations/s with p99 < 300 ms at 4 concurrent clients on this machine (2 cores).
 
-Measured 2026-12-14 13:20 UTC on the shared 2-core machine while others ran benchmarks (1-min
-load average 7-8 during the run), city-small, 8 s or 300 requests per cell:
+Measured 2026-12-14 14:46 UTC on the quiet 2-core machine (load average 1.1-2.5), city-small,
+8 s or 300 requests per cell, city preset (covisibility vote on, per-request PnP):
 
     .venv/bin/python bench/load_test.py --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
 
-    scored 96 of 96 queries: localized 73, recall 0.25m/2deg 30.2% 0.5m/5deg 30.2% 5m/10deg 32.3%
-    (the batch benchmark, outputs/bench/city-small/partial.md "light paper l0.5": 71/96 localized,
-    30.2 / 30.2 / 32.3 %; with nprobe 32 the service gives exactly 71 and the same recall)
+    scored 96 of 96 queries: localized 57, recall 0.25m/2deg 31.2% 0.5m/5deg 31.2% 5m/10deg 34.4%
     replicas clients requests errors   loc/s  p50 ms  p95 ms  p99 ms batch  queue search   pose pose99   http  load
-           1       1       92      0    11.4    80.0   154.1   166.3  1.00    5.7   14.6   43.0    116    8.7   7.5
-           1       4      103      0    12.6   301.9   442.5   516.9  2.08  112.4   43.7   49.9    115   22.0   7.7
-           1       8      104      0    12.3   628.9   868.1   906.6  3.94  238.4   96.8   48.8    111   35.0   7.5
-           2       1       91      0    11.3    82.5   160.6   167.2  1.00    5.7   17.5   44.3    112    8.7   7.0
-           2       4      159      0    19.5   181.5   360.1   458.5  1.42   24.0   33.8   55.3    151   16.7   7.0
-           2       8      150      0    18.3   412.9   708.2   819.6  2.37  120.3   62.1   59.7    172   33.3   6.9
+           1       1      142      0    17.7    59.4    79.8    90.0  1.00    5.8   20.9    7.0     30   10.9   1.1
+           1       4      217      0    26.7   143.7   205.8   215.3  2.11   25.6   66.0   14.5     63   18.8   1.3
+           1       8      213      0    25.8   292.4   414.8   567.1  4.53   47.8  130.7   20.8     98   41.8   1.3
+           2       1      136      0    17.0    60.6    86.9    98.7  1.00    5.9   21.4    7.0     28   10.9   1.7
+           2       4      274      0    34.1   110.7   180.3   227.1  1.35    7.6   42.1   15.8     73   20.4   1.9
+           2       8      300      0    37.5   203.0   317.6   349.7  2.14   23.6   80.6   24.3    115   24.5   2.5
+    bar (>= 15/s, p99 < 300 ms at 4 clients): met
 
-Throughput passes the bar at 4 clients with 2 replicas, p99 does not (459 ms): under that load
-the tail is one slow RANSAC (p99 pose 150 ms) plus waiting behind another request's; the same
-cell with the service defaults (`--pose default --index auto`: flat search, 10^5 iterations,
-load 12.6) gave 2.2/s, p99 3305 ms (flat search of 1024 x 25,405 took ~530 ms there); nprobe 32
-gave 9-12/s (load 11-13). Batching (batch 1, no wait: 16.5/s, p99 542 ms) does not move it; the
-Serve proxy + HTTP + JSON cost 9-35 ms. Rerun on a quiet machine before quoting it as met.
+A rerun of the 2 x 4 cell: 35.8/s, p99 193 ms. Before the covisibility vote and per-request PnP
+(same machine, quiet): 2 x 4 20.8/s, p99 367 ms, in-replica pose p99 ~136 ms: one slow RANSAC
+(~10% inliers, 10^4 iterations) held up its whole batch. Without the vote the recall is
+30.2 / 30.2 / 32.3 % with 71 localized (the vote drops wrong poses, not right ones). Under load
+(7-13 on the shared machine) the old settings gave 13-19/s, p99 411-872 ms.
 """
 from __future__ import annotations
 

@@ -20,19 +20,25 @@ order, so load changes on the shared machine hit all three alike; FAISS and torc
 `--threads` threads. Reported: median and mean ms per query, the breakdown of the medians
 (search/match vs pose), localized counts, and the ratios to hloc.
 
-Measured 2026-12-14 on the shared 2-core machine, 24 evenly spaced city-small queries, 1 thread,
-codebook unit l0.7 (25,405 points); each table is one run (load average in brackets):
+Measured 2026-12-14, all 96 city-small queries, 1 thread, codebook unit l0.7 (25,405 points).
+Earlier, on the shared machine (load 7-13, 24 queries): `--index auto` (then flat) light 2550 ms
+median vs hloc 636; `--index ivf` light 260 vs hloc 382 — load inflated hloc's torch matching
+far more than the rest, so those ratios were wrong. On the quiet machine (load 1.1-1.9):
 
-| run | light median / mean ms | heavy | hloc | hloc / light (median, mean) |
-|---|---|---|---|---|
-| `--index auto` (= flat here) [12-13] | 2550 / 2984 | 2194 / 3079 | 636 / 1100 | 0.25x, 0.37x |
-| `--index ivf` (nprobe 32) [7-8] | 260 / 376 | 304 / 309 | 382 / 675 | 1.47x, 1.80x |
-| `--index ivf --ratio 0.9` [8] | 111 / 130 | 93 / 105 | 253 / 384 | 2.29x, 2.96x |
+| run | light | heavy | light-covis | heavy-covis | hloc | hloc / light-covis (median, mean) |
+|---|---|---|---|---|---|---|
+| `--index ivf` (nprobe 32) | 92.7 | 88.5 | 59.8 | 76.0 | 43.4 | 0.72x, 1.00x |
+| `--index ivf --nprobe 8` | 65.9 | 66.2 | 34.2 | 48.2 | 41.8 | 1.22x, 1.68x |
+| `... --nprobe 8 --min-iterations 100` | 55.2 | 58.0 | 27.3 | 39.1 | 38.8 | 1.42x, 1.76x |
+| `... --nprobe 8 --hloc-features disk` | 60.5 | 58.3 | 29.7 | 42.3 | 57.4 | 1.93x, 2.23x |
 
-Localized (of 24): light 18 / 19 / 11, heavy 18 / 17 / 12, hloc 13. Flat search of 1,024
-descriptors in 25k points costs more than hloc's ten 1k x 1k matchings; with IVF the rest is
-PnP: light's 1-NN matches have ~10% inliers, so RANSAC runs its 10k iterations (~120 ms) while
-hloc's mutual-NN + ratio matches let it stop after a few (~10 ms).
+(median ms per query.) Within (0.25 m, 2 deg), nprobe 8: light 28, heavy 33, light-covis 29,
+heavy-covis 35, hloc 32 of 96. Where the time goes (nprobe 8): search 12-15 ms for every FUSELOC
+variant (1,024 descriptors, IVF); PnP 43-51 ms without the vote (1-NN matches ~10% inliers, RANSAC
+to its cap), 15-17 ms with it (~180 matches kept, ~25% inliers, ~1,650 iterations); hloc's ten
+1k x 1k mutual-NN matchings 35 ms + PnP 3 ms. The issue's 3x (light at most ~13 ms) is out of reach
+on this CPU: the codebook search alone costs ~12 ms, and our hierarchical baseline is cheap
+(SIFT + mutual NN in memory, not SuperGlue as in the paper's 1.6x).
 """
 from __future__ import annotations
 

@@ -22,6 +22,15 @@ identical tracks, shared observations) and how many chunks the update shared wit
 
     .venv/bin/python bench/update_map.py --scene Herz-Jesus-P25 --new 5
     .venv/bin/python bench/update_map.py --dataset outputs/city-small --new-fraction 0.1
+
+Measured 2026-12-14 with the second command (30 new of 304 images; the issue's bar: update at
+most 25% of a rebuild). Quiet machine (load 0.3-2.7), three runs: 12.9% (15.3 vs 118.6 s),
+20.5% (12.5 vs 60.8 s), 29.7% (17.4 vs 58.6 s); median 20.5%. Geometry CPU time 14.7-21.2% of the
+rebuild's. Under load (6-11) earlier: 20.4%, 33.6%, 20.0%. The spread is the update's fixed cost
+(Ray Data start-up and the codebook child's publication, 5.5-7 s of the ~12-17 s) against a
+rebuild that itself swings 59-119 s. Every run: 440 touched + 3,401 new points, 7,887 new
+observations, 64 of 101 chunks shared with the parent; 96% of the update's tracks identical to
+the rebuild's, 98% of its observations shared.
 """
 from __future__ import annotations
 
