@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from ..pipeline.codebook import CodebookError
 from ..pipeline.configs import config_from_dict  # noqa: F401  (re-exported: jobs import it from here)
+from ..pipeline.covisibility import CovisibilityFilterConfig
 from ..pipeline.errors import ConfigError, FuseLocError, UnknownNameError
 from ..pipeline.features.base import FeatureConfig
 from ..pipeline.fusion import FusionConfig, TruncationConfig
@@ -113,8 +114,9 @@ def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
                         device=feature.device)
 
 
-def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc") -> PipelineConfig:
-    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant, pose=PIPELINE_POSE),
+def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc", covisibility: int | None = None) -> PipelineConfig:
+    covis = None if covisibility is None else CovisibilityFilterConfig(top_images=covisibility)
+    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant, pose=PIPELINE_POSE, covisibility=covis),
                           method=method, hloc=HierarchicalConfig(pose=PIPELINE_POSE))
 
 
@@ -127,6 +129,10 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     "fuseloc-heavy": _preset("heavy", FusionConfig(lambda_=0.5)),
     "fuseloc-light-unit": _preset("light", FusionConfig(lambda_=0.5, **_UNIT)),
     "fuseloc-heavy-unit": _preset("heavy", FusionConfig(lambda_=0.5, **_UNIT)),
+    # the covisibility vote before RANSAC (pipeline.covisibility): same recall, far fewer wrong
+    # poses and 3-8x less PnP time on the rendered city (docs/benchmark.md)
+    "fuseloc-light-covis": _preset("light", FusionConfig(lambda_=0.5), covisibility=10),
+    "fuseloc-heavy-covis": _preset("heavy", FusionConfig(lambda_=0.5), covisibility=10),
     "vanilla": _preset("light", FusionConfig(lambda_=1.0)),
     "hloc": _preset("light", FusionConfig(lambda_=1.0), method="hloc"),
 }
