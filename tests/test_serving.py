@@ -351,3 +351,29 @@ def test_reconfigure_pins_a_version_without_dropping_requests(fountain, service,
         loop.wait_for("v000001", 3)
     loop.check_moved("v000002", "v000001")
     assert service["http"].get("/healthz").json()["version"] == "v000001"
+
+
+def test_covisibility_vote_in_the_service_equals_in_process(fountain, service, client):
+    """Reconfigured with the covisibility vote (the city preset's setting), replicas read the
+    map model the codebook records and answer exactly what an in-process Localizer with the
+    same vote does; an invalid setting is refused before it reaches a replica."""
+    from fuseloc.pipeline.covisibility import CovisibilityFilterConfig
+    from fuseloc.serving.app import deploy
+
+    with pytest.raises(ConfigError, match="covisibility"):
+        service["config"].replace(covisibility=0)
+    deploy(service["config"].replace(version="v000001", follow_latest=False, covisibility=2))
+    codebook = load_codebook(fountain["codebooks"][0])
+    voted = Localizer(codebook, config=LocalizerConfig(variant="heavy", covisibility=CovisibilityFilterConfig(2)))
+    q = fountain["queries"][0]
+    local, g = fountain["local"][q.name], fountain["global"][q.name]
+    expected = voted.localize_features(local, g, q.camera, q.name)
+    assert expected.info["covisibility_kept"] < expected.num_matches  # the vote dropped matches
+    deadline = time.time() + 60
+    while True:  # reconfigure is applied in place, replica by replica
+        remote = client.localize_features(local, g, q.camera, q.name, variant="heavy")
+        if remote.info.get("covisibility_kept") is not None or time.time() > deadline:
+            break
+        time.sleep(0.5)
+    assert remote.info.get("covisibility_kept") == expected.info["covisibility_kept"]
+    assert_same_pose(remote, expected)

@@ -1,0 +1,346 @@
+"""Lambda and truncation ablations of FUSELOC (the paper's Figures 5 and 6), on the benchmark's caches.
+
+    .venv/bin/python bench/ablation.py --datasets city-small strecha-hard --out outputs/bench \\
+        --docs docs/ablation.md --figures docs/figures
+
+Reuses bench/fuseloc_benchmark.py's datasets, map, features, global descriptors (VLAD-64 over
+SIFT), pose setup and scoring; every stage reuses what is on disk under `OUT/<dataset>/` (the
+benchmark's folders), so only new codebooks and localizations cost time.
+
+- Lambda ablation: lambda in 0.1 ... 1.0, light and heavy, with the paper's formula
+  (`FusionConfig(lambda_=l)`) and with the truncated global rescaled to unit norm
+  (`global_scale="unit"`), truncation `random-0`. lambda = 1 is the local-only codebook (the
+  same for both scalings and variants: one run).
+- Truncation ablation: `random-0`, `first`, `center`, `last`, `gaussian-0`, `pca`, light and
+  heavy, at unit scaling lambda = 0.7 (the benchmark's best city setting) and, with
+  `--truncation-paper`, at the paper's scaling lambda = 0.5 (the paper's setting).
+
+Index: city-small searches with `IndexConfig(kind="ivf-flat", nprobe=32)`, which localizes
+exactly the queries flat search does on this codebook (bench/index_localization.py,
+pipeline/index.py's docstring), at a fraction of the search time; its run folders carry
+`-ivf32` (`light-ivf32-fuse-...`) so they never mix with the benchmark's flat runs. Where the
+benchmark's flat run of a setting exists, it is reused instead (same recall). Strecha uses flat
+search (`fuseloc_benchmark.INDEX`), sharing the benchmark's folders.
+
+Recall is at (0.25 m, 2 deg) unless said otherwise; references: local-only (lambda = 1) and
+hloc (top-10 retrieval + mutual NN, the benchmark's `hloc-top10-mnn` run).
+
+Measured tables: see docs/ablation.md (written by `--docs`, with date and load average).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fuseloc_benchmark import FEATURE, INDEX, POSE, ROOT, _score, dataset_manifest  # noqa: E402
+
+from fuseloc.jobs.localize_set import (  # noqa: E402
+    FEATURES_DIR, build_codebook_stage, extract_global, extract_local, localize_queries, map_model,
+    pipeline_preset, records_path,
+)
+from fuseloc.pipeline.evaluation import Evaluation, threshold_label  # noqa: E402
+from fuseloc.pipeline.fusion import FusionConfig, TruncationConfig  # noqa: E402
+from fuseloc.pipeline.index import IndexConfig  # noqa: E402
+from fuseloc.pipeline.localize import LocalizerConfig  # noqa: E402
+
+logger = logging.getLogger("ablation")
+
+LAMBDAS = tuple(round(0.1 * i, 1) for i in range(1, 11))
+TRUNCATIONS = ("random-0", "first", "center", "last", "gaussian-0", "pca")
+SCALES = ("paper", "unit")
+VARIANTS = ("light", "heavy")
+#: (index, run-folder suffix) per dataset; IVF-32 = flat's localization recall on the city
+INDEXES: dict[str, tuple[IndexConfig, str]] = {
+    "city-small": (IndexConfig(kind="ivf-flat", nprobe=32), "-ivf32"),
+    "strecha": (INDEX, ""),
+    "strecha-hard": (INDEX, ""),
+}
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """The benchmark's cached inputs of one dataset."""
+
+    name: str
+    out: Path
+    manifest: Path
+    model: Path
+    features: Path
+    db_globals: Path
+
+
+def prepare(name: str, out_root: Path) -> Dataset:
+    """Manifest, map, database features and globals of `name` under `out_root/name` (the
+    benchmark's stages; all reused from disk when the benchmark ran)."""
+    out = out_root / name
+    out.mkdir(parents=True, exist_ok=True)
+    if name == "strecha-hard":  # as the benchmark: strecha-hard shares strecha's feature store
+        link = out / FEATURES_DIR
+        if not link.exists():
+            (out_root / "strecha" / FEATURES_DIR).mkdir(parents=True, exist_ok=True)
+            link.symlink_to((out_root / "strecha" / FEATURES_DIR).resolve(), target_is_directory=True)
+    manifest = dataset_manifest(name, out)
+    base = pipeline_preset("vanilla").with_feature(**FEATURE)
+    features = out / FEATURES_DIR
+    model = map_model(manifest, base, out)
+    extract_local(manifest, base.feature, features, "db")
+    db_globals = extract_global(manifest, base.global_descriptor, out, "db", features)
+    return Dataset(name, out, manifest, model, features, db_globals)
+
+
+def fusion_for(lambda_: float, scale: str, truncation: str = "random-0") -> FusionConfig:
+    """lambda = 1 is local-only whatever the scaling: one codebook (`fuse-l1-random-0`)."""
+    if lambda_ == 1.0:
+        return FusionConfig(lambda_=1.0)
+    return FusionConfig(lambda_=lambda_, truncation=TruncationConfig(truncation),
+                        global_scale="unit" if scale == "unit" else "none")
+
+
+def localize_setting(ds: Dataset, fusion: FusionConfig, variant: str) -> Evaluation:
+    """Codebook of `fusion` (built or reused) + localization with `variant` (run or reused);
+    the benchmark's flat run is reused where it exists, else the dataset's index is used."""
+    index, suffix = INDEXES[ds.name]
+    variant = "light" if fusion.lambda_ == 1.0 else variant  # heavy = light without a global part
+    flat = ds.out / f"{variant}-{fusion.tag}" / f"results-{variant}.txt"
+    run_dir = ds.out / f"{variant}{suffix}-{fusion.tag}"
+    results = run_dir / f"results-{variant}.txt"
+    if records_path(flat).is_file():
+        results = flat
+    elif not records_path(results).is_file():
+        base = pipeline_preset("vanilla").with_feature(**FEATURE)
+        t = time.perf_counter()
+        codebook = build_codebook_stage(ds.model, base.feature, ds.features, ds.db_globals, fusion, ds.out)
+        t_cb = time.perf_counter() - t
+        config = LocalizerConfig(variant=variant, pose=POSE, index=index)
+        localize_queries(ds.manifest, codebook, config, run_dir, feature_dir=ds.features, global_dir=ds.out,
+                         label=variant)
+        logger.info("%s %s %s: codebook %.0f s, localization %.0f s", ds.name, variant, fusion.tag, t_cb,
+                    time.perf_counter() - t - t_cb)
+    e, _ = _score(ds.manifest, results)
+    logger.info("%s %s %s: recall %s", ds.name, variant, fusion.tag, [f"{x:.1f}" for x in e.recall_percent])
+    return e
+
+
+def hloc_evaluation(ds: Dataset) -> Evaluation:
+    results = ds.out / "hloc-top10-mnn" / "results-hloc-top10-mnn.txt"
+    if not records_path(results).is_file():
+        raise SystemExit(f"{results} missing: run bench/fuseloc_benchmark.py --datasets {ds.name} first")
+    return _score(ds.manifest, results)[0]
+
+
+def lambda_ablation(ds: Dataset, lambdas=LAMBDAS, scales=SCALES, variants=VARIANTS) -> dict[str, dict]:
+    """{"light paper": {lambda: [recall % x 3 thresholds]}, ...} plus the references
+    "local-only" and "hloc" ({None: [...]})."""
+    table: dict[str, dict] = {}
+    for scale in scales:
+        for variant in variants:
+            table[f"{variant} {scale}"] = {l: list(localize_setting(ds, fusion_for(l, scale), variant).recall_percent)
+                                           for l in lambdas}
+    table["local-only"] = {None: list(localize_setting(ds, FusionConfig(lambda_=1.0), "light").recall_percent)}
+    table["hloc"] = {None: list(hloc_evaluation(ds).recall_percent)}
+    return table
+
+
+def truncation_ablation(ds: Dataset, lambda_: float, scale: str, truncations=TRUNCATIONS,
+                        variants=VARIANTS) -> dict[str, dict]:
+    """{"light": {truncation: [recall % x 3]}, "heavy": {...}} at one lambda and scaling."""
+    return {variant: {t: list(localize_setting(ds, fusion_for(lambda_, scale, t), variant).recall_percent)
+                      for t in truncations} for variant in variants}
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def _figure(num_panels: int):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.2 * num_panels, 4.0), dpi=110, layout="constrained")
+    return fig, [fig.add_subplot(1, num_panels, i + 1) for i in range(num_panels)]
+
+
+def plot_lambda(results: dict[str, dict], path: Path, k: int = 0) -> Path:
+    """Figure 5: recall at threshold k vs lambda, one panel per dataset; local-only and hloc
+    as horizontal references."""
+    from fuseloc.pipeline.viz import _save
+
+    fig, axes = _figure(len(results))
+    styles = {"light paper": ("C0", "--"), "heavy paper": ("C1", "--"), "light unit": ("C0", "-"),
+              "heavy unit": ("C1", "-")}
+    for ax, (name, table) in zip(axes, results.items()):
+        for label, (color, ls) in styles.items():
+            if label in table["lambda"]:
+                curve = table["lambda"][label]
+                ls_ = sorted(curve)
+                ax.plot(ls_, [curve[l][k] for l in ls_], ls, color=color, marker="o", ms=4, label=label)
+        ax.axhline(table["lambda"]["local-only"][None][k], color="0.4", ls=":", label="local-only (lambda=1)")
+        ax.axhline(table["lambda"]["hloc"][None][k], color="C3", ls="-.", label="hloc top-10 MNN")
+        ax.set_title(f"{name} ({table['num_queries']} queries)")
+        ax.set_xlabel("lambda (weight of the local descriptor)")
+        ax.set_ylabel(f"recall at {table['thresholds'][k]} (%)")
+        ax.set_xticks(LAMBDAS)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="best")
+    return _save(fig, path)
+
+
+def plot_truncation(results: dict[str, dict], path: Path, k: int = 0) -> Path:
+    """Figure 6: grouped bars of recall at threshold k per truncation, light and heavy, for
+    each scaling run; one panel per dataset."""
+    from fuseloc.pipeline.viz import _save
+
+    fig, axes = _figure(len(results))
+    for ax, (name, table) in zip(axes, results.items()):
+        groups = [(setting, variant) for setting in table["truncation"] for variant in VARIANTS
+                  if variant in table["truncation"][setting]]
+        truncs = list(next(iter(table["truncation"].values()))["light"])
+        width = 0.8 / len(groups)
+        x = np.arange(len(truncs))
+        for i, (setting, variant) in enumerate(groups):
+            values = [table["truncation"][setting][variant][t][k] for t in truncs]
+            ax.bar(x + (i - (len(groups) - 1) / 2) * width, values, width, label=f"{variant} {setting}",
+                   color=f"C{VARIANTS.index(variant)}", alpha=1.0 if "unit" in setting else 0.5,
+                   hatch="" if "unit" in setting else "//")
+        ax.axhline(table["lambda"]["local-only"][None][k], color="0.4", ls=":", label="local-only")
+        ax.axhline(table["lambda"]["hloc"][None][k], color="C3", ls="-.", label="hloc")
+        ax.set_xticks(x, truncs)
+        ax.set_title(f"{name} ({table['num_queries']} queries)")
+        ax.set_ylabel(f"recall at {table['thresholds'][k]} (%)")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=8, loc="lower right")
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _cell(values, k: int = 0) -> str:
+    return f"{values[k]:.1f}"
+
+
+def format_lambda_table(table: dict) -> str:
+    curves = [c for c in table["lambda"] if c not in ("local-only", "hloc")]
+    lambdas = sorted({l for c in curves for l in table["lambda"][c]})
+    lines = ["| lambda | " + " | ".join(curves) + " |", "|" + "---|" * (len(curves) + 1)]
+    for l in lambdas:
+        lines.append(f"| {l:g} | " + " | ".join(_cell(table["lambda"][c][l]) if l in table["lambda"][c] else "-"
+                                                 for c in curves) + " |")
+    lines.append("")
+    lines.append(f"References: local-only (lambda = 1) {_cell(table['lambda']['local-only'][None])}, "
+                 f"hloc (top-10, MNN) {_cell(table['lambda']['hloc'][None])}.")
+    return "\n".join(lines)
+
+
+def format_truncation_table(table: dict) -> str:
+    cols = [(s, v) for s in table["truncation"] for v in table["truncation"][s]]
+    truncs = list(next(iter(table["truncation"].values()))["light"])
+    lines = ["| truncation | " + " | ".join(f"{v} {s}" for s, v in cols) + " |", "|" + "---|" * (len(cols) + 1)]
+    for t in truncs:
+        lines.append(f"| {t} | " + " | ".join(_cell(table["truncation"][s][v][t]) for s, v in cols) + " |")
+    return "\n".join(lines)
+
+
+def run(datasets, out_root: Path, lambdas=LAMBDAS, truncations=TRUNCATIONS, truncation_paper: bool = False,
+        paper_scaling_on=None, variants=VARIANTS) -> dict[str, dict]:
+    """Both ablations on every dataset; `paper_scaling_on`: datasets that also get the paper's
+    scaling in the lambda sweep (None: all)."""
+    results = {}
+    for name in datasets:
+        t = time.perf_counter()
+        ds = prepare(name, out_root)
+        scales = SCALES if paper_scaling_on is None or name in paper_scaling_on else ("unit",)
+        table: dict = {"lambda": lambda_ablation(ds, lambdas, scales, variants), "truncation": {}}
+        if truncations:
+            table["truncation"]["unit l0.7"] = truncation_ablation(ds, 0.7, "unit", truncations, variants)
+            if truncation_paper:
+                table["truncation"]["paper l0.5"] = truncation_ablation(ds, 0.5, "paper", truncations, variants)
+        e = hloc_evaluation(ds)
+        table["num_queries"] = e.num_queries
+        table["thresholds"] = [threshold_label(tt, rr) for tt, rr in e.thresholds]
+        table["seconds"] = time.perf_counter() - t
+        results[name] = table
+        logger.info("%s: %.0f s", name, table["seconds"])
+    return results
+
+
+def write_doc(results: dict, path: Path, figures: dict[str, Path], command: str, seconds: float) -> Path:
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    old = path.read_text(encoding="utf-8") if path.is_file() else ""
+    notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
+    text = [f"# Ablations: lambda and truncation", "",
+            f"Produced by `.venv/bin/python {command}` on {when} ({seconds / 60:.1f} min wall, cached stages "
+            f"reused; load average at the end {load}; shared 2-core CPU machine).", "",
+            DOC_SETUP, ""]
+    for name, table in results.items():
+        text += [f"## {name} ({table['num_queries']} queries)", "",
+                 f"Recall (%) at {table['thresholds'][0]} vs lambda, truncation random-0:", "",
+                 format_lambda_table(table), ""]
+        if table["truncation"]:
+            text += [f"Recall (%) at {table['thresholds'][0]} per truncation:", "", format_truncation_table(table), ""]
+    for label, fig in figures.items():
+        text += [f"![{label}]({os.path.relpath(fig, path.parent)})", ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(text) + "\n" + notes, encoding="utf-8")
+    return path
+
+
+NOTES_MARKER = "<!-- findings: hand-written, kept when the tables are regenerated -->"
+DOC_SETUP = """Setup as in docs/benchmark.md (SIFT 1024 keypoints, VLAD-64 global truncated 8192 -> 128,
+PoseLib RANSAC-PnP 8 px, at most 10k iterations). `paper`: the paper's formula
+`lambda * local + (1 - lambda) * trunc(global)`; `unit`: the truncated global rescaled to unit
+norm first. lambda = 1 is local-only (one run for all curves). city-small searches with IVF
+(nprobe 32; measured to localize exactly the queries flat search does there), or reuses the
+benchmark's flat run where one exists; Strecha searches flat."""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", default=["city-small", "strecha-hard"], choices=tuple(INDEXES))
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
+    ap.add_argument("--lambdas", nargs="+", type=float, default=list(LAMBDAS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--truncations", nargs="*", default=list(TRUNCATIONS))
+    ap.add_argument("--truncation-paper", action="store_true",
+                    help="also run the truncations at the paper's scaling, lambda 0.5")
+    ap.add_argument("--paper-scaling-on", nargs="*", default=None,
+                    help="datasets whose lambda sweep includes the paper's scaling (default: all)")
+    ap.add_argument("--docs", type=Path, default=None, help="write the tables into this markdown file")
+    ap.add_argument("--figures", type=Path, default=None, help="write ablation-lambda.png / -truncation.png here")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    t = time.perf_counter()
+    results = run(args.datasets, args.out, tuple(round(l, 3) for l in args.lambdas), tuple(args.truncations),
+                  args.truncation_paper, args.paper_scaling_on, tuple(args.variants))
+    seconds = time.perf_counter() - t
+    (args.out / "ablation.json").write_text(json.dumps(
+        {n: {**tb, "lambda": {c: {str(l): v for l, v in cv.items()} for c, cv in tb["lambda"].items()}}
+         for n, tb in results.items()}, indent=1))
+    for name, table in results.items():
+        print(f"## {name}\n\n{format_lambda_table(table)}\n")
+        if table["truncation"]:
+            print(format_truncation_table(table) + "\n")
+    figures = {}
+    if args.figures is not None:
+        figures["lambda ablation"] = plot_lambda(results, args.figures / "ablation-lambda.png")
+        if all(tb["truncation"] for tb in results.values()):
+            figures["truncation ablation"] = plot_truncation(results, args.figures / "ablation-truncation.png")
+    if args.docs is not None:
+        command = "bench/ablation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        print(f"wrote {write_doc(results, args.docs, figures, command, seconds)}")
+    logger.info("total %.0f s", seconds)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""Harder real queries on the merged Strecha map: small keypoint budgets and night-like photos.
+
+    .venv/bin/python bench/strecha_hard_queries.py
+
+Issue 4, item 6(c). The map is `bench/fuseloc_benchmark.py`'s `strecha` dataset as cached in
+outputs/bench/strecha (the three scenes in one world frame, database side unchanged: SIFT 1024
+keypoints @ 1024 px, triangulated map of 5,568 points, VLAD-64 globals, the codebooks). Placement:
+Herz-Jesus-P25 is moved +1000 m on x; fountain-P11 and entry-P10 keep the common world frame
+their ground truth shares (the data's README), where their camera centres lie ~24 m apart
+(centroids (-14.0, -4.7, 0.1) m and (9.5, -6.9, 0.4) m): not far apart, but a pose at the other
+site is still ~20 m off, and their cross-scene matches are correct geometry, not aliasing; so
+the cached map is reused as it is.
+
+Queries: the dataset's 15 (i % 3 == 1: 4 fountain-P11, 3 entry-P10, 8 Herz-Jesus-P25) under two
+conditions x three budgets. `day`: the photo unchanged. `night`: `night_like(image, name)`, a
+deterministic photometric transform applied at the extraction resolution (the photo is first
+shrunk to 1024 px exactly as the extractor would, so the noise is what the detector sees):
+linearise (sRGB ~ gamma 2.2), exposure x0.25, warm sodium-light tint (RGB gains 1.2, 1.0, 0.7),
+Gaussian blur sigma 0.7 px, re-encode with gamma 1.8 (darker mid-tones), Gaussian read noise
+sigma 4/255 seeded per image name, 8-bit quantisation (the city renderer's
+`pipeline.scene.render.apply_condition` does the photographing). Budgets 256, 512, 1024:
+SIFT `FeatureConfig(name="sift", max_keypoints=budget, resize_max=1024)` (COLMAP keeps the
+coarsest-scale features); the query's VLAD is computed from those same keypoints with the map's
+fitted vocabulary (`get_global_extractor(codebook.global_config(), codebook.global_state)`).
+Query features are cached in outputs/bench/strecha/hard-queries/<condition>-<tag>/ (FeatureStore).
+
+Methods: local-only (vanilla codebook, lambda = 1), light and heavy for the paper l0.5 and the
+unit l0.7 codebooks, each also with the covisibility vote (top 10 images), and hloc (top-10
+retrieval by the same VLAD, mutual-NN + ratio 0.8 2D-2D matching, lifted through the map). One
+pose setup (fuseloc_benchmark.POSE: PoseLib RANSAC-PnP, 8 px, <= 10k iterations), exact search.
+Scored with `pipeline.evaluation.pose_error` against the dataset's ground truth. Cells: recall
+(%) at (0.25 m, 2 deg) and the median camera-centre error of the localized queries; the
+per-scene table gives the counts within (0.25 m, 2 deg) per scene (fountain/entry/Herz-Jesus of
+4/3/8); the last table counts localized poses more than 1 m off (wrong place).
+
+Measured 2026-12-14 (see the end of this docstring; filled in after the run).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+import zlib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fuseloc_benchmark import COVIS, INDEX, POSE, ROOT, STRECHA_SCENES  # noqa: E402
+from index_localization import CODEBOOK, load_average, set_threads  # noqa: E402
+
+logger = logging.getLogger("strecha_hard_queries")
+
+OUT = ROOT / "outputs" / "bench" / "strecha"
+CACHE = OUT / "hard-queries"
+BUDGETS = (256, 512, 1024)
+CONDITIONS = ("day", "night")
+RESIZE_MAX = 1024
+THRESHOLD = (0.25, 2.0)
+WRONG_PLACE_M = 1.0
+#: (label, codebook fusion tag, variant, covisibility vote)
+FUSELOC_METHODS = [
+    ("local-only", "fuse-l1-random-0", "light", False),
+    ("local-only +covis", "fuse-l1-random-0", "light", True),
+    *[(f"{v} {lab}{' +covis' if c else ''}", tag, v, c)
+      for lab, tag in (("paper l0.5", "fuse-l0.5-random-0"), ("unit l0.7", "fuse-l0.7-random-0-gunit"))
+      for c in (False, True) for v in ("light", "heavy")],
+]
+HLOC = "hloc (top-10, MNN)"
+
+
+def night_like(image: np.ndarray, name: str, seed: int = 0) -> np.ndarray:
+    """`[H x W x 3]` uint8 RGB photo -> the same view as a night-like photo, `[H x W x 3]` uint8.
+
+    Deterministic: the read noise is seeded by `seed` and the image name (crc32)."""
+    from fuseloc.pipeline.scene.render import Condition, apply_condition
+
+    linear = (image.astype(np.float32) / 255.0) ** 2.2
+    cond = Condition("night-like", exposure=0.25, white_balance=(1.2, 1.0, 0.7), gamma=1.8, blur=0.7, noise=4.0)
+    rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
+    return apply_condition(linear, linear, cond, rng)
+
+
+def query_features(condition: str, budget: int, queries, images_root: Path, global_extractor):
+    """{name: (LocalFeatures, global `[G]`)} of every query under `condition` with `budget`
+    keypoints; local features cached in a FeatureStore, the VLAD recomputed (cheap)."""
+    from fuseloc.pipeline.features.base import FeatureConfig
+    from fuseloc.pipeline.features.registry import get_extractor
+    from fuseloc.pipeline.features.resize import resize_max_side, to_original_pixels
+    from fuseloc.pipeline.images import read_image
+    from fuseloc.storage.feature_store import FeatureStore
+
+    config = FeatureConfig(name="sift", max_keypoints=budget, resize_max=RESIZE_MAX)
+    store = FeatureStore(CACHE / f"{condition}-{config.tag}")
+    extractor = None
+    out = {}
+    for q in tqdm(queries, desc=f"{condition} k{budget}", leave=False):
+        if q.name not in store:
+            extractor = extractor or get_extractor(config)
+            full = read_image(images_root / q.name)
+            # shrink as the extractor would, degrade at that resolution, map keypoints back
+            small, scale_xy = resize_max_side(full, RESIZE_MAX)
+            if condition == "night":
+                small = night_like(small, q.name)
+            f = extractor.extract(small)
+            store.put(q.name, replace(f, keypoints=to_original_pixels(f.keypoints, scale_xy),
+                                      image_size=(full.shape[1], full.shape[0])))
+        local = store.get(q.name)
+        out[q.name] = (local, global_extractor.extract(None, local))
+    return out
+
+
+def build_localizers(codebooks):
+    from fuseloc.jobs.localize_set import _localizer, pipeline_preset
+    from fuseloc.pipeline.covisibility import PointVisibility
+    from fuseloc.pipeline.localize import Localizer, LocalizerConfig
+
+    localizers = {}
+    visibility = {}
+    for label, tag, variant, covis in FUSELOC_METHODS:
+        cb = codebooks[tag]
+        if covis and tag not in visibility:
+            visibility[tag] = PointVisibility.from_model(cb.meta["local_features"]["model"], cb)
+        config = LocalizerConfig(variant=variant, pose=POSE, index=INDEX, covisibility=COVIS if covis else None)
+        localizers[label] = Localizer(cb, config=config, visibility=visibility.get(tag))
+    vanilla = codebooks["fuse-l1-random-0"]
+    base = pipeline_preset("vanilla")
+    meta = vanilla.meta["local_features"]
+    localizers[HLOC] = _localizer(vanilla, "hloc", None, replace(base.hloc, pose=POSE), base.matcher,
+                                  meta["model"], meta["store"])
+    return localizers
+
+
+def scene_of(name: str) -> str:
+    return name.split("/")[0]
+
+
+def run():
+    from fuseloc.pipeline.evaluation import pose_error
+    from fuseloc.pipeline.global_features.registry import get_global_extractor
+    from fuseloc.storage.codebook_file import load_codebook
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses
+    from fuseloc.storage.queries import read_query_list
+
+    manifest = OUT / "data" / "dataset.json"
+    if not manifest.is_file():
+        sys.exit(f"{manifest} missing: run bench/fuseloc_benchmark.py --datasets strecha first")
+    m = load_manifest(manifest).resolve()
+    queries, gt = read_query_list(m.queries), read_poses(m.ground_truth)
+    tags = sorted({t for _, t, _, _ in FUSELOC_METHODS})
+    codebooks = {t: load_codebook(OUT / CODEBOOK.format(tag=t)) for t in tags}
+    vanilla = codebooks["fuse-l1-random-0"]
+    global_extractor = get_global_extractor(vanilla.global_config(), state=vanilla.global_state)
+    localizers = build_localizers(codebooks)
+
+    # results[method][(condition, budget)][name] = (dt, dr) or None (not localized)
+    results = {label: {} for label in localizers}
+    for condition in CONDITIONS:
+        for budget in BUDGETS:
+            t = time.perf_counter()
+            feats = query_features(condition, budget, queries, Path(m.images), global_extractor)
+            t_feat = time.perf_counter() - t
+            t = time.perf_counter()
+            for label, loc in localizers.items():
+                cell = results[label][(condition, budget)] = {}
+                for q in queries:
+                    local, g = feats[q.name]
+                    r = loc.localize_features(local, g, q.camera, q.name)
+                    cell[q.name] = pose_error(r.cam_from_world, gt[q.name]) if r.localized else None
+            logger.info("%s k%d: features %.0f s, localization %.0f s (%s)", condition, budget, t_feat,
+                        time.perf_counter() - t, load_average())
+    return results, queries
+
+
+def _ok(e) -> bool:
+    return e is not None and e[0] <= THRESHOLD[0] and e[1] <= THRESHOLD[1]
+
+
+def _cm(m: float) -> str:
+    return f"{100 * m:.1f} cm" if m < 1 else f"{m:.1f} m"
+
+
+def format_tables(results, queries) -> str:
+    cols = [(c, b) for c in CONDITIONS for b in BUDGETS]
+    head = "| method | " + " | ".join(f"{c} {b}" for c, b in cols) + " |\n|---|" + "---|" * len(cols)
+    main, scenes, wrong = [head], [head], [head]
+    for label, by_col in results.items():
+        cells, scells, wcells = [], [], []
+        for col in cols:
+            errs = by_col[col]
+            recall = 100.0 * np.mean([_ok(e) for e in errs.values()])
+            loc = [e[0] for e in errs.values() if e is not None]
+            cells.append(f"{recall:.0f} · {_cm(float(np.median(loc))) if loc else '-'}")
+            scells.append("/".join(str(sum(_ok(errs[q.name]) for q in queries if scene_of(q.name) == s))
+                                   for s in STRECHA_SCENES))
+            wcells.append(f"{sum(e > WRONG_PLACE_M for e in loc)} of {len(loc)}")
+        main.append(f"| {label} | " + " | ".join(cells) + " |")
+        scenes.append(f"| {label} | " + " | ".join(scells) + " |")
+        wrong.append(f"| {label} | " + " | ".join(wcells) + " |")
+    n = {s: sum(scene_of(q.name) == s for q in queries) for s in STRECHA_SCENES}
+    return "\n".join([
+        f"Recall (%) at ({THRESHOLD[0]:g} m, {THRESHOLD[1]:g} deg) · median camera-centre error of the localized "
+        f"queries ({len(queries)} queries per column):", "", *main, "",
+        "Within the threshold per scene (" + "/".join(f"{s} of {n[s]}" for s in STRECHA_SCENES) + "):", "",
+        *scenes, "", f"Localized but more than {WRONG_PLACE_M:g} m off (of the localized):", "", *wrong, ""])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=1, help="FAISS / torch threads (shared machine)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    set_threads(args.threads)
+    t = time.perf_counter()
+    print(f"before: {load_average()}", flush=True)
+    results, queries = run()
+    print(f"after: {load_average()}; {time.perf_counter() - t:.0f} s in all\n")
+    print(format_tables(results, queries))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
