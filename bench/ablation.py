@@ -15,9 +15,11 @@ benchmark's folders), so only new codebooks and localizations cost time.
   heavy, at unit scaling lambda = 0.7 (the benchmark's best city setting) and, with
   `--truncation-paper`, at the paper's scaling lambda = 0.5 (the paper's setting).
 
-Index: city-small searches with `IndexConfig(kind="ivf-flat", nprobe=32)`, which localizes
-exactly the queries flat search does on this codebook (bench/index_localization.py,
-pipeline/index.py's docstring), at a fraction of the search time; its run folders carry
+Index: city-small searches with `IndexConfig(kind="ivf-flat", nprobe=32)`, measured to give
+flat search's localization recall on this codebook (bench/index_localization.py,
+pipeline/index.py's docstring); re-checked here on the 6 settings that have a flat run (paper
+l0.5, unit l0.5, unit l0.7; light and heavy): identical recall at (0.25 m, 2 deg) in 5, one query
+fewer (20.8 vs 21.9 %) for light unit l0.5 (RANSAC sees different matches). Its run folders carry
 `-ivf32` (`light-ivf32-fuse-...`) so they never mix with the benchmark's flat runs. Where the
 benchmark's flat run of a setting exists, it is reused instead (same recall). Strecha uses flat
 search (`fuseloc_benchmark.INDEX`), sharing the benchmark's folders.
@@ -25,7 +27,62 @@ search (`fuseloc_benchmark.INDEX`), sharing the benchmark's folders.
 Recall is at (0.25 m, 2 deg) unless said otherwise; references: local-only (lambda = 1) and
 hloc (top-10 retrieval + mutual NN, the benchmark's `hloc-top10-mnn` run).
 
-Measured tables: see docs/ablation.md (written by `--docs`, with date and load average).
+Measured 2026-12-14 15:03-15:15 UTC, 716 s wall for the whole sweep (city-small 615 s,
+strecha-hard 101 s; load average 2.4-2.9 on the shared 2-core machine); recall (%) at
+(0.25 m, 2 deg), one seed:
+
+city-small (96 queries), lambda, truncation random-0; local-only (lambda = 1) 30.2, hloc (top-10, MNN) 33.3.
+
+    | lambda | light paper | heavy paper | light unit | heavy unit |
+    |---|---|---|---|---|
+    | 0.1 | 17.7 | 30.2 | 0.0 | 0.0 |
+    | 0.2 | 28.1 | 36.5 | 0.0 | 1.0 |
+    | 0.3 | 30.2 | 34.4 | 3.1 | 15.6 |
+    | 0.4 | 30.2 | 33.3 | 11.5 | 25.0 |
+    | 0.5 | 30.2 | 31.2 | 21.9 | 31.2 |
+    | 0.6 | 30.2 | 30.2 | 24.0 | 33.3 |
+    | 0.7 | 30.2 | 30.2 | 29.2 | 37.5 |
+    | 0.8 | 30.2 | 30.2 | 30.2 | 33.3 |
+    | 0.9 | 30.2 | 30.2 | 30.2 | 30.2 |
+    | 1 | 30.2 | 30.2 | 30.2 | 30.2 |
+
+city-small, truncations (unit l0.7 and paper l0.5):
+
+    | truncation | light unit l0.7 | heavy unit l0.7 | light paper l0.5 | heavy paper l0.5 |
+    |---|---|---|---|---|
+    | random-0 | 29.2 | 37.5 | 30.2 | 31.2 |
+    | first | 28.1 | 31.2 | 30.2 | 32.3 |
+    | center | 21.9 | 32.3 | 31.2 | 30.2 |
+    | last | 26.0 | 35.4 | 30.2 | 31.2 |
+    | gaussian-0 | 28.1 | 35.4 | 16.7 | 31.2 |
+    | pca | 31.2 | 36.5 | 31.2 | 31.2 |
+
+strecha-hard (15 queries); local-only (lambda = 1) 93.3, hloc (top-10, MNN) 100.0.
+
+    | lambda | light paper | heavy paper | light unit | heavy unit |
+    |---|---|---|---|---|
+    | 0.1 | 86.7 | 86.7 | 0.0 | 0.0 |
+    | 0.2 | 93.3 | 100.0 | 0.0 | 20.0 |
+    | 0.3 | 93.3 | 93.3 | 26.7 | 60.0 |
+    | 0.4 | 93.3 | 93.3 | 73.3 | 80.0 |
+    | 0.5 | 93.3 | 93.3 | 93.3 | 93.3 |
+    | 0.6 | 93.3 | 93.3 | 93.3 | 100.0 |
+    | 0.7 | 93.3 | 93.3 | 93.3 | 100.0 |
+    | 0.8 | 93.3 | 93.3 | 93.3 | 93.3 |
+    | 0.9 | 93.3 | 93.3 | 93.3 | 93.3 |
+    | 1 | 93.3 | 93.3 | 93.3 | 93.3 |
+
+    | truncation | light unit l0.7 | heavy unit l0.7 | light paper l0.5 | heavy paper l0.5 |
+    |---|---|---|---|---|
+    | random-0 | 93.3 | 100.0 | 93.3 | 93.3 |
+    | first | 86.7 | 100.0 | 93.3 | 93.3 |
+    | center | 93.3 | 100.0 | 93.3 | 93.3 |
+    | last | 93.3 | 93.3 | 93.3 | 93.3 |
+    | gaussian-0 | 93.3 | 93.3 | 80.0 | 86.7 |
+    | pca | 93.3 | 100.0 | 93.3 | 86.7 |
+
+Tables, figures and findings: docs/ablation.md, docs/figures/ablation-{lambda,truncation}.png;
+the raw numbers: OUT/ablation.json.
 """
 from __future__ import annotations
 
@@ -168,6 +225,12 @@ def _figure(num_panels: int):
     return fig, [fig.add_subplot(1, num_panels, i + 1) for i in range(num_panels)]
 
 
+def _legend(fig, ax) -> None:
+    """One legend below the panels, where it hides no curve or bar."""
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 6), fontsize=8)
+
+
 def plot_lambda(results: dict[str, dict], path: Path, k: int = 0) -> Path:
     """Figure 5: recall at threshold k vs lambda, one panel per dataset; local-only and hloc
     as horizontal references."""
@@ -189,7 +252,7 @@ def plot_lambda(results: dict[str, dict], path: Path, k: int = 0) -> Path:
         ax.set_ylabel(f"recall at {table['thresholds'][k]} (%)")
         ax.set_xticks(LAMBDAS)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, loc="best")
+    _legend(fig, axes[0])
     return _save(fig, path)
 
 
@@ -216,7 +279,7 @@ def plot_truncation(results: dict[str, dict], path: Path, k: int = 0) -> Path:
         ax.set_title(f"{name} ({table['num_queries']} queries)")
         ax.set_ylabel(f"recall at {table['thresholds'][k]} (%)")
         ax.grid(alpha=0.3, axis="y")
-    axes[0].legend(fontsize=8, loc="lower right")
+    _legend(fig, axes[0])
     return _save(fig, path)
 
 
@@ -278,8 +341,8 @@ def write_doc(results: dict, path: Path, figures: dict[str, Path], command: str,
     old = path.read_text(encoding="utf-8") if path.is_file() else ""
     notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
     text = [f"# Ablations: lambda and truncation", "",
-            f"Produced by `.venv/bin/python {command}` on {when} ({seconds / 60:.1f} min wall, cached stages "
-            f"reused; load average at the end {load}; shared 2-core CPU machine).", "",
+            f"Produced by `.venv/bin/python {command}` on {when} (this invocation {seconds:.0f} s wall; "
+            f"stages on disk are reused; load average at the end {load}; shared 2-core CPU machine).", "",
             DOC_SETUP, ""]
     for name, table in results.items():
         text += [f"## {name} ({table['num_queries']} queries)", "",
@@ -299,8 +362,10 @@ DOC_SETUP = """Setup as in docs/benchmark.md (SIFT 1024 keypoints, VLAD-64 globa
 PoseLib RANSAC-PnP 8 px, at most 10k iterations). `paper`: the paper's formula
 `lambda * local + (1 - lambda) * trunc(global)`; `unit`: the truncated global rescaled to unit
 norm first. lambda = 1 is local-only (one run for all curves). city-small searches with IVF
-(nprobe 32; measured to localize exactly the queries flat search does there), or reuses the
-benchmark's flat run where one exists; Strecha searches flat."""
+(nprobe 32; against flat search on the 6 settings that have both: same recall in 5, one query
+fewer in light unit l0.5), or reuses the benchmark's flat run where one exists (paper l0.5,
+unit l0.5, unit l0.7 with random-0); Strecha searches flat. One seed; one city query is 1.04
+points, one Strecha query 6.7 points."""
 
 
 def main(argv=None) -> int:

@@ -57,7 +57,13 @@ logger = logging.getLogger("strecha_hard_queries")
 OUT = ROOT / "outputs" / "bench" / "strecha"
 CACHE = OUT / "hard-queries"
 BUDGETS = (256, 512, 1024)
-CONDITIONS = ("day", "night")
+#: night-like conditions: the brief's `night` and a harsher `dark` stress test (exposure x0.06,
+#: read noise 8/255, blur 1 px), to find where the methods break
+NIGHT = {
+    "night": dict(exposure=0.25, white_balance=(1.2, 1.0, 0.7), gamma=1.8, blur=0.7, noise=4.0),
+    "dark": dict(exposure=0.06, white_balance=(1.2, 1.0, 0.7), gamma=1.8, blur=1.0, noise=8.0),
+}
+CONDITIONS = ("day", *NIGHT)
 RESIZE_MAX = 1024
 THRESHOLD = (0.25, 2.0)
 WRONG_PLACE_M = 1.0
@@ -72,14 +78,13 @@ FUSELOC_METHODS = [
 HLOC = "hloc (top-10, MNN)"
 
 
-def night_like(image: np.ndarray, name: str, seed: int = 0) -> np.ndarray:
-    """`[H x W x 3]` uint8 RGB photo -> the same view as a night-like photo, `[H x W x 3]` uint8.
-
-    Deterministic: the read noise is seeded by `seed` and the image name (crc32)."""
+def night_like(image: np.ndarray, name: str, condition: str = "night", seed: int = 0) -> np.ndarray:
+    """`[H x W x 3]` uint8 RGB photo -> the same view as a night-like photo (`NIGHT[condition]`),
+    `[H x W x 3]` uint8. Deterministic: the read noise is seeded by `seed` and the image name (crc32)."""
     from fuseloc.pipeline.scene.render import Condition, apply_condition
 
     linear = (image.astype(np.float32) / 255.0) ** 2.2
-    cond = Condition("night-like", exposure=0.25, white_balance=(1.2, 1.0, 0.7), gamma=1.8, blur=0.7, noise=4.0)
+    cond = Condition(condition, **NIGHT[condition])
     rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
     return apply_condition(linear, linear, cond, rng)
 
@@ -103,8 +108,8 @@ def query_features(condition: str, budget: int, queries, images_root: Path, glob
             full = read_image(images_root / q.name)
             # shrink as the extractor would, degrade at that resolution, map keypoints back
             small, scale_xy = resize_max_side(full, RESIZE_MAX)
-            if condition == "night":
-                small = night_like(small, q.name)
+            if condition in NIGHT:
+                small = night_like(small, q.name, condition)
             f = extractor.extract(small)
             store.put(q.name, replace(f, keypoints=to_original_pixels(f.keypoints, scale_xy),
                                       image_size=(full.shape[1], full.shape[0])))
@@ -157,23 +162,30 @@ def run():
     global_extractor = get_global_extractor(vanilla.global_config(), state=vanilla.global_state)
     localizers = build_localizers(codebooks)
 
-    # results[method][(condition, budget)][name] = (dt, dr) or None (not localized)
+    # results[method][(condition, budget)][name] = ((dt, dr) or None if not localized, inliers, matches)
     results = {label: {} for label in localizers}
+    # stats[(condition, budget)] = (mean keypoints, queries whose VLAD top-1 is in their own scene)
+    stats = {}
+    db_scenes = np.array([scene_of(str(n)) for n in vanilla.db_image_names])
     for condition in CONDITIONS:
         for budget in BUDGETS:
             t = time.perf_counter()
             feats = query_features(condition, budget, queries, Path(m.images), global_extractor)
             t_feat = time.perf_counter() - t
+            top1 = {n: db_scenes[int(np.argmax(vanilla.db_global @ g))] for n, (_, g) in feats.items()}
+            stats[(condition, budget)] = (np.mean([len(f) for f, _ in feats.values()]),
+                                          sum(top1[n] == scene_of(n) for n in feats))
             t = time.perf_counter()
             for label, loc in localizers.items():
                 cell = results[label][(condition, budget)] = {}
                 for q in queries:
                     local, g = feats[q.name]
                     r = loc.localize_features(local, g, q.camera, q.name)
-                    cell[q.name] = pose_error(r.cam_from_world, gt[q.name]) if r.localized else None
+                    err = pose_error(r.cam_from_world, gt[q.name]) if r.localized else None
+                    cell[q.name] = (err, r.num_inliers or 0, r.num_matches or 0)
             logger.info("%s k%d: features %.0f s, localization %.0f s (%s)", condition, budget, t_feat,
                         time.perf_counter() - t, load_average())
-    return results, queries
+    return results, stats, queries
 
 
 def _ok(e) -> bool:
@@ -184,29 +196,37 @@ def _cm(m: float) -> str:
     return f"{100 * m:.1f} cm" if m < 1 else f"{m:.1f} m"
 
 
-def format_tables(results, queries) -> str:
+def format_tables(results, stats, queries) -> str:
+    """Five markdown tables (rows: methods; columns: (condition, budget)): recall and median
+    centre error, per-scene counts, mean PnP inliers (and their share of the 2D-3D matches),
+    poses localized far off."""
     cols = [(c, b) for c in CONDITIONS for b in BUDGETS]
     head = "| method | " + " | ".join(f"{c} {b}" for c, b in cols) + " |\n|---|" + "---|" * len(cols)
-    main, scenes, wrong = [head], [head], [head]
+    main, scenes, inliers, wrong = [head], [head], [head], [head]
     for label, by_col in results.items():
-        cells, scells, wcells = [], [], []
+        cells, scells, icells, wcells = [], [], [], []
         for col in cols:
-            errs = by_col[col]
+            runs = by_col[col]
+            errs = {n: e for n, (e, _, _) in runs.items()}
             recall = 100.0 * np.mean([_ok(e) for e in errs.values()])
             loc = [e[0] for e in errs.values() if e is not None]
             cells.append(f"{recall:.0f} · {_cm(float(np.median(loc))) if loc else '-'}")
             scells.append("/".join(str(sum(_ok(errs[q.name]) for q in queries if scene_of(q.name) == s))
                                    for s in STRECHA_SCENES))
+            inl, mat = (np.array([r[k] for r in runs.values()]) for k in (1, 2))
+            icells.append(f"{inl.mean():.0f} ({100 * inl.sum() / max(mat.sum(), 1):.0f}%)")
             wcells.append(f"{sum(e > WRONG_PLACE_M for e in loc)} of {len(loc)}")
-        main.append(f"| {label} | " + " | ".join(cells) + " |")
-        scenes.append(f"| {label} | " + " | ".join(scells) + " |")
-        wrong.append(f"| {label} | " + " | ".join(wcells) + " |")
+        for table, row in ((main, cells), (scenes, scells), (inliers, icells), (wrong, wcells)):
+            table.append(f"| {label} | " + " | ".join(row) + " |")
     n = {s: sum(scene_of(q.name) == s for q in queries) for s in STRECHA_SCENES}
-    return "\n".join([
+    query_stats = [head, "| SIFT keypoints (mean) | " + " | ".join(f"{stats[c][0]:.0f}" for c in cols) + " |",
+                   "| VLAD top-1 in the query's scene | " + " | ".join(f"{stats[c][1]}/{len(queries)}" for c in cols) + " |"]
+    return "\n".join(["Queries:", "", *query_stats, "",
         f"Recall (%) at ({THRESHOLD[0]:g} m, {THRESHOLD[1]:g} deg) · median camera-centre error of the localized "
         f"queries ({len(queries)} queries per column):", "", *main, "",
         "Within the threshold per scene (" + "/".join(f"{s} of {n[s]}" for s in STRECHA_SCENES) + "):", "",
-        *scenes, "", f"Localized but more than {WRONG_PLACE_M:g} m off (of the localized):", "", *wrong, ""])
+        *scenes, "", "Mean PnP inliers per query (share of all 2D-3D matches; hloc: of its lifted 2D-2D matches):",
+        "", *inliers, "", f"Localized but more than {WRONG_PLACE_M:g} m off (of the localized):", "", *wrong, ""])
 
 
 def main(argv=None) -> int:
@@ -217,9 +237,12 @@ def main(argv=None) -> int:
     set_threads(args.threads)
     t = time.perf_counter()
     print(f"before: {load_average()}", flush=True)
-    results, queries = run()
+    results, stats, queries = run()
     print(f"after: {load_average()}; {time.perf_counter() - t:.0f} s in all\n")
-    print(format_tables(results, queries))
+    tables = format_tables(results, stats, queries)
+    print(tables)
+    (CACHE / "tables.md").write_text(tables, encoding="utf-8")
+    print(f"wrote {CACHE / 'tables.md'}")
     return 0
 
 
