@@ -53,7 +53,9 @@ logger = logging.getLogger("fuseloc_benchmark")
 ROOT = Path(__file__).resolve().parents[1]
 STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 STRECHA_SCENES = ("fountain-P11", "entry-P10", "Herz-Jesus-P25")
-DATASETS = ("strecha", "strecha-hard", "city-small")
+DATASETS = ("strecha", "strecha-hard", "city-small", "city-small-s1")
+#: rendered city datasets -> scene seed (the scene is rendered into outputs/<name> on first use)
+CITY_SEEDS = {"city-small": 0, "city-small-s1": 1}
 
 # One pose setup for every method. 10k iterations at most: with ~10 % inliers PoseLib otherwise
 # runs up to 100k iterations (~1-2 s a query here), and the sweep has ~20 localizations.
@@ -137,12 +139,12 @@ def _city_subset(manifest: Path, folder: Path, conditions) -> Path:
 def dataset_manifest(name: str, out: Path) -> Path:
     if name in ("strecha", "strecha-hard"):
         return _strecha(out, hard=name == "strecha-hard")
-    if name == "city-small":
-        scene = ROOT / "outputs" / "city-small"
+    if name in CITY_SEEDS:
+        scene = ROOT / "outputs" / name
         if not (scene / "dataset.json").is_file():
             from fuseloc.pipeline.scene import make_scene
 
-            make_scene(scene, preset="small", seed=0)
+            make_scene(scene, preset="small", seed=CITY_SEEDS[name])
         return _city_subset(scene / "dataset.json", out / "data", CITY_CONDITIONS)
     raise SystemExit(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
 
