@@ -11,8 +11,8 @@ their ground truth shares (the data's README), where their camera centres lie ~2
 site is still ~20 m off, and their cross-scene matches are correct geometry, not aliasing; so
 the cached map is reused as it is.
 
-Queries: the dataset's 15 (i % 3 == 1: 4 fountain-P11, 3 entry-P10, 8 Herz-Jesus-P25) under two
-conditions x three budgets. `day`: the photo unchanged. `night`: `night_like(image, name)`, a
+Queries: the dataset's 15 (i % 3 == 1: 4 fountain-P11, 3 entry-P10, 8 Herz-Jesus-P25) under three
+conditions x three budgets. `day`: the photo unchanged. `dark`: a harsher stress test, `NIGHT["dark"]`. `night`: `night_like(image, name)`, a
 deterministic photometric transform applied at the extraction resolution (the photo is first
 shrunk to 1024 px exactly as the extractor would, so the noise is what the detector sees):
 linearise (sRGB ~ gamma 2.2), exposure x0.25, warm sodium-light tint (RGB gains 1.2, 1.0, 0.7),
@@ -33,7 +33,86 @@ Scored with `pipeline.evaluation.pose_error` against the dataset's ground truth.
 per-scene table gives the counts within (0.25 m, 2 deg) per scene (fountain/entry/Herz-Jesus of
 4/3/8); the last table counts localized poses more than 1 m off (wrong place).
 
-Measured 2026-12-14 (see the end of this docstring; filled in after the run).
+Measured 2026-12-14 15:13-15:18 UTC on the shared 2-core CPU machine, load average 1.6-2.8, cold
+caches: 316 s in all (135 SIFT extractions 16-29 s per 15, localization of 11 methods 6-22 s per
+column); with the query features cached a rerun takes ~120 s. Two runs gave identical tables.
+Besides the brief's `night`, a harsher `dark` column (NIGHT["dark"]) is included as a stress test.
+
+Queries (mean SIFT keypoints kept; queries whose VLAD top-1 database image is in their own scene):
+
+| method | day 256 | day 512 | day 1024 | night 256 | night 512 | night 1024 | dark 256 | dark 512 | dark 1024 |
+|---|---|---|---|---|---|---|---|---|---|
+| SIFT keypoints (mean) | 256 | 512 | 1024 | 256 | 512 | 1024 | 206 | 275 | 277 |
+| VLAD top-1 in the query's scene | 15/15 | 15/15 | 15/15 | 15/15 | 15/15 | 15/15 | 12/15 | 12/15 | 12/15 |
+
+Recall (%) at (0.25 m, 2 deg) · median camera-centre error of the localized queries (15 per column):
+
+| method | day 256 | day 512 | day 1024 | night 256 | night 512 | night 1024 | dark 256 | dark 512 | dark 1024 |
+|---|---|---|---|---|---|---|---|---|---|
+| local-only | 100 · 1.7 cm | 100 · 1.0 cm | 100 · 0.7 cm | 100 · 1.0 cm | 100 · 0.9 cm | 100 · 0.7 cm | 87 · 2.8 cm | 80 · 2.7 cm | 80 · 2.7 cm |
+| local-only +covis | 100 · 1.7 cm | 100 · 1.0 cm | 100 · 0.7 cm | 100 · 1.0 cm | 100 · 0.9 cm | 100 · 0.7 cm | 80 · 2.6 cm | 80 · 2.6 cm | 80 · 2.6 cm |
+| light paper l0.5 | 100 · 1.9 cm | 100 · 1.0 cm | 100 · 0.6 cm | 100 · 1.1 cm | 100 · 1.0 cm | 100 · 0.8 cm | 87 · 3.1 cm | 80 · 2.8 cm | 80 · 2.8 cm |
+| heavy paper l0.5 | 100 · 1.7 cm | 100 · 0.8 cm | 100 · 0.6 cm | 100 · 1.2 cm | 100 · 1.0 cm | 100 · 0.7 cm | 87 · 3.0 cm | 80 · 2.9 cm | 80 · 2.9 cm |
+| light paper l0.5 +covis | 100 · 1.9 cm | 100 · 1.0 cm | 100 · 0.6 cm | 100 · 1.3 cm | 100 · 1.0 cm | 100 · 0.8 cm | 80 · 2.2 cm | 80 · 2.2 cm | 80 · 2.2 cm |
+| heavy paper l0.5 +covis | 100 · 1.9 cm | 100 · 0.9 cm | 100 · 0.6 cm | 100 · 1.2 cm | 100 · 1.0 cm | 100 · 0.7 cm | 80 · 3.0 cm | 80 · 3.0 cm | 80 · 3.0 cm |
+| light unit l0.7 | 100 · 1.9 cm | 100 · 0.9 cm | 100 · 0.6 cm | 100 · 1.7 cm | 100 · 0.9 cm | 100 · 0.9 cm | 80 · 3.0 cm | 73 · 3.0 cm | 73 · 3.0 cm |
+| heavy unit l0.7 | 100 · 1.3 cm | 100 · 1.2 cm | 100 · 0.7 cm | 93 · 1.5 cm | 100 · 1.1 cm | 100 · 1.0 cm | 67 · 2.9 cm | 60 · 2.8 cm | 60 · 2.8 cm |
+| light unit l0.7 +covis | 93 · 1.9 cm | 100 · 0.9 cm | 100 · 0.6 cm | 93 · 1.7 cm | 100 · 0.9 cm | 100 · 0.9 cm | 80 · 3.1 cm | 87 · 3.1 cm | 87 · 3.1 cm |
+| heavy unit l0.7 +covis | 100 · 1.3 cm | 100 · 1.2 cm | 100 · 0.7 cm | 93 · 1.5 cm | 100 · 1.1 cm | 100 · 1.0 cm | 67 · 2.9 cm | 53 · 2.6 cm | 53 · 2.6 cm |
+| hloc (top-10, MNN) | 100 · 1.9 cm | 100 · 0.7 cm | 100 · 0.6 cm | 100 · 1.5 cm | 100 · 1.0 cm | 100 · 0.9 cm | 93 · 3.2 cm | 100 · 3.0 cm | 100 · 3.0 cm |
+
+Within (0.25 m, 2 deg) per scene (fountain-P11 of 4 / entry-P10 of 3 / Herz-Jesus-P25 of 8):
+
+| method | day 256 | day 512 | day 1024 | night 256 | night 512 | night 1024 | dark 256 | dark 512 | dark 1024 |
+|---|---|---|---|---|---|---|---|---|---|
+| local-only | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/6 | 3/3/6 | 3/3/6 |
+| local-only +covis | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 2/3/7 | 2/3/7 | 2/3/7 |
+| light paper l0.5 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/6 | 3/3/6 | 3/3/6 |
+| heavy paper l0.5 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/6 | 3/3/6 | 3/3/6 |
+| light paper l0.5 +covis | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 2/3/7 | 2/3/7 | 2/3/7 |
+| heavy paper l0.5 +covis | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 2/3/7 | 2/3/7 | 2/3/7 |
+| light unit l0.7 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 3/3/6 | 3/2/6 | 3/2/6 |
+| heavy unit l0.7 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/7 | 4/3/8 | 4/3/8 | 1/3/6 | 1/2/6 | 1/2/6 |
+| light unit l0.7 +covis | 3/3/8 | 4/3/8 | 4/3/8 | 3/3/8 | 4/3/8 | 4/3/8 | 3/2/7 | 3/3/7 | 3/3/7 |
+| heavy unit l0.7 +covis | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/7 | 4/3/8 | 4/3/8 | 1/3/6 | 1/1/6 | 1/1/6 |
+| hloc (top-10, MNN) | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 4/3/8 | 3/3/8 | 4/3/8 | 4/3/8 |
+
+Mean PnP inliers per query (share of all 2D-3D matches; hloc counts one query keypoint once per
+database image it is matched to, so it can exceed the budget):
+
+| method | day 256 | day 512 | day 1024 | night 256 | night 512 | night 1024 | dark 256 | dark 512 | dark 1024 |
+|---|---|---|---|---|---|---|---|---|---|
+| local-only | 109 (42%) | 229 (45%) | 428 (42%) | 107 (42%) | 195 (38%) | 233 (23%) | 26 (12%) | 25 (9%) | 25 (9%) |
+| local-only +covis | 109 (42%) | 229 (45%) | 428 (42%) | 107 (42%) | 195 (38%) | 232 (23%) | 24 (12%) | 25 (9%) | 25 (9%) |
+| light paper l0.5 | 108 (42%) | 228 (44%) | 427 (42%) | 106 (42%) | 194 (38%) | 232 (23%) | 26 (13%) | 25 (9%) | 25 (9%) |
+| heavy paper l0.5 | 108 (42%) | 229 (45%) | 428 (42%) | 107 (42%) | 195 (38%) | 233 (23%) | 26 (13%) | 25 (9%) | 25 (9%) |
+| light paper l0.5 +covis | 108 (42%) | 228 (44%) | 427 (42%) | 106 (41%) | 194 (38%) | 231 (23%) | 25 (12%) | 25 (9%) | 25 (9%) |
+| heavy paper l0.5 +covis | 108 (42%) | 229 (45%) | 428 (42%) | 106 (42%) | 194 (38%) | 233 (23%) | 25 (12%) | 25 (9%) | 25 (9%) |
+| light unit l0.7 | 103 (40%) | 218 (43%) | 410 (40%) | 100 (39%) | 182 (36%) | 214 (21%) | 22 (11%) | 21 (8%) | 21 (8%) |
+| heavy unit l0.7 | 100 (39%) | 211 (41%) | 392 (38%) | 95 (37%) | 171 (33%) | 194 (19%) | 17 (8%) | 16 (6%) | 16 (6%) |
+| light unit l0.7 +covis | 101 (39%) | 218 (43%) | 409 (40%) | 98 (38%) | 181 (35%) | 213 (21%) | 21 (10%) | 21 (8%) | 21 (7%) |
+| heavy unit l0.7 +covis | 100 (39%) | 211 (41%) | 391 (38%) | 95 (37%) | 171 (33%) | 194 (19%) | 17 (8%) | 15 (5%) | 15 (5%) |
+| hloc (top-10, MNN) | 353 (82%) | 772 (86%) | 1364 (88%) | 362 (82%) | 629 (84%) | 704 (81%) | 63 (68%) | 62 (66%) | 62 (66%) |
+
+No localized pose of any method is at the wrong site: the only pose more than 1 m off (of all
+1,485 localizations) is light unit l0.7 on one dark query at 512/1024.
+
+Findings. (1) The brief's night-like change and budgets down to 256 do not make local-only fail on
+the merged map: 100 % in all six day/night columns, median error 0.7 cm (day 1024) to 1.7 cm
+(day 256); night at 1024 keypoints halves its PnP inliers (428 -> 233, inlier share 42 % -> 23 %),
+still far above what RANSAC needs. (2) Light and heavy do not beat it anywhere: paper l0.5 is
+indistinguishable from local-only (inliers within 2 per query in every column: the truncated VLAD
+is 0.115-0.137 in norm against unit-length RootSIFT, so it rarely changes a nearest neighbour),
+and unit l0.7 loses 4-10 % of the inliers and one query in 4 of its 12 cells at 256 keypoints
+(light +covis day/night 256, heavy with and without the vote night 256). (3) Only the `dark` stress
+test (exposure x0.06, noise 8/255: SIFT keeps 206-277 keypoints whatever the budget) breaks
+direct matching: local-only 80-87 %, paper l0.5 light/heavy the same, light unit l0.7 73-80 %,
+heavy unit l0.7 53-67 % with and without the vote (VLAD puts the top-1 image of 3 of 15 dark
+queries in another scene: fountain-P11 0001/0004 -> Herz-Jesus, 0010 -> entry-P10 at 256, entry-P10
+0001 -> fountain-P11 instead of fountain 0010 at 512/1024; heavy fuses that image's global and
+drops to 1 of 4 fountain queries), while hloc keeps 93-100 % (62 inliers at 66 % vs 25 at 9 %).
+(4) The covisibility vote changes no day/night result and moves dark recall by one or two queries
+either way (local-only 87 -> 80 at 256, light unit l0.7 73 -> 87 at 512/1024).
 """
 from __future__ import annotations
 
