@@ -43,6 +43,10 @@ method, oracle included, so there the bottleneck is the local (SIFT) matching, n
 query is 1.04 points: the oracle clears the bar by about one query.
 The retrieval columns are the same for the three codebooks: retrieval uses the untruncated
 `db_global`, which they share.
+
+Seed 1 (`--dataset city-small-s1 --fusions fuse-l0.7-random-0-gunit fuse-l0.5-random-0`, 61 s,
+load 1.0): local-only 26.0, heavy unit l0.7 35.4 (oracle 36.5: +10.5), light unit l0.7 31.2,
+heavy paper l0.5 29.2 (oracle 30.2); VLAD's top-1 within 10 m / 45 deg for 43 % of queries.
 """
 from __future__ import annotations
 
