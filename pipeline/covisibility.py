@@ -95,8 +95,11 @@ class PointVisibility:
         return cls(offsets, images, len(db_image_names))
 
     @classmethod
-    def from_model(cls, model_path: str | Path, codebook) -> PointVisibility:
+    def from_model(cls, model_path: str | Path | None, codebook) -> PointVisibility:
         """The visibility of `codebook`'s points from the COLMAP model at `model_path`."""
+        if not model_path:
+            raise ConfigError("covisibility filter: the codebook records no map model "
+                              "(meta['local_features']['model']); pass the model explicitly")
         model_path = Path(model_path)
         if not model_path.is_dir():
             raise ConfigError(f"covisibility filter: map model {model_path} not found (the codebook "

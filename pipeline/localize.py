@@ -145,10 +145,7 @@ class Localizer:
         self.visibility = None
         if config.covisibility is not None:
             if visibility is None:
-                model = codebook.meta.get("local_features", {}).get("model")
-                if model is None:
-                    raise ConfigError("covisibility filter: the codebook records no map model; pass visibility=")
-                visibility = PointVisibility.from_model(model, codebook)
+                visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model"), codebook)
             if visibility.num_points != codebook.num_points or visibility.num_images != len(codebook.db_image_names):
                 raise ShapeError(f"visibility of {visibility.num_points} points / {visibility.num_images} images "
                                  f"does not belong to a codebook of {codebook.num_points} / "

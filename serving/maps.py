@@ -144,7 +144,7 @@ def load_map(config: ServeConfig, local_cache: dict | None = None) -> LoadedMap:
     covisibility, visibility = None, None
     if config.covisibility is not None:  # one incidence table for both variants
         covisibility = CovisibilityFilterConfig(top_images=config.covisibility)
-        visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model", ""), codebook)
+        visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model"), codebook)
     localizers = {v: Localizer(codebook, config=LocalizerConfig(variant=v, ratio=config.ratio, index=index_config,
                                                                 pose=POSE_PRESETS[config.pose],
                                                                 covisibility=covisibility),

@@ -45,6 +45,10 @@ def test_bad_tables_and_inputs_are_refused():
         visibility().filter(np.array([7]), 2)
     with pytest.raises(ConfigError, match="top_images"):
         CovisibilityFilterConfig(top_images=0)
+    with pytest.raises(ConfigError, match="records no map model"):
+        PointVisibility.from_model("", None)
+    with pytest.raises(ConfigError, match="not found"):
+        PointVisibility.from_model("/nonexistent/model", None)
 
 
 def test_from_reconstruction_follows_tracks_and_image_names():
