@@ -31,14 +31,19 @@ far more than the rest, so those ratios were wrong. On the quiet machine (load 1
 | `--index ivf --nprobe 8` | 65.9 | 66.2 | 34.2 | 48.2 | 41.8 | 1.22x, 1.68x |
 | `... --nprobe 8 --min-iterations 100` | 55.2 | 58.0 | 27.3 | 39.1 | 38.8 | 1.42x, 1.76x |
 | `... --nprobe 8 --hloc-features disk` | 60.5 | 58.3 | 29.7 | 42.3 | 57.4 | 1.93x, 2.23x |
+| `--index ivf --nprobe 4 --covisibility 5` | 45.1 | 45.9 | 18.8 | 25.9 | 33.4 | 1.78x, 2.70x |
+| `--index ivf --nprobe 4 --covisibility 3` (3 runs) | 44.5-51.8 | 45.5-51.5 | 16.0-18.3 | 23.8-27.9 | 33.8-42.2 | 2.11-2.31x, 2.86-3.10x |
 
-(median ms per query.) Within (0.25 m, 2 deg), nprobe 8: light 28, heavy 33, light-covis 29,
+(median ms per query; the third of the nprobe 4 / top 3 runs also had `--min-iterations 100`.)
+At nprobe 4 / top 3 light-covis localizes 28 of 96 within (0.25 m, 2 deg), as plain light does with
+exact search (29.2 %), heavy-covis 35 (36.5 %), hloc 32. Within (0.25 m, 2 deg), nprobe 8: light 28, heavy 33, light-covis 29,
 heavy-covis 35, hloc 32 of 96. Where the time goes (nprobe 8): search 12-15 ms for every FUSELOC
 variant (1,024 descriptors, IVF); PnP 43-51 ms without the vote (1-NN matches ~10% inliers, RANSAC
 to its cap), 15-17 ms with it (~180 matches kept, ~25% inliers, ~1,650 iterations); hloc's ten
-1k x 1k mutual-NN matchings 35 ms + PnP 3 ms. The issue's 3x (light at most ~13 ms) is out of reach
-on this CPU: the codebook search alone costs ~12 ms, and our hierarchical baseline is cheap
-(SIFT + mutual NN in memory, not SuperGlue as in the paper's 1.6x).
+1k x 1k mutual-NN matchings 35 ms + PnP 3 ms. The issue's 3x is reached on the mean (2.9-3.1x) but
+not on the median (2.1-2.3x) even at nprobe 4 / top 3: the codebook search alone costs ~7-8 ms
+there, and our hierarchical baseline is cheap (SIFT + mutual NN in memory, not SuperGlue as in
+the paper's 1.6x); hloc's mean is raised by a tail of slow RANSACs.
 """
 from __future__ import annotations
 
