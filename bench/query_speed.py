@@ -33,16 +33,19 @@ far more than the rest, so those ratios were wrong. On the quiet machine (load 1
 | `... --nprobe 8 --hloc-features disk` | 60.5 | 58.3 | 29.7 | 42.3 | 57.4 | 1.93x, 2.23x |
 | `--index ivf --nprobe 4 --covisibility 5` | 45.1 | 45.9 | 18.8 | 25.9 | 33.4 | 1.78x, 2.70x |
 | `--index ivf --nprobe 4 --covisibility 3` (3 runs) | 44.5-51.8 | 45.5-51.5 | 16.0-18.3 | 23.8-27.9 | 33.8-42.2 | 2.11-2.31x, 2.86-3.10x |
+| `--index ivf --nlist 256 --nprobe 2 --covisibility 3` | 53.6 | 48.5 | 15.7 | 23.8 | 37.6 | 2.40x, 3.48x |
+| `... --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 41.2-45.0 | 40.6-43.8 | 12.8-14.0 | 19.9-21.9 | 33.2-34.5 | 2.36-2.68x, 3.67-3.85x |
 
 (median ms per query; the third of the nprobe 4 / top 3 runs also had `--min-iterations 100`.)
-At nprobe 4 / top 3 light-covis localizes 28 of 96 within (0.25 m, 2 deg), as plain light does with
-exact search (29.2 %), heavy-covis 35 (36.5 %), hloc 32. Within (0.25 m, 2 deg), nprobe 8: light 28, heavy 33, light-covis 29,
+At nprobe 4 / top 3 and at nlist 256 / nprobe 2 / top 3, light-covis localizes 28 of 96 within
+(0.25 m, 2 deg), as plain light does with exact search (29.2 %), heavy-covis 35 (36.5 %), hloc 32. Within (0.25 m, 2 deg), nprobe 8: light 28, heavy 33, light-covis 29,
 heavy-covis 35, hloc 32 of 96. Where the time goes (nprobe 8): search 12-15 ms for every FUSELOC
 variant (1,024 descriptors, IVF); PnP 43-51 ms without the vote (1-NN matches ~10% inliers, RANSAC
 to its cap), 15-17 ms with it (~180 matches kept, ~25% inliers, ~1,650 iterations); hloc's ten
-1k x 1k mutual-NN matchings 35 ms + PnP 3 ms. The issue's 3x is reached on the mean (2.9-3.1x) but
-not on the median (2.1-2.3x) even at nprobe 4 / top 3: the codebook search alone costs ~7-8 ms
-there, and our hierarchical baseline is cheap (SIFT + mutual NN in memory, not SuperGlue as in
+1k x 1k mutual-NN matchings 35 ms + PnP 3 ms. The issue's 3x is reached on the mean (up to 3.7-3.9x) but
+not on the median (at best 2.4-2.7x, nlist 256 / nprobe 2 / top 3): the codebook search alone
+costs ~5 ms there (FAISS's per-descriptor overhead on 1,024 descriptors), PnP ~5 ms, fusion,
+checks and the vote ~3 ms, and our hierarchical baseline is cheap (SIFT + mutual NN in memory, not SuperGlue as in
 the paper's 1.6x); hloc's mean is raised by a tail of slow RANSACs.
 """
 from __future__ import annotations
@@ -77,7 +80,7 @@ class InMemoryStore:
 
 def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None,
                      covisibility: int = 10, nprobe: int | None = None, hloc_features: str = "memory",
-                     pose=POSE):
+                     pose=POSE, nlist: int | None = None):
     from dataclasses import replace
 
     from fuseloc.jobs.localize_set import _localizer
@@ -102,6 +105,8 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: fl
     index_config = INDEX_PRESETS[index_preset]
     if nprobe is not None:
         index_config = replace(index_config, nprobe=nprobe)
+    if nlist is not None:
+        index_config = replace(index_config, nlist=nlist)
     index = build_index(fused.descriptors, index_config)  # one index, shared by the FUSELOC variants
     visibility = PointVisibility.from_model(fused.meta["local_features"]["model"], fused)
     covis = CovisibilityFilterConfig(top_images=covisibility)
@@ -121,6 +126,7 @@ def main(argv=None) -> int:
     ap.add_argument("--index", default="auto", help="index preset (pipeline.index.INDEX_PRESETS) for light/heavy")
     ap.add_argument("--ratio", type=float, default=None, help="ratio test for light/heavy (default off, the paper's)")
     ap.add_argument("--nprobe", type=int, default=None, help="IVF cells visited (default: the index preset's)")
+    ap.add_argument("--nlist", type=int, default=None, help="IVF cells (default: the index's rule, 4 sqrt(points))")
     ap.add_argument("--covisibility", type=int, default=10, help="top images of the *-covis variants (default: 10)")
     ap.add_argument("--hloc-features", default="memory", choices=["memory", "disk"],
                     help="hloc's database features preloaded (default) or read from the feature store per query")
@@ -138,7 +144,7 @@ def main(argv=None) -> int:
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, args.max_queries).round().astype(int)]
     localizers, visibility_bytes = build_localizers(args.dataset, args.fusion, args.index, args.ratio,
                                                     args.covisibility, args.nprobe, args.hloc_features,
-                                                    pose)
+                                                    pose, args.nlist)
     index = localizers["light"].index
     print(f"{args.dataset}: {len(queries)} queries, light/heavy codebook {args.fusion} "
           f"({localizers['light'].codebook.num_points} points, {index}), *-covis: top {args.covisibility} "
