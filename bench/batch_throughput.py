@@ -132,7 +132,6 @@ def main(argv=None) -> int:
 
     from fuseloc.jobs.evaluate_job import BatchConfig
     from fuseloc.jobs.ray_runtime import init_ray
-    from fuseloc.pipeline.index import IndexConfig
     from fuseloc.pipeline.localize import LocalizerConfig
     from fuseloc.pipeline.pose import POSE_PRESETS
     from fuseloc.storage.records import read_records
@@ -151,15 +150,10 @@ def main(argv=None) -> int:
     out = ROOT / "outputs" / "batch-bench" / scene
     localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[args.pose])
     if args.serve_preset:  # exactly the service's query-side settings
-        from fuseloc.pipeline.covisibility import CovisibilityFilterConfig
-        from fuseloc.pipeline.index import INDEX_PRESETS
         from fuseloc.serving.config import serve_preset
 
         sc = serve_preset(args.serve_preset)
-        index = INDEX_PRESETS[sc.index] if sc.nprobe is None else replace(INDEX_PRESETS[sc.index], nprobe=sc.nprobe)
-        localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[sc.pose], index=index,
-                                    covisibility=None if sc.covisibility is None else
-                                    CovisibilityFilterConfig(top_images=sc.covisibility))
+        localizer = sc.localizer_config(args.variant)
         args.pose = f"{sc.pose} (serve preset {args.serve_preset}: {sc.index} nprobe {sc.nprobe}, covisibility {sc.covisibility})"
     # One FAISS thread, as in the actors and the service's replicas (OpenMP spinning on shared cores
     # would otherwise make the reference look slow).

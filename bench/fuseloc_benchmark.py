@@ -219,6 +219,7 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
 
     rows: list[Row] = []
     vanilla_codebook = None
+    visibility_bytes = 0  # the same for every fusion: the codebooks share the map's points
     fusions = [(l, f) for l, f in FUSIONS if not name.startswith("city") or l in CITY_FUSIONS]
     for label, fusion in fusions:
         codebook_file = build_codebook_stage(model, base.feature, features, db_globals, fusion, out)
@@ -236,8 +237,9 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
             e, qps = _score(manifest, results)
             method = (label if fusion.lambda_ == 1.0 else f"{variant} {label}") + (" +covis" if covis else "")
             memory = codebook_memory_bytes(codebook, variant == "heavy")
-            if covis is not None:  # the point-to-image incidence the vote reads
-                memory += PointVisibility.from_model(model, codebook).nbytes
+            if covis is not None:  # the point-to-image incidence the vote reads (one map: read once)
+                visibility_bytes = visibility_bytes or PointVisibility.from_model(model, codebook).nbytes
+                memory += visibility_bytes
             rows.append(Row(method, e, qps, memory, per_condition(e)))
             logger.info("%s %s: recall %s", name, method, [f"{x:.1f}" for x in e.recall_percent])
             (out / "partial.md").write_text(format_rows(rows) + "\n")  # interim numbers while the sweep runs

@@ -54,10 +54,10 @@ import argparse
 import logging
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from dataclasses import replace
 
 from fuseloc.pipeline.evaluation import pose_error
 
@@ -81,8 +81,6 @@ class InMemoryStore:
 def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None,
                      covisibility: int = 10, nprobe: int | None = None, hloc_features: str = "memory",
                      pose=POSE, nlist: int | None = None):
-    from dataclasses import replace
-
     from fuseloc.jobs.localize_set import _localizer
     from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
     from fuseloc.pipeline.index import build_index

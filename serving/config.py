@@ -17,7 +17,8 @@ from pathlib import Path
 
 from ..pipeline.errors import ConfigError, FormatError, UnknownNameError
 from ..pipeline.index import INDEX_PRESETS
-from ..pipeline.localize import VARIANTS
+from ..pipeline.covisibility import CovisibilityFilterConfig
+from ..pipeline.localize import VARIANTS, LocalizerConfig
 from ..pipeline.pose import POSE_PRESETS
 
 APP_IMPORT_PATH = "fuseloc.serving.app:build_app"
@@ -110,6 +111,16 @@ class ServeConfig:
             raise ConfigError(f"ServeConfig.port must be in 1..65535, got {self.port}")
         if not self.route_prefix.startswith("/"):
             raise ConfigError(f"ServeConfig.route_prefix must start with '/', got {self.route_prefix!r}")
+
+    def localizer_config(self, variant: str) -> LocalizerConfig:
+        """The query side this service runs for `variant` (the batch benchmark reuses it, so both
+        localize with the same settings). One FAISS thread: replicas are the unit of parallelism
+        (see replica_cpus)."""
+        index = replace(INDEX_PRESETS[self.index], num_threads=1,
+                        **({} if self.nprobe is None else {"nprobe": self.nprobe}))
+        covisibility = None if self.covisibility is None else CovisibilityFilterConfig(top_images=self.covisibility)
+        return LocalizerConfig(variant=variant, ratio=self.ratio, index=index, pose=POSE_PRESETS[self.pose],
+                               covisibility=covisibility)
 
     def replace(self, **changes) -> "ServeConfig":
         return replace(self, **changes)

@@ -13,17 +13,16 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..pipeline.codebook import Codebook
+from ..pipeline.covisibility import PointVisibility
 from ..pipeline.errors import FormatError, FuseLocError
 from ..pipeline.features.base import FeatureConfig
 from ..pipeline.global_features.base import GlobalConfig
-from ..pipeline.index import INDEX_PRESETS, build_index
-from ..pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
-from ..pipeline.localize import Localizer, LocalizerConfig
-from ..pipeline.pose import POSE_PRESETS
+from ..pipeline.index import build_index
+from ..pipeline.localize import Localizer
 from .config import ServeConfig
 
 logger = logging.getLogger(__name__)
@@ -133,23 +132,16 @@ def load_map(config: ServeConfig, local_cache: dict | None = None) -> LoadedMap:
     FeatureConfig to an already loaded local extractor (reused across hot swaps)."""
     version, codebook = open_codebook(config.map, config.version)
     t = time.perf_counter()
-    # One FAISS thread: replicas are the unit of parallelism (see ServeConfig.replica_cpus).
-    index_config = replace(INDEX_PRESETS[config.index], num_threads=1,
-                           **({} if config.nprobe is None else {"nprobe": config.nprobe}))
-    index = build_index(codebook.descriptors, index_config)
-    variants = ["light"] + (["heavy"] if len(codebook.db_global) else [])
+    configs = {v: config.localizer_config(v) for v in ["light"] + (["heavy"] if len(codebook.db_global) else [])}
+    index = build_index(codebook.descriptors, configs["light"].index)  # one index for both variants
     extractors, reason = None, "the service runs with extract=False: send precomputed features"
     if config.extract:
         extractors, reason = _extractors(codebook, local_cache)
-    covisibility, visibility = None, None
+    visibility = None
     if config.covisibility is not None:  # one incidence table for both variants
-        covisibility = CovisibilityFilterConfig(top_images=config.covisibility)
         visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model"), codebook)
-    localizers = {v: Localizer(codebook, config=LocalizerConfig(variant=v, ratio=config.ratio, index=index_config,
-                                                                pose=POSE_PRESETS[config.pose],
-                                                                covisibility=covisibility),
-                               index=index, visibility=visibility)
-                  for v in variants}
+    localizers = {v: Localizer(codebook, config=c, index=index, visibility=visibility) for v, c in configs.items()}
+    variants = list(localizers)
     logger.info("map %s version %s: %d points x %d, %s index, variants %s, extraction %s (%.1f s)",
                 map_name(config.map), version, codebook.num_points, codebook.dim, index.kind, variants,
                 "on" if extractors else "off", time.perf_counter() - t)
