@@ -95,12 +95,15 @@ def load_average() -> str:
 
 
 def set_threads(n: int) -> None:
-    """One thread count for FAISS and torch (the shared machine: fairness between methods)."""
+    """One thread count for FAISS, torch and numpy's BLAS (fairness between methods: hloc
+    matches with torch, FUSELOC's coarse quantizer and fusion run on numpy)."""
     import faiss
     import torch
+    from threadpoolctl import threadpool_limits
 
     faiss.omp_set_num_threads(n)
     torch.set_num_threads(n)
+    threadpool_limits(limits=n, user_api="blas")
 
 
 # ----------------------------------------------------------------------------- speed

@@ -41,6 +41,10 @@ class IndexConfig:
         or "auto": flat up to `auto_flat_max` points, `auto_approximate` above. The switch is at
         10^4 points: on the rendered city (25k points) IVF visiting 32 cells localizes exactly
         the queries flat search does, searching ~10x faster (bench/index_localization.py).
+        The approximate default stores float16 codes: codebooks are float16 already, so the
+        codes are the codebook exactly (neighbours equal ivf-flat's up to summation order),
+        in half the memory, and FAISS's fp16 scan is faster (light query search 4.3 -> 3.3 ms,
+        bench/query_speed.py).
     nlist: IVF cells; None = 4 * sqrt(P) (FAISS's rule of thumb), capped so every cell gets
         at least 39 training points. nprobe: cells visited per query.
     hnsw_m / ef_construction / ef_search: HNSW graph degree and beam widths.
@@ -53,7 +57,7 @@ class IndexConfig:
 
     kind: str = "auto"
     auto_flat_max: int = 10_000
-    auto_approximate: str = "ivf-flat"
+    auto_approximate: str = "ivf-fp16"
     nlist: int | None = None
     nprobe: int = 32
     hnsw_m: int = 32
@@ -140,6 +144,7 @@ class DescriptorIndex:
         self._index = index
         self._gpu_resources = gpu_resources
         self.kind, self.device, self.dim, self.size, self.config = kind, device, dim, size, config
+        self._coarse = CoarseQuantizer.of(index) if device == "cpu" and kind.startswith("ivf") else None
 
     def __len__(self) -> int:
         return self.size
@@ -153,7 +158,8 @@ class DescriptorIndex:
         faiss = _faiss()
         space = faiss.GpuParameterSpace() if self.device == "cuda" else faiss.ParameterSpace()
         if nprobe is not None and self.kind.startswith("ivf"):
-            space.set_index_parameter(self._index, "nprobe", int(nprobe))
+            nlist = faiss.extract_index_ivf(self._index).nlist if self.device == "cpu" else self._index.nlist
+            space.set_index_parameter(self._index, "nprobe", min(int(nprobe), nlist))
         if ef_search is not None and self.kind == "hnsw":
             space.set_index_parameter(self._index, "efSearch", int(ef_search))
 
@@ -169,9 +175,64 @@ class DescriptorIndex:
             return np.full((n, k), np.inf, np.float32), np.full((n, k), -1, np.int64)
         if self.config.num_threads is not None:
             _faiss().omp_set_num_threads(self.config.num_threads)
-        dist, ids = self._index.search(np.ascontiguousarray(queries, dtype=np.float32), k)
+        queries = np.ascontiguousarray(queries, dtype=np.float32)
+        if self._coarse is not None:
+            nprobe = self._index.nprobe
+            dist, ids = self._index.search_preassigned(queries, k, *self._coarse.assign(queries, nprobe))
+        else:
+            dist, ids = self._index.search(queries, k)
         dist = np.where(ids < 0, np.inf, dist).astype(np.float32, copy=False)
         return dist, ids.astype(np.int64, copy=False)
+
+
+class CoarseQuantizer:
+    """The IVF cells of a query batch by one BLAS product, for FAISS's `search_preassigned`.
+
+    FAISS's flat quantizer ranks the centroids of 1,024 query descriptors against 256 cells in
+    ~2.5 ms on one core of the development machine; the same product through numpy's sgemm plus
+    an argmin per probe takes ~0.7 ms, the largest part of a light query's search at small
+    nprobe (bench/query_speed.py). Cells and distances are those FAISS would pick (ties aside).
+
+    centroids_t: `[D x C]` float32; centroid_norms: `[C]` squared norms.
+    """
+
+    #: Most float32 entries of the query-to-centroid distance block held at once (64 MB).
+    MAX_BLOCK = 1 << 24
+
+    def __init__(self, centroids: np.ndarray):
+        centroids = np.asarray(centroids, np.float32)
+        self.centroids_t = np.ascontiguousarray(centroids.T)
+        self.centroid_norms = (centroids.astype(np.float64) ** 2).sum(1).astype(np.float32)
+
+    @classmethod
+    def of(cls, index) -> "CoarseQuantizer":
+        """The quantizer of a trained FAISS IVF index (its centroids copied out)."""
+        return cls(index.quantizer.reconstruct_n(0, index.nlist))
+
+    def assign(self, queries: np.ndarray, nprobe: int) -> tuple[np.ndarray, np.ndarray]:
+        """queries `[N x D]` float32 -> (cells `[N x nprobe]` int64, squared L2 distances to
+        them `[N x nprobe]` float32), nearest first."""
+        n, num_cells = len(queries), len(self.centroid_norms)
+        nprobe = min(nprobe, num_cells)
+        cells, dist = np.empty((n, nprobe), np.int64), np.empty((n, nprobe), np.float32)
+        step = max(1, self.MAX_BLOCK // num_cells)
+        for lo in range(0, n, step):
+            q = queries[lo:lo + step]
+            d = self.centroid_norms - 2 * (q @ self.centroids_t)  # [n x C], without |q|^2
+            rows = np.arange(len(q))
+            if nprobe <= 4:  # a few argmin passes beat a partition of every row
+                for j in range(nprobe):
+                    c = d.argmin(1)
+                    cells[lo + rows, j], dist[lo + rows, j] = c, d[rows, c]
+                    d[rows, c] = np.inf
+            else:
+                part = np.argpartition(d, nprobe - 1, axis=1)[:, :nprobe]
+                part_d = np.take_along_axis(d, part, 1)
+                order = np.argsort(part_d, axis=1)
+                cells[lo:lo + len(q)] = np.take_along_axis(part, order, 1)
+                dist[lo:lo + len(q)] = np.take_along_axis(part_d, order, 1)
+            dist[lo:lo + len(q)] += (q.astype(np.float32) ** 2).sum(1, keepdims=True)
+        return cells, np.maximum(dist, 0)
 
 
 def _build_cpu(faiss, kind: str, x: np.ndarray, config: IndexConfig):

@@ -11,6 +11,7 @@ garbage, so models are mapped explicitly and anything else is refused.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,12 @@ class PoseConfig:
     refine: final non-linear refinement of the RANSAC pose on its inliers (Cauchy loss, scale
     loss_scale or max_reproj_error / 2 when None, as PoseLib does). PoseLib's LO-RANSAC already
     refines each new best model, so turning this off changes poses by a hair, not a lot.
+    bound_by_min_inliers: lower max_iterations, per call, to `ransac_iteration_bound`: the
+        iterations that find a pose with just min_inliers inliers among the N matches with
+        probability success_prob. A pose with fewer inliers is refused anyway, and one with more
+        is found sooner, so the cap keeps PoseLib's own guarantee; what it removes is RANSAC
+        running to max_iterations on queries that cannot be localized (on the rendered city
+        these are the night queries: 7-15 ms each at 10^4 iterations).
     """
 
     max_reproj_error: float = 12.0
@@ -56,6 +63,7 @@ class PoseConfig:
     refine_max_iterations: int = 100
     loss_scale: float | None = None
     seed: int = 0
+    bound_by_min_inliers: bool = True
 
     def __post_init__(self):
         if not self.max_reproj_error > 0:
@@ -70,10 +78,15 @@ class PoseConfig:
         if self.min_inliers < MIN_CORRESPONDENCES:
             raise ConfigError(f"PoseConfig.min_inliers must be >= {MIN_CORRESPONDENCES}, got {self.min_inliers}")
 
-    def ransac_options(self) -> dict:
+    def ransac_options(self, num_matches: int | None = None) -> dict:
+        """PoseLib's RANSAC options; with `num_matches`, max_iterations bounded as documented."""
+        max_iterations = self.max_iterations
+        if self.bound_by_min_inliers and num_matches is not None:
+            bound = ransac_iteration_bound(num_matches, self.min_inliers, self.success_prob)
+            max_iterations = min(max_iterations, max(self.min_iterations, bound))
         return {
             "max_reproj_error": float(self.max_reproj_error),
-            "max_iterations": int(self.max_iterations),
+            "max_iterations": int(max_iterations),
             "min_iterations": int(self.min_iterations),
             "success_prob": float(self.success_prob),
             "seed": int(self.seed),
@@ -86,6 +99,18 @@ class PoseConfig:
             "loss_type": "CAUCHY",
             "loss_scale": float(scale),
         }
+
+
+def ransac_iteration_bound(num_matches: int, num_inliers: int, success_prob: float, sample_size: int = 3) -> int:
+    """RANSAC iterations that draw, with probability `success_prob`, at least one all-inlier
+    minimal sample (P3P: 3) when `num_inliers` of `num_matches` are inliers:
+    ceil(log(1 - p) / log(1 - w^s)), w = num_inliers / num_matches (PoseLib's stopping rule)."""
+    if num_matches <= 0 or num_inliers >= num_matches:
+        return 1
+    w = (num_inliers / num_matches) ** sample_size
+    if w <= 0:
+        raise ConfigError(f"ransac_iteration_bound: num_inliers must be > 0, got {num_inliers}")
+    return max(1, math.ceil(math.log1p(-success_prob) / math.log1p(-w)))
 
 
 #: Named configurations. "hloc": hloc's localization threshold (12 px); "strict": 8 px, the
@@ -146,7 +171,7 @@ def estimate_pose(
         logger.debug("only %d correspondences (< %d): no pose", n, config.min_inliers)
         return None
     pose, info = poselib.estimate_absolute_pose(
-        points2D, points3D, camera_dict, config.ransac_options(), config.bundle_options()
+        points2D, points3D, camera_dict, config.ransac_options(n), config.bundle_options()
     )
     num_inliers = int(info["num_inliers"])
     if num_inliers < config.min_inliers:

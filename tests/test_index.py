@@ -13,6 +13,7 @@ from fuseloc.pipeline.features.registry import get_extractor
 from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.index import (
     INDEX_PRESETS,
+    CoarseQuantizer,
     IndexConfig,
     build_index,
     resolve_device,
@@ -72,16 +73,48 @@ def test_approximate_recall_against_flat(sift, kind, options, floor):
     assert recall > floor, (kind, recall)
 
 
+@pytest.mark.parametrize("kind", ["ivf-flat", "ivf-fp16", "ivf-pq"])
+@pytest.mark.parametrize("nprobe", [1, 3, 8])
+def test_ivf_coarse_assignment_matches_faiss(sift, kind, nprobe, monkeypatch):
+    """The BLAS coarse assignment gives FAISS's own IVF search result: same cells, so the same
+    neighbours and distances (argmin passes below 5 probes, a partition above; small blocks)."""
+    db, queries = sift
+    index = build_index(db, IndexConfig(kind=kind, nprobe=nprobe, pq_m=16))
+    assert index._coarse is not None
+    monkeypatch.setattr(CoarseQuantizer, "MAX_BLOCK", 105 * 100)  # ~100 queries per block
+    dist, ids = index.search(queries, 2)
+    ref_dist, ref_ids = index._index.search(queries, 2)  # FAISS's quantizer
+    assert (ids == ref_ids).mean() > 0.999
+    np.testing.assert_allclose(dist, ref_dist, rtol=1e-4, atol=1e-3)
+    cells, cell_dist = index._coarse.assign(queries, nprobe)
+    ref_cell_dist, ref_cells = index._index.quantizer.search(queries, nprobe)
+    assert (cells == ref_cells).mean() > 0.999
+    np.testing.assert_allclose(cell_dist, ref_cell_dist, rtol=1e-4, atol=1e-3)
+    index.set_search_parameters(nprobe=10_000)  # more probes than cells: every cell, exact
+    _, exact = build_index(db, IndexConfig(kind="flat")).search(queries, 1)
+    if kind != "ivf-pq":
+        assert (index.search(queries, 1)[1] == exact).mean() > 0.999
+
+
+def test_fp16_codes_hold_a_float16_codebook_exactly(sift):
+    """The default approximate kind: on a float16 codebook ivf-fp16 finds ivf-flat's neighbours."""
+    db, queries = sift
+    flat_dist, flat_ids = build_index(db, IndexConfig(kind="ivf-flat", nprobe=4)).search(queries, 2)
+    dist, ids = build_index(db, IndexConfig(kind="ivf-fp16", nprobe=4)).search(queries, 2)
+    assert (ids == flat_ids).mean() > 0.999
+    np.testing.assert_allclose(dist, flat_dist, rtol=1e-5, atol=1e-4)
+
+
 def test_kind_selection():
     auto = IndexConfig(kind="auto", auto_flat_max=1000)
     assert resolve_kind(auto, 1000) == "flat"
-    assert resolve_kind(auto, 1001) == "ivf-flat"
+    assert resolve_kind(auto, 1001) == "ivf-fp16"
     assert resolve_kind(IndexConfig(kind="auto", auto_flat_max=10, auto_approximate="hnsw"), 11) == "hnsw"
     assert resolve_kind(IndexConfig(kind="ivf-pq"), 5) == "ivf-pq"
     assert resolve_nlist(IndexConfig(), 1_000_000) == 4000
     assert resolve_nlist(IndexConfig(nlist=1000), 3900) == 100  # >= 39 training points per cell
     x = np.random.default_rng(0).standard_normal((3000, 16)).astype(np.float32)
-    assert build_index(x, IndexConfig(kind="auto", auto_flat_max=2999)).kind == "ivf-flat"
+    assert build_index(x, IndexConfig(kind="auto", auto_flat_max=2999)).kind == "ivf-fp16"
     assert build_index(x, IndexConfig(kind="auto", auto_flat_max=3000)).kind == "flat"
     assert build_index(x[:20], IndexConfig(kind="ivf-flat")).kind == "flat"  # too few to train
     assert set(INDEX_PRESETS) >= {"auto", "exact", "ivf", "hnsw"}

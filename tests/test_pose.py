@@ -2,6 +2,8 @@
 pycolmap cameras (so the pixel convention and parameter order are pycolmap's, not assumed)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import poselib
 import pycolmap
@@ -15,6 +17,7 @@ from fuseloc.pipeline.pose import (
     PoseConfig,
     camera_to_poselib,
     estimate_pose,
+    ransac_iteration_bound,
 )
 
 W, H = 1024, 683
@@ -98,6 +101,41 @@ def test_pixel_convention_matches_pycolmap():
     shifted = estimate_pose(x - 0.5, X, camera, PoseConfig(max_reproj_error=2.0))
     dt, _ = pose_error(shifted.cam_from_world, truth)
     assert dt > 1e-4
+
+
+def test_iteration_bound_from_min_inliers():
+    # 12 inliers of 68: P(all-inlier triple) = (12/68)^3; 1 - (1 - that)^N >= 0.9999.
+    w = (12 / 68) ** 3
+    bound = ransac_iteration_bound(68, 12, 0.9999)
+    assert 1 - (1 - w) ** bound >= 0.9999 > 1 - (1 - w) ** (bound - 1)
+    assert ransac_iteration_bound(12, 12, 0.9999) == 1 and ransac_iteration_bound(0, 12, 0.9999) == 1
+    assert ransac_iteration_bound(200, 12, 0.9999) > ransac_iteration_bound(100, 12, 0.9999)
+    config = PoseConfig(min_iterations=100, max_iterations=10_000)
+    assert config.ransac_options(68)["max_iterations"] == bound
+    assert config.ransac_options(1024)["max_iterations"] == 10_000  # bound far above the cap
+    assert config.ransac_options(20)["max_iterations"] == 100  # never below min_iterations
+    assert config.ransac_options()["max_iterations"] == 10_000
+    unbounded = PoseConfig(min_iterations=100, max_iterations=10_000, bound_by_min_inliers=False)
+    assert unbounded.ransac_options(68)["max_iterations"] == 10_000
+
+
+def test_bounded_ransac_still_finds_a_pose_with_few_inliers():
+    """15 true correspondences among 80 (the rest random pixels): the bounded RANSAC finds the
+    pose for every seed, within its bound."""
+    camera = make_camera("PINHOLE")
+    config = PoseConfig(max_reproj_error=4.0, min_iterations=0, max_iterations=100_000)
+    cap = config.ransac_options(80)["max_iterations"]
+    assert cap < 100_000
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        truth, X = scene(camera, 80, rng)
+        x, _ = project(camera, truth, X)
+        x[15:] = rng.uniform(0, [W, H], (65, 2))
+        est = estimate_pose(x, X, camera, replace(config, seed=seed))
+        assert est is not None and est.num_inliers >= 15, seed
+        assert est.info["iterations"] <= cap
+        dt, dr = pose_error(est.cam_from_world, truth)
+        assert dt < 1e-3 and dr < 1e-2, (seed, dt, dr)
 
 
 def test_too_few_correspondences_give_none():
