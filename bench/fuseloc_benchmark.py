@@ -345,7 +345,8 @@ unit norm before mixing; `norm` L2-normalises the fused descriptors (`normalize=
 observes before RANSAC (`pipeline.covisibility`; its memory adds the point-to-image incidence).
 Columns: recall (%) at the benchmark thresholds; median errors over all queries (failures are
 infinite) and over localized ones; queries/s of matching + pose only (feature extraction
-excluded; the machine was shared by 7 people, load 10-20, so rates are indicative and noisy);
+excluded; exact search on both cores, which dominates on the city maps: the timed comparison at
+approximate-search settings, one thread, methods interleaved, is `bench/query_speed.py`'s);
 memory that localization holds: codebook = fp16 descriptors + fp64 xyz (heavy: + fp32 database
 global descriptors); hloc = database keypoints (fp32) + local descriptors (fp16, as hloc stores
 them) + fp32 global descriptors.

@@ -23,7 +23,8 @@ order, so load changes on the shared machine hit all three alike; FAISS and torc
 Measured 2026-12-14, all 96 city-small queries, 1 thread, codebook unit l0.7 (25,405 points).
 Earlier, on the shared machine (load 7-13, 24 queries): `--index auto` (then flat) light 2550 ms
 median vs hloc 636; `--index ivf` light 260 vs hloc 382 — load inflated hloc's torch matching
-far more than the rest, so those ratios were wrong. On the quiet machine (load 1.1-1.9):
+far more than the rest, so those ratios were wrong. On the quiet machine (load 1.1-1.9), before
+the two changes below:
 
 | run | light | heavy | light-covis | heavy-covis | hloc | hloc / light-covis (median, mean) |
 |---|---|---|---|---|---|---|
@@ -36,17 +37,33 @@ far more than the rest, so those ratios were wrong. On the quiet machine (load 1
 | `--index ivf --nlist 256 --nprobe 2 --covisibility 3` | 53.6 | 48.5 | 15.7 | 23.8 | 37.6 | 2.40x, 3.48x |
 | `... --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 41.2-45.0 | 40.6-43.8 | 12.8-14.0 | 19.9-21.9 | 33.2-34.5 | 2.36-2.68x, 3.67-3.85x |
 
-(median ms per query; the third of the nprobe 4 / top 3 runs also had `--min-iterations 100`.)
-At nprobe 4 / top 3 and at nlist 256 / nprobe 2 / top 3, light-covis localizes 28 of 96 within
-(0.25 m, 2 deg), as plain light does with exact search (29.2 %), heavy-covis 35 (36.5 %), hloc 32. Within (0.25 m, 2 deg), nprobe 8: light 28, heavy 33, light-covis 29,
-heavy-covis 35, hloc 32 of 96. Where the time goes (nprobe 8): search 12-15 ms for every FUSELOC
-variant (1,024 descriptors, IVF); PnP 43-51 ms without the vote (1-NN matches ~10% inliers, RANSAC
-to its cap), 15-17 ms with it (~180 matches kept, ~25% inliers, ~1,650 iterations); hloc's ten
-1k x 1k mutual-NN matchings 35 ms + PnP 3 ms. The issue's 3x is reached on the mean (up to 3.7-3.9x) but
-not on the median (at best 2.4-2.7x, nlist 256 / nprobe 2 / top 3): the codebook search alone
-costs ~5 ms there (FAISS's per-descriptor overhead on 1,024 descriptors), PnP ~5 ms, fusion,
-checks and the vote ~3 ms, and our hierarchical baseline is cheap (SIFT + mutual NN in memory, not SuperGlue as in
-the paper's 1.6x); hloc's mean is raised by a tail of slow RANSACs.
+Where the time went (nprobe 8): search 12-15 ms for every FUSELOC variant (1,024 descriptors,
+IVF); PnP 43-51 ms without the vote (1-NN matches ~10% inliers, RANSAC to its cap), 15-17 ms with
+it (~180 matches kept, ~25% inliers, ~1,650 iterations); hloc's ten 1k x 1k mutual-NN matchings
+35 ms + PnP 3 ms. At the fastest point the search still cost ~5 ms (FAISS's flat quantizer: ~2.5
+ms of it) and PnP ~5 ms, most of it on the night queries that cannot be localized, whose
+RANSAC ran to the 10k cap. Two changes followed: `PoseConfig.bound_by_min_inliers` (RANSAC stops
+after the iterations that would find a pose of just min_inliers inliers; for every method) and
+the IVF coarse assignment through numpy's BLAS (`pipeline.index.CoarseQuantizer`), with IVF
+storing fp16 codes by default (`auto`). Same quiet machine, after them (load 1.0-1.4; `set_threads`
+now also caps numpy's BLAS at `--threads`):
+
+| run | light | heavy | light-covis | heavy-covis | hloc | hloc / light-covis (median, mean) |
+|---|---|---|---|---|---|---|
+| `--index auto --covisibility 10` (nprobe 32, fp16) | 57.8 | 57.3 | 35.6 | 45.4 | 40.6 | 1.14x, 1.69x |
+| `--index auto --nprobe 8 --covisibility 3` | 47.6 | 48.4 | 15.7 | 28.0 | 43.5 | 2.78x, 3.67x |
+| `--index auto --nlist 256 --nprobe 2 --covisibility 3` | 54.2 | 52.9 | 10.5 | 21.8 | 46.6 | 4.45x, 5.60x |
+| `--index ivf --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 45.9-49.5 | 46.8-49.9 | 9.7-10.1 | 20.1-21.3 | 38.1-40.0 | 3.91-3.98x, 5.04-5.14x |
+| `--index auto --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 47.8-48.1 | 47.2-48.3 | 9.0-10.2 | 17.9-21.6 | 46.8-47.1 | 4.64-5.21x, 5.81-5.84x |
+
+(median ms per query.) Recall within (0.25 m, 2 deg) is unchanged by both changes: at nlist 256
+/ nprobe 2 / top 3 light-covis localizes 28 of 96, as plain light does with exact search
+(29.2 %), heavy-covis 35 (36.5 %), hloc 32; at nprobe 8 light-covis 28, heavy-covis 36. The
+issue's 3x for the light variant holds at nlist 256 / nprobe 2 / top 3 in every run, on the
+median (3.9-5.2x) and the mean (5.0-5.8x): search ~4-5 ms, vote + PnP ~3 ms. Plain light (no
+vote) stays near 1x: its RANSAC over 1,024 matches at ~10% inliers is the cost. Our
+hierarchical baseline is cheap (SIFT + mutual NN in memory, not SuperGlue as in the paper's
+1.6x); hloc's mean is raised by a tail of slow RANSACs.
 """
 from __future__ import annotations
 

@@ -70,6 +70,7 @@ def _codebook_build(args) -> int:
 
 def _localize(args) -> int:
     from ..pipeline.hloc_baseline import HierarchicalConfig
+    from ..pipeline.index import IndexConfig
     from ..pipeline.localize import LocalizerConfig
     from ..pipeline.matchers import MatcherConfig
     from .localize_set import PIPELINE_POSE, localize_queries, pose_config
@@ -77,7 +78,7 @@ def _localize(args) -> int:
     pose = pose_config(PIPELINE_POSE, args.pose_threshold)
     method = "hloc" if args.variant == "hloc" else "fuseloc"
     localizer = LocalizerConfig(variant="light" if method == "hloc" else args.variant, ratio=args.ratio, pose=pose,
-                                covisibility=_covisibility(args, None))
+                                covisibility=_covisibility(args, None), index=_index(args, IndexConfig()))
     hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=pose)
     path = localize_queries(args.manifest, args.codebook, localizer, args.out, method, feature_dir=args.feature_dir,
                             global_dir=args.global_dir, hloc_config=hloc, matcher_config=MatcherConfig(args.matcher))
@@ -98,6 +99,30 @@ def _add_covisibility_arg(p) -> None:
     p.add_argument("--covisibility", type=int, default=None, metavar="N",
                    help="keep only matches whose point one of the N database images with the most match votes "
                         "observes, before RANSAC (pipeline.covisibility; 0: off; default: the preset's, off)")
+
+
+def _index(args, default):
+    """--index PRESET / --nprobe N / --nlist N -> IndexConfig (each flag overrides `default`)."""
+    from dataclasses import replace
+
+    from ..pipeline.errors import UnknownNameError
+    from ..pipeline.index import INDEX_PRESETS
+
+    config = default
+    if args.index is not None:
+        if args.index not in INDEX_PRESETS:
+            raise UnknownNameError("index preset", args.index, INDEX_PRESETS)
+        config = INDEX_PRESETS[args.index]
+    overrides = {k: getattr(args, k) for k in ("nprobe", "nlist") if getattr(args, k) is not None}
+    return replace(config, **overrides) if overrides else config
+
+
+def _add_index_args(p) -> None:
+    p.add_argument("--index", default=None, metavar="PRESET",
+                   help="FAISS index preset: auto, exact, ivf, ivf-fp16, hnsw, ivf-pq (default: auto: exact "
+                        "up to 10k points, IVF with fp16 codes above)")
+    p.add_argument("--nprobe", type=int, default=None, help="IVF cells visited per descriptor (default: 32)")
+    p.add_argument("--nlist", type=int, default=None, help="IVF cells (default: 4 sqrt(points))")
 
 
 def _run(args) -> int:
@@ -122,7 +147,8 @@ def _run(args) -> int:
     pose = pose_config(config.localizer.pose, args.pose_threshold)
     config = replace(config, fusion=_fusion(config.fusion, args),
                      localizer=replace(config.localizer, pose=pose, ratio=args.ratio if args.ratio else config.localizer.ratio,
-                                       covisibility=_covisibility(args, config.localizer.covisibility)),
+                                       covisibility=_covisibility(args, config.localizer.covisibility),
+                                       index=_index(args, config.localizer.index)),
                      hloc=replace(config.hloc, pose=pose))
     print(run_pipeline(args.manifest, config, args.out, triangulate=not args.no_triangulate, plots=not args.no_plots))
     return 0
@@ -172,6 +198,7 @@ def register(subparsers) -> None:
     lo.add_argument("--variant", default="light", choices=["light", "heavy", "hloc"], help="(default: light)")
     lo.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
     _add_covisibility_arg(lo)
+    _add_index_args(lo)
     lo.add_argument("--num-retrieved", type=int, default=10, help="hloc: database images matched (default: 10)")
     lo.add_argument("--matcher", default="mnn", help="hloc: 2D-2D matcher, mnn or lightglue (default: mnn)")
     lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
@@ -194,6 +221,7 @@ def register(subparsers) -> None:
     r.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
     r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
     _add_covisibility_arg(r)
+    _add_index_args(r)
     add_local_feature_args(r, feature=None, resize_max=None)
     _add_fusion_args(r)
     r.set_defaults(func=_run)

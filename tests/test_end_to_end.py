@@ -89,6 +89,23 @@ def test_stage_commands_localize_with_hloc_and_light(runs, manifest, tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["recall"][0] >= MIN_RECALL
 
 
+def test_localize_index_flags(runs, manifest, tmp_path, capsys):
+    """--index / --nprobe / --nlist reach the index: an IVF visiting every cell finds what
+    exact search finds; an unknown preset exits 2 naming the known ones."""
+    out, _ = runs
+    codebook = out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.5-random-0.npz"
+    for name, flags in (("exact", ["--index", "exact"]), ("ivf", ["--index", "ivf", "--nlist", "8", "--nprobe", "8"])):
+        assert main(["localize", str(manifest), str(codebook), "--out", str(tmp_path / name), *flags]) == 0
+    exact, ivf = (read_records(tmp_path / name / "records-light.parquet") for name in ("exact", "ivf"))
+    assert {r.info["index"] for r in exact} == {"flat"} and {r.info["index"] for r in ivf} == {"ivf-flat"}
+    exact_poses, ivf_poses = (read_poses(tmp_path / name / "results-light.txt") for name in ("exact", "ivf"))
+    assert len(exact_poses) >= 3 and ivf_poses.keys() == exact_poses.keys()
+    for name, pose in exact_poses.items():  # same matches, same seeded RANSAC: the same poses
+        np.testing.assert_allclose(ivf_poses[name].matrix(), pose.matrix(), atol=1e-6)
+    assert main(["localize", str(manifest), str(codebook), "--out", str(tmp_path), "--index", "lsh"]) == 2
+    assert "unknown index preset 'lsh'" in capsys.readouterr().err
+
+
 def test_unknown_preset_exits_2(manifest, tmp_path, capsys):
     assert main(["run", str(manifest), "--preset", "fuseloc-huge", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
