@@ -78,6 +78,7 @@ RECALL_INDICES: list[tuple[str, IndexConfig]] = [
     ("flat", IndexConfig(kind="flat")),
     ("ivf-flat nprobe=32", IndexConfig(kind="ivf-flat", nprobe=32)),
     ("ivf-flat nprobe=64", IndexConfig(kind="ivf-flat", nprobe=64)),
+    ("ivf-fp16 nprobe=32", IndexConfig(kind="ivf-fp16", nprobe=32)),  # the `auto` default above 10k points
     ("hnsw ef=64", IndexConfig(kind="hnsw", ef_search=64)),
 ]
 #: (dataset, codebook fusion tag, variant) localized in `recall`

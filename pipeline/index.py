@@ -220,7 +220,9 @@ class CoarseQuantizer:
             q = queries[lo:lo + step]
             d = self.centroid_norms - 2 * (q @ self.centroids_t)  # [n x C], without |q|^2
             rows = np.arange(len(q))
-            if nprobe <= 4:  # a few argmin passes beat a partition of every row
+            # numpy's row-wise argpartition is slow (~4-7 ms for 1,024 x 256-638): up to 16
+            # probes, one argmin pass per probe is faster (0.4 ms for 2, 2-4 ms for 16)
+            if nprobe <= 16:
                 for j in range(nprobe):
                     c = d.argmin(1)
                     cells[lo + rows, j], dist[lo + rows, j] = c, d[rows, c]

@@ -74,10 +74,10 @@ def test_approximate_recall_against_flat(sift, kind, options, floor):
 
 
 @pytest.mark.parametrize("kind", ["ivf-flat", "ivf-fp16", "ivf-pq"])
-@pytest.mark.parametrize("nprobe", [1, 3, 8])
+@pytest.mark.parametrize("nprobe", [1, 3, 20])
 def test_ivf_coarse_assignment_matches_faiss(sift, kind, nprobe, monkeypatch):
     """The BLAS coarse assignment gives FAISS's own IVF search result: same cells, so the same
-    neighbours and distances (argmin passes below 5 probes, a partition above; small blocks)."""
+    neighbours and distances (argmin passes up to 16 probes, a partition above; small blocks)."""
     db, queries = sift
     index = build_index(db, IndexConfig(kind=kind, nprobe=nprobe, pq_m=16))
     assert index._coarse is not None
