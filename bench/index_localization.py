@@ -18,34 +18,46 @@ every query localized from its precomputed features with each index (same PoseCo
 benchmark), recall at the three thresholds, the ratio approx / flat at (0.25 m, 2 deg), and the
 share of 2D-3D matches identical to flat's. Run the benchmark first for the caches.
 
-Measured 2026-12-14 on the shared 2-core machine (load average 7-17 while it ran: absolute
-rates are inflated several-fold and flat was timed at the higher load, so read ratios loosely):
-
-speed, `speed --points 1000000 --queries 1000 --threads 2 --kinds ivf-flat` (nlist 4000):
+Measured 2026-12-14. Speed on the quiet machine (load 1.0-2.0), after the coarse assignment
+moved to BLAS (`pipeline.index.CoarseQuantizer`) and fp16 codes became the default, with
+`speed --points 1000000 --queries 1000 --threads 2 --kinds ivf-flat ivf-fp16` (nlist 4000):
 
 | index | build s | queries/s | speed-up | descriptor recall@1 |
 |---|---|---|---|---|
-| flat (exact) | 6.9 | 10 | 1.0x | 1.000 |
-| ivf-flat nprobe=8 | 934.5 | 3368 | 340x | 0.880 |
-| ivf-flat nprobe=16 | 934.5 | 1642 | 166x | 0.917 |
-| ivf-flat nprobe=32 | 934.5 | 836 | 84x | 0.952 |
-| ivf-flat nprobe=64 | 934.5 | 573 | 58x | 0.984 |
+| flat (exact) | 1.5 | 92 | 1.0x | 1.000 |
+| ivf-flat nprobe=8 | 110.4 | 5618 | 60.8x | 0.880 |
+| ivf-flat nprobe=16 | 110.4 | 2981 | 32.3x | 0.917 |
+| ivf-flat nprobe=32 | 110.4 | 1544 | 16.7x | 0.952 |
+| ivf-flat nprobe=64 | 110.4 | 827 | 9.0x | 0.984 |
+| ivf-fp16 nprobe=16 | 110.2 | 4224 | 45.7x | 0.917 |
+| ivf-fp16 nprobe=32 | 110.2 | 2537 | 27.5x | 0.952 |
+
+(An earlier run on the shared machine at load 7-17 gave 84x for ivf-flat nprobe=32: flat had
+been timed at the higher load, 10 queries/s; the quiet figure above is the one to quote.)
 
 recall, `recall --datasets strecha --threads 1` and `recall --datasets city-small --indices nprobe=32
---threads 1` (city: the 96 queries of 4 conditions; strecha: 5,568-point codebooks, nlist 142):
+--threads 1` on the shared machine; the ivf-fp16 rows from `recall --datasets city-small strecha
+--indices fp16 --threads 1` on the quiet machine (city: the 96 queries of 4 conditions; strecha:
+5,568-point codebooks, nlist 142):
 
 | dataset | codebook | index | 0.25m/2° | 0.5m/5° | 5m/10° | ratio | matches = flat |
 |---|---|---|---|---|---|---|---|
 | strecha | light l1 | ivf-flat nprobe=32 | 100.0 | 100.0 | 100.0 | 1.000 | 0.998 |
 | strecha | light l1 | ivf-flat nprobe=64 / hnsw ef=64 | 100.0 | 100.0 | 100.0 | 1.000 | 1.000 / 0.999 |
+| strecha | light l1 | ivf-fp16 nprobe=32 | 100.0 | 100.0 | 100.0 | 1.000 | 0.998 |
 | strecha | heavy unit l0.7 | ivf-flat nprobe=32 | 100.0 | 100.0 | 100.0 | 1.000 | 0.997 |
+| strecha | heavy unit l0.7 | ivf-fp16 nprobe=32 | 100.0 | 100.0 | 100.0 | 1.000 | 0.997 |
 | city-small | light l1 (25,405 pts) | flat | 30.2 | 30.2 | 30.2 | 1.000 | 1.000 |
 | city-small | light l1 | ivf-flat nprobe=32 | 30.2 | 30.2 | 30.2 | 1.000 | 0.987 |
+| city-small | light l1 | ivf-fp16 nprobe=32 | 30.2 | 30.2 | 30.2 | 1.000 | 0.987 |
 | city-small | heavy unit l0.7 | flat | 37.5 | 37.5 | 38.5 | 1.000 | 1.000 |
 | city-small | heavy unit l0.7 | ivf-flat nprobe=32 | 37.5 | 37.5 | 38.5 | 1.000 | 0.946 |
+| city-small | heavy unit l0.7 | ivf-fp16 nprobe=32 | 37.5 | 37.5 | 38.5 | 1.000 | 0.946 |
 
-So the default approximate setting (ivf-flat, nlist 4 sqrt(P), nprobe 32) meets both bars:
-localization recall unchanged (ratio 1.000) and 84x faster search at 1M points.
+So the default approximate setting (`auto` above 10k points: ivf-fp16, nlist 4 sqrt(P),
+nprobe 32) meets both bars: localization recall unchanged (ratio 1.000) and 27.5x faster search
+at 1M points (ivf-flat 16.7x). On the city the fp16 IVF searches a 1,024-descriptor query in
+24-26 ms against flat's 332-356 ms (one thread).
 """
 from __future__ import annotations
 
