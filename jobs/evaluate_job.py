@@ -143,15 +143,18 @@ def _as_stored(local):
 
 
 def _limit_threads(num_threads: int) -> None:
-    """Actors are the unit of parallelism (2 shared cores here): torch and FAISS get
-    `num_threads` each instead of one per core. Called once the actor's models are loaded;
+    """Actors are the unit of parallelism (2 shared cores here): torch, FAISS and numpy's BLAS
+    get `num_threads` each instead of one per core. Called once the actor's models are loaded;
     torch is not imported for it (reading precomputed features needs no torch: it costs
     seconds of actor start-up)."""
+    from threadpoolctl import threadpool_limits
+
     torch, faiss = sys.modules.get("torch"), sys.modules.get("faiss")
     if torch is not None:
         torch.set_num_threads(num_threads)
     if faiss is not None:
         faiss.omp_set_num_threads(num_threads)
+    threadpool_limits(limits=num_threads, user_api="blas")  # numpy: fusion, IVF coarse assignment
 
 
 # ----------------------------------------------------------------------------- stage 1

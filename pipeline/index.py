@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .errors import ConfigError, MissingDependencyError, ShapeError, UnknownNameError
 from .shapes import check_finite
@@ -43,7 +44,7 @@ class IndexConfig:
         10^4 points: on the rendered city (25k points) IVF visiting 32 cells localizes exactly
         the queries flat search does, searching ~10x faster (bench/index_localization.py).
         The approximate default stores float16 codes: codebooks are float16 already, so the
-        codes are the codebook exactly (neighbours equal ivf-flat's up to summation order),
+        codes are the codebook exactly (neighbours and distances equal ivf-flat's),
         in half the memory, and FAISS's fp16 scan is faster (light query search 4.3 -> 3.3 ms,
         bench/query_speed.py).
     nlist: IVF cells; None = 4 * sqrt(P) (FAISS's rule of thumb), capped so every cell gets
@@ -53,7 +54,9 @@ class IndexConfig:
     max_train: most points used to train IVF centroids (a seeded random sample).
     device: "cpu", "cuda" (error if FAISS has no GPU), "auto" (GPU when FAISS has one).
     gpu_fp16: on the GPU, store flat/IVF vectors as float16 (halves memory, as in the paper).
-    num_threads: FAISS OpenMP threads (None: FAISS's default, all cores).
+    num_threads: FAISS OpenMP threads and numpy's BLAS threads (the CPU IVF's coarse
+        assignment), both process-wide, set when the index is built (None: leave them as they
+        are, all cores by default).
     """
 
     kind: str = "auto"
@@ -155,7 +158,11 @@ class DescriptorIndex:
 
     def set_search_parameters(self, nprobe: int | None = None, ef_search: int | None = None) -> None:
         """Change the speed/recall trade-off without rebuilding: IVF cells visited (`nprobe`),
-        HNSW beam width (`ef_search`); ignored by kinds that lack the parameter."""
+        HNSW beam width (`ef_search`); ignored by kinds that lack the parameter. Not thread-safe
+        against a concurrent `search` (FAISS reads nprobe twice per call): set, then search."""
+        for name, value in (("nprobe", nprobe), ("ef_search", ef_search)):
+            if value is not None and value < 1:
+                raise ConfigError(f"{name} must be >= 1, got {value}")
         faiss = _faiss()
         space = faiss.GpuParameterSpace() if self.device == "cuda" else faiss.ParameterSpace()
         if nprobe is not None and self.kind.startswith("ivf"):
@@ -219,7 +226,9 @@ class CoarseQuantizer:
         step = max(1, self.MAX_BLOCK // num_cells)
         for lo in range(0, n, step):
             q = queries[lo:lo + step]
-            d = self.centroid_norms - 2 * (q @ self.centroids_t)  # [n x C], without |q|^2
+            d = q @ self.centroids_t  # [n x C]: |c|^2 - 2 q.c (without |q|^2), in place
+            d *= -2
+            d += self.centroid_norms
             rows = np.arange(len(q))
             # numpy's row-wise argpartition is slow (~4-7 ms for 1,024 x 256-638): up to 16
             # probes, one argmin pass per probe is faster (0.4 ms for 2, 2-4 ms for 16)
@@ -252,8 +261,10 @@ def _build_cpu(faiss, kind: str, x: np.ndarray, config: IndexConfig):
         if kind == "ivf-flat":
             index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_L2)
         elif kind == "ivf-fp16":
+            # by_residual=False: the codes are the (float16) vectors themselves, not their
+            # offsets from the centroid, so a float16 codebook is stored exactly.
             index = faiss.IndexIVFScalarQuantizer(
-                quantizer, d, nlist, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2
+                quantizer, d, nlist, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2, False
             )
         else:  # ivf-pq
             if d % config.pq_m:
@@ -293,6 +304,7 @@ def build_index(descriptors: np.ndarray, config: IndexConfig = IndexConfig()) ->
     faiss = _faiss()
     if config.num_threads is not None:
         faiss.omp_set_num_threads(config.num_threads)
+        threadpool_limits(limits=config.num_threads, user_api="blas")
     p, d = descriptors.shape
     kind = resolve_kind(config, p)
     if kind != "flat" and p < 39:

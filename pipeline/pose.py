@@ -47,11 +47,14 @@ class PoseConfig:
     loss_scale or max_reproj_error / 2 when None, as PoseLib does). PoseLib's LO-RANSAC already
     refines each new best model, so turning this off changes poses by a hair, not a lot.
     bound_by_min_inliers: lower max_iterations, per call, to `ransac_iteration_bound`: the
-        iterations that find a pose with just min_inliers inliers among the N matches with
-        probability success_prob. A pose with fewer inliers is refused anyway, and one with more
-        is found sooner, so the cap keeps PoseLib's own guarantee; what it removes is RANSAC
+        iterations that draw, with probability success_prob, at least one all-inlier sample
+        when just min_inliers of the N matches are inliers. A pose with fewer inliers is
+        refused anyway, and one with more is sampled sooner. What the cap removes is RANSAC
         running to max_iterations on queries that cannot be localized (on the rendered city
-        these are the night queries: 7-15 ms each at 10^4 iterations).
+        these are the night queries: 7-15 ms each at 10^4 iterations). PoseLib's own stopping
+        rule, once it has a model, runs 3x its bound (`dyn_num_trials_mult`) as a margin for
+        the estimated inlier ratio; the cap has no such margin because its ratio is not
+        estimated (measured: every recall of docs/benchmark.md and docs/ablation.md unchanged).
     """
 
     max_reproj_error: float = 12.0
@@ -81,7 +84,7 @@ class PoseConfig:
     def ransac_options(self, num_matches: int | None = None) -> dict:
         """PoseLib's RANSAC options; with `num_matches`, max_iterations bounded as documented."""
         max_iterations = self.max_iterations
-        if self.bound_by_min_inliers and num_matches is not None:
+        if self.bound_by_min_inliers and num_matches is not None and num_matches >= self.min_inliers:
             bound = ransac_iteration_bound(num_matches, self.min_inliers, self.success_prob)
             max_iterations = min(max_iterations, max(self.min_iterations, bound))
         return {
@@ -103,14 +106,14 @@ class PoseConfig:
 
 def ransac_iteration_bound(num_matches: int, num_inliers: int, success_prob: float, sample_size: int = 3) -> int:
     """RANSAC iterations that draw, with probability `success_prob`, at least one all-inlier
-    minimal sample (P3P: 3) when `num_inliers` of `num_matches` are inliers:
-    ceil(log(1 - p) / log(1 - w^s)), w = num_inliers / num_matches (PoseLib's stopping rule)."""
-    if num_matches <= 0 or num_inliers >= num_matches:
+    minimal sample (P3P: 3 matches, drawn without replacement) when `num_inliers` of
+    `num_matches` are inliers: ceil(log(1 - p) / log(1 - q)), q = prod_i (k - i) / (N - i)."""
+    if num_inliers < sample_size:
+        raise ConfigError(f"ransac_iteration_bound: need at least {sample_size} inliers, got {num_inliers}")
+    if num_inliers >= num_matches:
         return 1
-    w = (num_inliers / num_matches) ** sample_size
-    if w <= 0:
-        raise ConfigError(f"ransac_iteration_bound: num_inliers must be > 0, got {num_inliers}")
-    return max(1, math.ceil(math.log1p(-success_prob) / math.log1p(-w)))
+    q = math.prod((num_inliers - i) / (num_matches - i) for i in range(sample_size))
+    return max(1, math.ceil(math.log1p(-success_prob) / math.log1p(-q)))
 
 
 #: Named configurations. "hloc": hloc's localization threshold (12 px); "strict": 8 px, the

@@ -106,6 +106,19 @@ def test_localize_index_flags(runs, manifest, tmp_path, capsys):
     assert "unknown index preset 'lsh'" in capsys.readouterr().err
 
 
+def test_index_flags_override_the_default():
+    from argparse import Namespace
+
+    from fuseloc.jobs.pipeline_cli import _index
+    from fuseloc.pipeline.index import IndexConfig
+
+    default = IndexConfig(nprobe=12)
+    assert _index(Namespace(index=None, nprobe=None, nlist=None), default) is default
+    assert _index(Namespace(index=None, nprobe=3, nlist=None), default) == IndexConfig(nprobe=3)
+    config = _index(Namespace(index="ivf-fp16", nprobe=None, nlist=256), default)
+    assert (config.kind, config.nprobe, config.nlist) == ("ivf-fp16", 32, 256)  # a preset replaces the default
+
+
 def test_unknown_preset_exits_2(manifest, tmp_path, capsys):
     assert main(["run", str(manifest), "--preset", "fuseloc-huge", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err

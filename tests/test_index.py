@@ -6,6 +6,7 @@ from __future__ import annotations
 import faiss
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from fuseloc.pipeline.errors import ConfigError, MissingDependencyError, ShapeError, UnknownNameError
 from fuseloc.pipeline.features.base import FeatureConfig
@@ -80,9 +81,12 @@ def test_ivf_coarse_assignment_matches_faiss(sift, kind, nprobe, monkeypatch):
     neighbours and distances (argmin passes up to 16 probes, a partition above; small blocks)."""
     db, queries = sift
     index = build_index(db, IndexConfig(kind=kind, nprobe=nprobe, pq_m=16))
-    assert index._coarse is not None
     monkeypatch.setattr(CoarseQuantizer, "MAX_BLOCK", 105 * 100)  # ~100 queries per block
+    calls = []
+    assign = CoarseQuantizer.assign
+    monkeypatch.setattr(CoarseQuantizer, "assign", lambda self, *a: calls.append(a[1]) or assign(self, *a))
     dist, ids = index.search(queries, 2)
+    assert calls == [nprobe]  # the search went through the BLAS assignment
     ref_dist, ref_ids = index._index.search(queries, 2)  # FAISS's quantizer
     assert (ids == ref_ids).mean() > 0.999
     np.testing.assert_allclose(dist, ref_dist, rtol=1e-4, atol=1e-3)
@@ -92,17 +96,20 @@ def test_ivf_coarse_assignment_matches_faiss(sift, kind, nprobe, monkeypatch):
     np.testing.assert_allclose(cell_dist, ref_cell_dist, rtol=1e-4, atol=1e-3)
     index.set_search_parameters(nprobe=10_000)  # more probes than cells: every cell, exact
     _, exact = build_index(db, IndexConfig(kind="flat")).search(queries, 1)
-    if kind != "ivf-pq":
+    if kind != "ivf-pq":  # PQ codes are lossy: every cell visited is still not exact
         assert (index.search(queries, 1)[1] == exact).mean() > 0.999
+    with pytest.raises(ConfigError, match="nprobe must be >= 1"):
+        index.set_search_parameters(nprobe=0)
 
 
 def test_fp16_codes_hold_a_float16_codebook_exactly(sift):
-    """The default approximate kind: on a float16 codebook ivf-fp16 finds ivf-flat's neighbours."""
+    """The default approximate kind: on a float16 codebook ivf-fp16 finds ivf-flat's neighbours
+    at ivf-flat's distances (its codes are the vectors, not residuals)."""
     db, queries = sift
     flat_dist, flat_ids = build_index(db, IndexConfig(kind="ivf-flat", nprobe=4)).search(queries, 2)
     dist, ids = build_index(db, IndexConfig(kind="ivf-fp16", nprobe=4)).search(queries, 2)
-    assert (ids == flat_ids).mean() > 0.999
-    np.testing.assert_allclose(dist, flat_dist, rtol=1e-5, atol=1e-4)
+    assert (ids == flat_ids).mean() > 0.9995
+    np.testing.assert_allclose(dist, flat_dist, rtol=1e-6, atol=1e-6)
 
 
 def test_kind_selection():
@@ -142,8 +149,10 @@ def test_threads_and_edge_cases():
     x = np.random.default_rng(0).standard_normal((50, 8)).astype(np.float16)
     before = faiss.omp_get_max_threads()
     try:
-        index = build_index(x, IndexConfig(kind="flat", num_threads=1))
-        assert faiss.omp_get_max_threads() == 1
+        with threadpool_limits(limits=2, user_api="blas"):  # restores numpy's BLAS threads on exit
+            index = build_index(x, IndexConfig(kind="flat", num_threads=1))
+            assert faiss.omp_get_max_threads() == 1
+            assert {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == {1}
     finally:
         faiss.omp_set_num_threads(before)
     dist, ids = index.search(x[:3].astype(np.float32), 60)  # more neighbours than points

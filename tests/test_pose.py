@@ -104,35 +104,41 @@ def test_pixel_convention_matches_pycolmap():
 
 
 def test_iteration_bound_from_min_inliers():
-    # 12 inliers of 68: P(all-inlier triple) = (12/68)^3; 1 - (1 - that)^N >= 0.9999.
-    w = (12 / 68) ** 3
+    # 12 inliers of 68, triples drawn without replacement: 1 - (1 - q)^N >= 0.9999.
+    q = (12 * 11 * 10) / (68 * 67 * 66)
     bound = ransac_iteration_bound(68, 12, 0.9999)
-    assert 1 - (1 - w) ** bound >= 0.9999 > 1 - (1 - w) ** (bound - 1)
-    assert ransac_iteration_bound(12, 12, 0.9999) == 1 and ransac_iteration_bound(0, 12, 0.9999) == 1
+    assert 1 - (1 - q) ** bound >= 0.9999 > 1 - (1 - q) ** (bound - 1)
+    assert bound > ransac_iteration_bound(68, 12, 0.999)  # fewer for a lower success probability
+    assert ransac_iteration_bound(12, 12, 0.9999) == 1
     assert ransac_iteration_bound(200, 12, 0.9999) > ransac_iteration_bound(100, 12, 0.9999)
+    with pytest.raises(ConfigError, match="at least 3 inliers"):
+        ransac_iteration_bound(50, 2, 0.9999)
     config = PoseConfig(min_iterations=100, max_iterations=10_000)
     assert config.ransac_options(68)["max_iterations"] == bound
     assert config.ransac_options(1024)["max_iterations"] == 10_000  # bound far above the cap
-    assert config.ransac_options(20)["max_iterations"] == 100  # never below min_iterations
+    assert config.ransac_options(13)["max_iterations"] == 100  # never below min_iterations
+    assert config.ransac_options(5)["max_iterations"] == 10_000  # too few: estimate_pose refuses first
     assert config.ransac_options()["max_iterations"] == 10_000
     unbounded = PoseConfig(min_iterations=100, max_iterations=10_000, bound_by_min_inliers=False)
     assert unbounded.ransac_options(68)["max_iterations"] == 10_000
 
 
-def test_bounded_ransac_still_finds_a_pose_with_few_inliers():
-    """15 true correspondences among 80 (the rest random pixels): the bounded RANSAC finds the
-    pose for every seed, within its bound."""
+@pytest.mark.parametrize("num_true", [12, 15])
+def test_bounded_ransac_finds_a_pose_with_just_min_inliers(num_true):
+    """num_true true correspondences among 70 (the rest random pixels), min_inliers 12: the
+    bounded RANSAC finds the pose for every one of 30 seeds (expected misses at
+    success_prob 0.9999: 0.003), within its bound, which is below PoseLib's own count."""
     camera = make_camera("PINHOLE")
     config = PoseConfig(max_reproj_error=4.0, min_iterations=0, max_iterations=100_000)
-    cap = config.ransac_options(80)["max_iterations"]
-    assert cap < 100_000
-    for seed in range(10):
+    cap = config.ransac_options(70)["max_iterations"]
+    assert cap == ransac_iteration_bound(70, 12, config.success_prob) < 100_000
+    for seed in range(30):
         rng = np.random.default_rng(seed)
-        truth, X = scene(camera, 80, rng)
+        truth, X = scene(camera, 70, rng)
         x, _ = project(camera, truth, X)
-        x[15:] = rng.uniform(0, [W, H], (65, 2))
+        x[num_true:] = rng.uniform(0, [W, H], (70 - num_true, 2))
         est = estimate_pose(x, X, camera, replace(config, seed=seed))
-        assert est is not None and est.num_inliers >= 15, seed
+        assert est is not None and est.num_inliers >= num_true, seed
         assert est.info["iterations"] <= cap
         dt, dr = pose_error(est.cam_from_world, truth)
         assert dt < 1e-3 and dr < 1e-2, (seed, dt, dr)
