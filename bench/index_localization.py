@@ -32,6 +32,11 @@ moved to BLAS (`pipeline.index.CoarseQuantizer`) and fp16 codes became the defau
 | ivf-fp16 nprobe=16 | 110.2 | 4224 | 45.7x | 0.917 |
 | ivf-fp16 nprobe=32 | 110.2 | 2537 | 27.5x | 0.952 |
 
+After fp16 codes stopped being residuals (`by_residual=False`, exact for fp16 codebooks), `speed
+--points 1000000 --queries 1000 --threads 2 --kinds ivf-fp16`: flat 171 queries/s this time (the
+flat rate itself swings 92-171 between runs), ivf-fp16 nprobe=16 4605 (26.9x), nprobe=32 2257
+(13.2x), same descriptor recall (0.917, 0.952); build 90.6 s.
+
 (An earlier run on the shared machine at load 7-17 gave 84x for ivf-flat nprobe=32: flat had
 been timed at the higher load, 10 queries/s; the quiet figure above is the one to quote.)
 
@@ -55,7 +60,7 @@ recall, `recall --datasets strecha --threads 1` and `recall --datasets city-smal
 | city-small | heavy unit l0.7 | ivf-fp16 nprobe=32 | 37.5 | 37.5 | 38.5 | 1.000 | 0.946 |
 
 So the default approximate setting (`auto` above 10k points: ivf-fp16, nlist 4 sqrt(P),
-nprobe 32) meets both bars: localization recall unchanged (ratio 1.000) and 27.5x faster search
+nprobe 32) meets both bars: localization recall unchanged (ratio 1.000) and 13-28x faster search
 at 1M points (ivf-flat 16.7x). On the city the fp16 IVF searches a 1,024-descriptor query in
 24-26 ms against flat's 332-356 ms (one thread).
 """

@@ -45,25 +45,25 @@ ms of it) and PnP ~5 ms, most of it on the night queries that cannot be localize
 RANSAC ran to the 10k cap. Two changes followed: `PoseConfig.bound_by_min_inliers` (RANSAC stops
 after the iterations that would find a pose of just min_inliers inliers; for every method) and
 the IVF coarse assignment through numpy's BLAS (`pipeline.index.CoarseQuantizer`), with IVF
-storing fp16 codes by default (`auto`). Same quiet machine, after them (load 1.0-1.4; `set_threads`
-now also caps numpy's BLAS at `--threads`):
+storing fp16 codes by default (`auto`). Same quiet machine, after them (load 0.8-1.0;
+`set_threads` now also caps numpy's BLAS at `--threads`):
 
 | run | light | heavy | light-covis | heavy-covis | hloc | hloc / light-covis (median, mean) |
 |---|---|---|---|---|---|---|
-| `--index auto --covisibility 10` (nprobe 32, fp16) | 57.8 | 57.3 | 35.6 | 45.4 | 40.6 | 1.14x, 1.69x |
-| `--index auto --nprobe 8 --covisibility 3` | 47.6 | 48.4 | 15.7 | 28.0 | 43.5 | 2.78x, 3.67x |
-| `--index auto --nlist 256 --nprobe 2 --covisibility 3` | 54.2 | 52.9 | 10.5 | 21.8 | 46.6 | 4.45x, 5.60x |
-| `--index ivf --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 45.9-49.5 | 46.8-49.9 | 9.7-10.1 | 20.1-21.3 | 38.1-40.0 | 3.91-3.98x, 5.04-5.14x |
-| `--index auto --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 47.8-48.1 | 47.2-48.3 | 9.0-10.2 | 17.9-21.6 | 46.8-47.1 | 4.64-5.21x, 5.81-5.84x |
+| `--index auto --covisibility 10` (nprobe 32, fp16) | 50.5 | 50.4 | 29.6 | 42.1 | 34.8 | 1.18x, 1.76x |
+| `--index auto --nprobe 8 --covisibility 3` | 40.2 | 38.4 | 10.9 | 21.4 | 33.8 | 3.11x, 4.45x |
+| `--index auto --nlist 256 --nprobe 2 --covisibility 3` (2 runs) | 38.5-40.7 | 37.6-41.1 | 7.0-8.3 | 15.3-15.7 | 34.7-36.1 | 4.19-5.13x, 5.62-6.08x |
+| `... --min-iterations 100` (2 runs) | 37.7-42.8 | 37.2-44.2 | 6.8-7.7 | 14.1-15.7 | 36.9-37.9 | 4.77-5.59x, 6.13-6.33x |
+| `--index ivf --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 39.5-42.9 | 37.4-41.3 | 8.1-8.6 | 16.2-16.8 | 32.8-34.9 | 4.04-4.05x, 5.38-5.42x |
 
 (median ms per query.) Recall within (0.25 m, 2 deg) is unchanged by both changes: at nlist 256
 / nprobe 2 / top 3 light-covis localizes 28 of 96, as plain light does with exact search
 (29.2 %), heavy-covis 35 (36.5 %), hloc 32; at nprobe 8 light-covis 28, heavy-covis 36. The
 issue's 3x for the light variant holds at nlist 256 / nprobe 2 / top 3 in every run, on the
-median (3.9-5.2x) and the mean (5.0-5.8x): search ~4-5 ms, vote + PnP ~3 ms. Plain light (no
-vote) stays near 1x: its RANSAC over 1,024 matches at ~10% inliers is the cost. Our
-hierarchical baseline is cheap (SIFT + mutual NN in memory, not SuperGlue as in the paper's
-1.6x); hloc's mean is raised by a tail of slow RANSACs.
+median (4.0-5.6x) and the mean (5.4-6.3x): search ~3-4 ms, vote + PnP ~3-4 ms; and at nprobe 8
+/ top 3 (3.1x, 4.5x). Plain light (no vote) stays near 1x: its RANSAC over 1,024 matches at
+~10% inliers is the cost. Our hierarchical baseline is cheap (SIFT + mutual NN in memory, not
+SuperGlue as in the paper's 1.6x); hloc's mean is raised by a tail of slow RANSACs.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ nearest, which the ratio test needs, for 96%) about 12x faster than flat; nprobe
 95.5% / 90%. HNSW (M = 32, efSearch = 32) reaches 98.8% at a similar speed but has no GPU
 version; IVF-PQ (32 bytes a vector) stays near 82-84% and is only for maps that do not fit.
 `bench/index_localization.py` confirms them where it counts: at 1M points (synthetic, real-SIFT
-structure, fp16) IVF nprobe = 32 searches 16.7x (flat codes) / 27.5x (fp16 codes) faster than
+structure, fp16) IVF nprobe = 32 searches 17x (flat codes) / 13-28x (fp16 codes) faster than
 flat (descriptor recall 0.95), and on the real city-small and Strecha codebooks it localizes
 exactly as many queries as flat.
 """
