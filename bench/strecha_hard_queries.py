@@ -35,7 +35,9 @@ per-scene table gives the counts within (0.25 m, 2 deg) per scene (fountain/entr
 
 Measured 2026-12-14 15:13-15:18 UTC on the shared 2-core CPU machine, load average 1.6-2.8, cold
 caches: 316 s in all (135 SIFT extractions 16-29 s per 15, localization of 11 methods 6-22 s per
-column); with the query features cached a rerun takes ~120 s. Two runs gave identical tables.
+column); with the query features cached a rerun takes ~90-120 s. Two runs gave identical tables,
+and a third after RANSAC became bounded by min_inliers (`PoseConfig.bound_by_min_inliers`;
+18:05 UTC, 88 s) gave them again, cell for cell.
 Besides the brief's `night`, a harsher `dark` column (NIGHT["dark"]) is included as a stress test.
 
 Queries (mean SIFT keypoints kept; queries whose VLAD top-1 database image is in their own scene):
