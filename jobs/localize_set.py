@@ -40,6 +40,7 @@ from ..pipeline.features.base import FeatureConfig
 from ..pipeline.fusion import FusionConfig, TruncationConfig
 from ..pipeline.global_features.base import GlobalConfig
 from ..pipeline.hloc_baseline import HierarchicalConfig
+from ..pipeline.index import IndexConfig
 from ..pipeline.localize import LocalizerConfig
 from ..pipeline.matchers import MatcherConfig
 from ..pipeline.pose import PoseConfig
@@ -100,11 +101,22 @@ class PipelineConfig:
 def localization_label(method: str, localizer: LocalizerConfig, hloc: HierarchicalConfig,
                        matcher: MatcherConfig) -> str:
     """Short name of a localization for output files: `light`, `heavy-ratio0.9`, `heavy-covis10`,
-    `hloc-top10-mnn`."""
+    `light-covis3-nprobe4`, `light-flat`, `hloc-top10-mnn`."""
     if method == "hloc":
         return f"hloc-top{hloc.num_retrieved}-{matcher.name}"
     return (localizer.variant + (f"-ratio{localizer.ratio:g}" if localizer.ratio is not None else "")
-            + (f"-covis{localizer.covisibility.top_images}" if localizer.covisibility is not None else ""))
+            + (f"-covis{localizer.covisibility.top_images}" if localizer.covisibility is not None else "")
+            + index_label(localizer.index))
+
+
+def index_label(index: IndexConfig) -> str:
+    """The index settings that change results, as a label suffix ("" for the defaults): kind
+    unless `auto`, nlist when set, nprobe when not the default."""
+    default = IndexConfig()
+    parts = ([index.kind] if index.kind != default.kind else []) \
+        + ([f"nlist{index.nlist}"] if index.nlist is not None else []) \
+        + ([f"nprobe{index.nprobe}"] if index.nprobe != default.nprobe else [])
+    return "".join(f"-{p}" for p in parts)
 
 
 def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
@@ -114,9 +126,11 @@ def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
                         device=feature.device)
 
 
-def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc", covisibility: int | None = None) -> PipelineConfig:
+def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc", covisibility: int | None = None,
+            index: IndexConfig = IndexConfig()) -> PipelineConfig:
     covis = None if covisibility is None else CovisibilityFilterConfig(top_images=covisibility)
-    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant, pose=PIPELINE_POSE, covisibility=covis),
+    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant, pose=PIPELINE_POSE, covisibility=covis,
+                                                                   index=index),
                           method=method, hloc=HierarchicalConfig(pose=PIPELINE_POSE))
 
 
@@ -133,6 +147,10 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     # poses and 3-8x less PnP time on the rendered city (docs/benchmark.md)
     "fuseloc-light-covis": _preset("light", FusionConfig(lambda_=0.5), covisibility=10),
     "fuseloc-heavy-covis": _preset("heavy", FusionConfig(lambda_=0.5), covisibility=10),
+    # the fastest point measured at unchanged recall (bench/query_speed.py): vote on the top 3
+    # images, IVF visiting 4 cells (maps above 10k points; smaller ones are searched exactly)
+    "fuseloc-light-fast": _preset("light", FusionConfig(lambda_=0.5), covisibility=3, index=IndexConfig(nprobe=4)),
+    "fuseloc-heavy-fast": _preset("heavy", FusionConfig(lambda_=0.5), covisibility=3, index=IndexConfig(nprobe=4)),
     "vanilla": _preset("light", FusionConfig(lambda_=1.0)),
     "hloc": _preset("light", FusionConfig(lambda_=1.0), method="hloc"),
 }

@@ -94,11 +94,12 @@ def test_localize_index_flags(runs, manifest, tmp_path, capsys):
     exact search finds; an unknown preset exits 2 naming the known ones."""
     out, _ = runs
     codebook = out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.5-random-0.npz"
+    labels = {"exact": "light-flat", "ivf": "light-ivf-flat-nlist8-nprobe8"}  # provenance in the names
     for name, flags in (("exact", ["--index", "exact"]), ("ivf", ["--index", "ivf", "--nlist", "8", "--nprobe", "8"])):
         assert main(["localize", str(manifest), str(codebook), "--out", str(tmp_path / name), *flags]) == 0
-    exact, ivf = (read_records(tmp_path / name / "records-light.parquet") for name in ("exact", "ivf"))
+    exact, ivf = (read_records(tmp_path / name / f"records-{labels[name]}.parquet") for name in ("exact", "ivf"))
     assert {r.info["index"] for r in exact} == {"flat"} and {r.info["index"] for r in ivf} == {"ivf-flat"}
-    exact_poses, ivf_poses = (read_poses(tmp_path / name / "results-light.txt") for name in ("exact", "ivf"))
+    exact_poses, ivf_poses = (read_poses(tmp_path / name / f"results-{labels[name]}.txt") for name in ("exact", "ivf"))
     assert len(exact_poses) >= 3 and ivf_poses.keys() == exact_poses.keys()
     for name, pose in exact_poses.items():  # same matches, same seeded RANSAC: the same poses
         np.testing.assert_allclose(ivf_poses[name].matrix(), pose.matrix(), atol=1e-6)
@@ -117,6 +118,17 @@ def test_index_flags_override_the_default():
     assert _index(Namespace(index=None, nprobe=3, nlist=None), default) == IndexConfig(nprobe=3)
     config = _index(Namespace(index="ivf-fp16", nprobe=None, nlist=256), default)
     assert (config.kind, config.nprobe, config.nlist) == ("ivf-fp16", 32, 256)  # a preset replaces the default
+
+
+def test_localization_labels_record_the_index():
+    from fuseloc.jobs.localize_set import PIPELINE_PRESETS, index_label
+    from fuseloc.pipeline.index import IndexConfig
+
+    assert index_label(IndexConfig()) == index_label(IndexConfig(num_threads=1, device="cpu")) == ""
+    assert index_label(IndexConfig(kind="hnsw")) == "-hnsw"
+    assert index_label(IndexConfig(kind="ivf-fp16", nlist=256, nprobe=2)) == "-ivf-fp16-nlist256-nprobe2"
+    assert PIPELINE_PRESETS["fuseloc-light-covis"].label == "light-covis10"
+    assert PIPELINE_PRESETS["fuseloc-heavy-fast"].label == "heavy-covis3-nprobe4"
 
 
 def test_unknown_preset_exits_2(manifest, tmp_path, capsys):
