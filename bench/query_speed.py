@@ -52,13 +52,16 @@ storing fp16 codes by default (`auto`). Same quiet machine, after them (load 0.8
 |---|---|---|---|---|---|---|
 | `--index auto --covisibility 10` (nprobe 32, fp16) | 50.5 | 50.4 | 29.6 | 42.1 | 34.8 | 1.18x, 1.76x |
 | `--index auto --nprobe 8 --covisibility 3` | 40.2 | 38.4 | 10.9 | 21.4 | 33.8 | 3.11x, 4.45x |
+| `--index auto --nprobe 4 --covisibility 3` (the `*-fast` pipeline presets) | 43.2 | 42.3 | 9.9 | 18.2 | 41.3 | 4.19x, 5.30x |
+| `--index auto --nprobe 2 --covisibility 3` | 49.5 | 46.8 | 8.9 | 16.3 | 45.7 | 5.15x, 6.06x |
 | `--index auto --nlist 256 --nprobe 2 --covisibility 3` (2 runs) | 38.5-40.7 | 37.6-41.1 | 7.0-8.3 | 15.3-15.7 | 34.7-36.1 | 4.19-5.13x, 5.62-6.08x |
 | `... --min-iterations 100` (2 runs) | 37.7-42.8 | 37.2-44.2 | 6.8-7.7 | 14.1-15.7 | 36.9-37.9 | 4.77-5.59x, 6.13-6.33x |
 | `--index ivf --nlist 256 --nprobe 2 --covisibility 3 --min-iterations 100` (2 runs) | 39.5-42.9 | 37.4-41.3 | 8.1-8.6 | 16.2-16.8 | 32.8-34.9 | 4.04-4.05x, 5.38-5.42x |
 
 (median ms per query.) Recall within (0.25 m, 2 deg) is unchanged by both changes: at nlist 256
 / nprobe 2 / top 3 light-covis localizes 28 of 96, as plain light does with exact search
-(29.2 %), heavy-covis 35 (36.5 %), hloc 32; at nprobe 8 light-covis 28, heavy-covis 36. The
+(29.2 %), heavy-covis 35 (36.5 %), hloc 32; at nprobe 8 light-covis 28, heavy-covis 36; with
+the default 638 cells, nprobe 4: light-covis 28, heavy-covis 35; nprobe 2: 28 and 34. The
 issue's 3x for the light variant holds at nlist 256 / nprobe 2 / top 3 in every run, on the
 median (4.0-5.6x) and the mean (5.4-6.3x): search ~3-4 ms, vote + PnP ~3-4 ms; and at nprobe 8
 / top 3 (3.1x, 4.5x). Plain light (no vote) stays near 1x: its RANSAC over 1,024 matches at
