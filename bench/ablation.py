@@ -92,19 +92,17 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fuseloc_benchmark import FEATURE, INDEX, POSE, ROOT, _score, dataset_manifest  # noqa: E402
-
-from fuseloc.jobs.localize_set import (  # noqa: E402
-    FEATURES_DIR, build_codebook_stage, extract_global, extract_local, localize_queries, map_model,
-    pipeline_preset, records_path,
+from fuseloc_benchmark import (  # noqa: E402
+    INDEX, POSE, ROOT, BenchDataset, _score, prepare_dataset, write_with_notes,
 )
+
+from fuseloc.jobs.localize_set import build_codebook_stage, localize_queries, records_path  # noqa: E402
 from fuseloc.pipeline.evaluation import Evaluation, threshold_label  # noqa: E402
 from fuseloc.pipeline.fusion import FusionConfig, TruncationConfig  # noqa: E402
 from fuseloc.pipeline.index import IndexConfig  # noqa: E402
@@ -124,37 +122,6 @@ INDEXES: dict[str, tuple[IndexConfig, str]] = {
 }
 
 
-@dataclass(frozen=True)
-class Dataset:
-    """The benchmark's cached inputs of one dataset."""
-
-    name: str
-    out: Path
-    manifest: Path
-    model: Path
-    features: Path
-    db_globals: Path
-
-
-def prepare(name: str, out_root: Path) -> Dataset:
-    """Manifest, map, database features and globals of `name` under `out_root/name` (the
-    benchmark's stages; all reused from disk when the benchmark ran)."""
-    out = out_root / name
-    out.mkdir(parents=True, exist_ok=True)
-    if name == "strecha-hard":  # as the benchmark: strecha-hard shares strecha's feature store
-        link = out / FEATURES_DIR
-        if not link.exists():
-            (out_root / "strecha" / FEATURES_DIR).mkdir(parents=True, exist_ok=True)
-            link.symlink_to((out_root / "strecha" / FEATURES_DIR).resolve(), target_is_directory=True)
-    manifest = dataset_manifest(name, out)
-    base = pipeline_preset("vanilla").with_feature(**FEATURE)
-    features = out / FEATURES_DIR
-    model = map_model(manifest, base, out)
-    extract_local(manifest, base.feature, features, "db")
-    db_globals = extract_global(manifest, base.global_descriptor, out, "db", features)
-    return Dataset(name, out, manifest, model, features, db_globals)
-
-
 def fusion_for(lambda_: float, scale: str, truncation: str = "random-0") -> FusionConfig:
     """lambda = 1 is local-only whatever the scaling: one codebook (`fuse-l1-random-0`)."""
     if lambda_ == 1.0:
@@ -163,7 +130,7 @@ def fusion_for(lambda_: float, scale: str, truncation: str = "random-0") -> Fusi
                         global_scale="unit" if scale == "unit" else "none")
 
 
-def localize_setting(ds: Dataset, fusion: FusionConfig, variant: str) -> Evaluation:
+def localize_setting(ds: BenchDataset, fusion: FusionConfig, variant: str) -> Evaluation:
     """Codebook of `fusion` (built or reused) + localization with `variant` (run or reused);
     the benchmark's flat run is reused where it exists, else the dataset's index is used."""
     index, suffix = INDEXES[ds.name]
@@ -174,9 +141,8 @@ def localize_setting(ds: Dataset, fusion: FusionConfig, variant: str) -> Evaluat
     if records_path(flat).is_file():
         results = flat
     elif not records_path(results).is_file():
-        base = pipeline_preset("vanilla").with_feature(**FEATURE)
         t = time.perf_counter()
-        codebook = build_codebook_stage(ds.model, base.feature, ds.features, ds.db_globals, fusion, ds.out)
+        codebook = build_codebook_stage(ds.model, ds.base.feature, ds.features, ds.db_globals, fusion, ds.out)
         t_cb = time.perf_counter() - t
         config = LocalizerConfig(variant=variant, pose=POSE, index=index)
         localize_queries(ds.manifest, codebook, config, run_dir, feature_dir=ds.features, global_dir=ds.out,
@@ -188,14 +154,14 @@ def localize_setting(ds: Dataset, fusion: FusionConfig, variant: str) -> Evaluat
     return e
 
 
-def hloc_evaluation(ds: Dataset) -> Evaluation:
+def hloc_evaluation(ds: BenchDataset) -> Evaluation:
     results = ds.out / "hloc-top10-mnn" / "results-hloc-top10-mnn.txt"
     if not records_path(results).is_file():
         raise SystemExit(f"{results} missing: run bench/fuseloc_benchmark.py --datasets {ds.name} first")
     return _score(ds.manifest, results)[0]
 
 
-def lambda_ablation(ds: Dataset, lambdas=LAMBDAS, scales=SCALES, variants=VARIANTS) -> dict[str, dict]:
+def lambda_ablation(ds: BenchDataset, lambdas=LAMBDAS, scales=SCALES, variants=VARIANTS) -> dict[str, dict]:
     """{"light paper": {lambda: [recall % x 3 thresholds]}, ...} plus the references
     "local-only" and "hloc" ({None: [...]})."""
     table: dict[str, dict] = {}
@@ -208,7 +174,7 @@ def lambda_ablation(ds: Dataset, lambdas=LAMBDAS, scales=SCALES, variants=VARIAN
     return table
 
 
-def truncation_ablation(ds: Dataset, lambda_: float, scale: str, truncations=TRUNCATIONS,
+def truncation_ablation(ds: BenchDataset, lambda_: float, scale: str, truncations=TRUNCATIONS,
                         variants=VARIANTS) -> dict[str, dict]:
     """{"light": {truncation: [recall % x 3]}, "heavy": {...}} at one lambda and scaling."""
     return {variant: {t: list(localize_setting(ds, fusion_for(lambda_, scale, t), variant).recall_percent)
@@ -319,7 +285,7 @@ def run(datasets, out_root: Path, lambdas=LAMBDAS, truncations=TRUNCATIONS, trun
     results = {}
     for name in datasets:
         t = time.perf_counter()
-        ds = prepare(name, out_root)
+        ds = prepare_dataset(name, out_root)
         scales = SCALES if paper_scaling_on is None or name in paper_scaling_on else ("unit",)
         table: dict = {"lambda": lambda_ablation(ds, lambdas, scales, variants), "truncation": {}}
         if truncations:
@@ -338,9 +304,7 @@ def run(datasets, out_root: Path, lambdas=LAMBDAS, truncations=TRUNCATIONS, trun
 def write_doc(results: dict, path: Path, figures: dict[str, Path], command: str, seconds: float) -> Path:
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    old = path.read_text(encoding="utf-8") if path.is_file() else ""
-    notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
-    text = [f"# Ablations: lambda and truncation", "",
+    text = ["# Ablations: lambda and truncation", "",
             f"Produced by `.venv/bin/python {command}` on {when} (this invocation {seconds:.0f} s wall; "
             f"stages on disk are reused; load average at the end {load}; shared 2-core CPU machine).", "",
             DOC_SETUP, ""]
@@ -352,12 +316,9 @@ def write_doc(results: dict, path: Path, figures: dict[str, Path], command: str,
             text += [f"Recall (%) at {table['thresholds'][0]} per truncation:", "", format_truncation_table(table), ""]
     for label, fig in figures.items():
         text += [f"![{label}]({os.path.relpath(fig, path.parent)})", ""]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(text) + "\n" + notes, encoding="utf-8")
-    return path
+    return write_with_notes(path, "\n".join(text))
 
 
-NOTES_MARKER = "<!-- findings: hand-written, kept when the tables are regenerated -->"
 DOC_SETUP = """Setup as in docs/benchmark.md (SIFT 1024 keypoints, VLAD-64 global truncated 8192 -> 128,
 PoseLib RANSAC-PnP 8 px, at most 10k iterations). `paper`: the paper's formula
 `lambda * local + (1 - lambda) * trunc(global)`; `unit`: the truncated global rescaled to unit

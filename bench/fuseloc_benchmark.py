@@ -198,9 +198,22 @@ def _score(manifest, results: Path) -> tuple[Evaluation, float]:
     return e, len(records) / max(seconds, 1e-9)
 
 
-def run_dataset(name: str, out_root: Path) -> list[Row]:
-    from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
+@dataclass(frozen=True)
+class BenchDataset:
+    """One dataset's cached inputs under out_root/name: manifest, map, database features and
+    globals, and the pipeline configuration they were made with."""
 
+    name: str
+    out: Path
+    manifest: Path
+    base: PipelineConfig
+    model: Path
+    features: Path
+    db_globals: Path
+
+
+def prepare_dataset(name: str, out_root: Path) -> BenchDataset:
+    """The map, database features and globals of `name` (each stage reused from disk when done)."""
     out = out_root / name
     out.mkdir(parents=True, exist_ok=True)
     if name == "strecha-hard":  # same images as `strecha`: share its feature store
@@ -216,6 +229,23 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
     extract_local(manifest, base.feature, features, "db")
     db_globals = extract_global(manifest, base.global_descriptor, out, "db", features)
     logger.info("%s: map, features and globals ready in %.0f s", name, time.perf_counter() - t)
+    return BenchDataset(name, out, manifest, base, model, features, db_globals)
+
+
+def write_with_notes(path: Path, text: str) -> Path:
+    """Write generated `text` to `path`, keeping the hand-written findings below NOTES_MARKER."""
+    old = path.read_text(encoding="utf-8") if path.is_file() else ""
+    notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text + "\n" + notes, encoding="utf-8")
+    return path
+
+
+def run_dataset(name: str, out_root: Path) -> list[Row]:
+    from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
+
+    ds = prepare_dataset(name, out_root)
+    out, manifest, base, model, features, db_globals = ds.out, ds.manifest, ds.base, ds.model, ds.features, ds.db_globals
 
     rows: list[Row] = []
     vanilla_codebook = None
@@ -317,12 +347,8 @@ def main(argv=None) -> int:
         sections.append(section(name, rows, time.perf_counter() - t))
         print(sections[-1], flush=True)
     if args.docs is not None:
-        args.docs.parent.mkdir(parents=True, exist_ok=True)
         command = "bench/fuseloc_benchmark.py --datasets " + " ".join(args.datasets) + f" --out {args.out}"
-        # hand-written findings below the marker survive a regeneration of the tables
-        old = args.docs.read_text(encoding="utf-8") if args.docs.is_file() else ""
-        notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
-        args.docs.write_text(DOC_HEAD.format(command=command) + "\n".join(sections) + "\n" + notes, encoding="utf-8")
+        write_with_notes(args.docs, DOC_HEAD.format(command=command) + "\n".join(sections))
         print(f"wrote {args.docs}")
     return 0
 

@@ -126,7 +126,7 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: fl
     if nlist is not None:
         index_config = replace(index_config, nlist=nlist)
     index = build_index(fused.descriptors, index_config)  # one index, shared by the FUSELOC variants
-    visibility = PointVisibility.from_model(fused.meta["local_features"]["model"], fused)
+    visibility = PointVisibility.from_codebook(fused)
     covis = CovisibilityFilterConfig(top_images=covisibility)
     localizers = {"hloc": hloc}
     for variant in ("light", "heavy"):

@@ -209,7 +209,7 @@ def build_localizers(codebooks):
     for label, tag, variant, covis in FUSELOC_METHODS:
         cb = codebooks[tag]
         if covis and tag not in visibility:
-            visibility[tag] = PointVisibility.from_model(cb.meta["local_features"]["model"], cb)
+            visibility[tag] = PointVisibility.from_codebook(cb)
         config = LocalizerConfig(variant=variant, pose=POSE, index=INDEX, covisibility=COVIS if covis else None)
         localizers[label] = Localizer(cb, config=config, visibility=visibility.get(tag))
     vanilla = codebooks["fuse-l1-random-0"]

@@ -13,7 +13,7 @@ map (4 bytes per observation).
 Repeated facades elsewhere in the city also collect votes; keeping several images lets RANSAC
 choose among them, and the kept set is still mostly inliers, so RANSAC stops early.
 
-    >>> visibility = PointVisibility.from_model(model_path, codebook)        # doctest: +SKIP
+    >>> visibility = PointVisibility.from_codebook(codebook)                # doctest: +SKIP
     >>> keep = visibility.filter(points, top_images=10)                       # [K] bool
 """
 from __future__ import annotations
@@ -109,6 +109,12 @@ class PointVisibility:
         logger.info("covisibility: %d observations of %d points (%.1f MB)", len(visibility.images),
                     visibility.num_points, visibility.nbytes / 1e6)
         return visibility
+
+    @classmethod
+    def from_codebook(cls, codebook) -> PointVisibility:
+        """The visibility of `codebook`'s points from the COLMAP model it records
+        (`meta["local_features"]["model"]`)."""
+        return cls.from_model(codebook.meta.get("local_features", {}).get("model"), codebook)
 
     def votes(self, points: np.ndarray) -> np.ndarray:
         """Matched codebook rows `[K]` -> votes per database image `[M]` (one per match whose

@@ -225,7 +225,8 @@ class CoarseQuantizer:
         cells, dist = np.empty((n, nprobe), np.int64), np.empty((n, nprobe), np.float32)
         step = max(1, self.MAX_BLOCK // num_cells)
         for lo in range(0, n, step):
-            q = queries[lo:lo + step]
+            block = slice(lo, lo + step)
+            q = queries[block]
             d = q @ self.centroids_t  # [n x C]: |c|^2 - 2 q.c (without |q|^2), in place
             d *= -2
             d += self.centroid_norms
@@ -235,15 +236,15 @@ class CoarseQuantizer:
             if nprobe <= 16:
                 for j in range(nprobe):
                     c = d.argmin(1)
-                    cells[lo + rows, j], dist[lo + rows, j] = c, d[rows, c]
+                    cells[block, j], dist[block, j] = c, d[rows, c]
                     d[rows, c] = np.inf
             else:
                 part = np.argpartition(d, nprobe - 1, axis=1)[:, :nprobe]
                 part_d = np.take_along_axis(d, part, 1)
                 order = np.argsort(part_d, axis=1)
-                cells[lo:lo + len(q)] = np.take_along_axis(part, order, 1)
-                dist[lo:lo + len(q)] = np.take_along_axis(part_d, order, 1)
-            dist[lo:lo + len(q)] += (q.astype(np.float32) ** 2).sum(1, keepdims=True)
+                cells[block] = np.take_along_axis(part, order, 1)
+                dist[block] = np.take_along_axis(part_d, order, 1)
+            dist[block] += (q * q).sum(1, keepdims=True)
         return cells, np.maximum(dist, 0)
 
 

@@ -145,7 +145,7 @@ class Localizer:
         self.visibility = None
         if config.covisibility is not None:
             if visibility is None:
-                visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model"), codebook)
+                visibility = PointVisibility.from_codebook(codebook)
             if visibility.num_points != codebook.num_points or visibility.num_images != len(codebook.db_image_names):
                 raise ShapeError(f"visibility of {visibility.num_points} points / {visibility.num_images} images "
                                  f"does not belong to a codebook of {codebook.num_points} / "

@@ -139,7 +139,7 @@ def load_map(config: ServeConfig, local_cache: dict | None = None) -> LoadedMap:
         extractors, reason = _extractors(codebook, local_cache)
     visibility = None
     if config.covisibility is not None:  # one incidence table for both variants
-        visibility = PointVisibility.from_model(codebook.meta.get("local_features", {}).get("model"), codebook)
+        visibility = PointVisibility.from_codebook(codebook)
     localizers = {v: Localizer(codebook, config=c, index=index, visibility=visibility) for v, c in configs.items()}
     variants = list(localizers)
     logger.info("map %s version %s: %d points x %d, %s index, variants %s, extraction %s (%.1f s)",
