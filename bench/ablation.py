@@ -99,10 +99,20 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fuseloc_benchmark import (  # noqa: E402
-    INDEX, POSE, ROOT, BenchDataset, _score, prepare_dataset, write_with_notes,
+    INDEX,
+    POSE,
+    ROOT,
+    BenchDataset,
+    _score,
+    prepare_dataset,
+    write_with_notes,
 )
 
-from fuseloc.jobs.localize_set import build_codebook_stage, localize_queries, records_path  # noqa: E402
+from fuseloc.jobs.localize_set import (  # noqa: E402
+    build_codebook_stage,
+    localize_queries,
+    records_path,
+)
 from fuseloc.pipeline.evaluation import Evaluation, threshold_label  # noqa: E402
 from fuseloc.pipeline.fusion import FusionConfig, TruncationConfig  # noqa: E402
 from fuseloc.pipeline.index import IndexConfig  # noqa: E402

@@ -44,9 +44,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fuseloc.jobs.localize_set import FEATURES_DIR, build_codebook_stage, global_path, pipeline_preset
+from fuseloc.core.geometry import project, to_camera
+from fuseloc.jobs.localize_set import (
+    FEATURES_DIR,
+    build_codebook_stage,
+    global_path,
+    pipeline_preset,
+)
 from fuseloc.pipeline.fusion import FusionConfig
-from fuseloc.pipeline.geometry import project, to_camera
 from fuseloc.pipeline.localize import Localizer, LocalizerConfig
 from fuseloc.pipeline.viz import in_frustum
 

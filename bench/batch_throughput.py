@@ -1,4 +1,4 @@
-"""Throughput of the batch localization job (jobs.evaluate_job) from precomputed descriptors,
+"""Throughput of the batch localization job (jobs.batch_localize) from precomputed descriptors,
 for comparison with the service's load test (bench/load_test.py; the issue's bar: batch
 throughput >= 80% of the service's best localizations/s).
 
@@ -45,7 +45,11 @@ BAR_FRACTION = 0.8
 def replicated_inputs(codebook_path: Path, manifest: Path, out: Path, repeat: int):
     """Manifest (no ground truth), feature store and global descriptors holding the scene's
     queries `repeat` times; feature files are symlinks into the load test's store."""
-    from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors, write_global_descriptors
+    from fuseloc.storage.codebook_file import (
+        load_codebook,
+        read_global_descriptors,
+        write_global_descriptors,
+    )
     from fuseloc.storage.feature_store import FeatureStore
     from fuseloc.storage.manifest import DatasetManifest, load_manifest, save_manifest
     from fuseloc.storage.queries import QueryEntry, read_query_list, write_query_list
@@ -106,9 +110,9 @@ def choose_scene(name: str | None, pick_scene) -> tuple[str, Path]:
 
 
 def run_job(manifest, codebook, config, run_dir) -> dict:
-    from fuseloc.jobs.evaluate_job import evaluate_queries
+    from fuseloc.jobs.batch_localize import localize_batch
 
-    return json.loads(evaluate_queries(manifest, codebook, config, run_dir, resume=False).read_text())
+    return json.loads(localize_batch(manifest, codebook, config, run_dir, resume=False).read_text())
 
 
 def main(argv=None) -> int:
@@ -130,7 +134,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT / "bench"))
     from load_test import bench_cache, build_inputs, pick_scene
 
-    from fuseloc.jobs.evaluate_job import BatchConfig
+    from fuseloc.jobs.batch_localize import BatchConfig
     from fuseloc.jobs.ray_runtime import init_ray
     from fuseloc.pipeline.localize import LocalizerConfig
     from fuseloc.pipeline.pose import POSE_PRESETS

@@ -96,6 +96,7 @@ def _fountain_map(work: Path, feature) -> tuple[Path, Path]:
 def bench_images(args) -> dict:
     import numpy as np
     import torch
+
     from fuseloc.jobs.build import BuildConfig
     from fuseloc.jobs.build.encode import ImageEncoder
     from fuseloc.jobs.build.spill import SpillDir, spill_partials

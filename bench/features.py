@@ -16,8 +16,8 @@ from pathlib import Path
 import torch
 
 from fuseloc.pipeline.features import FEATURES, FeatureConfig, get_extractor
-from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.matchers import LIGHTGLUE_WEIGHTS, MatcherConfig, get_matcher
+from fuseloc.storage.images import read_image
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_IMAGES = [ROOT.parent / "shared/data/strecha/fountain-P11/images" / f"000{i}.jpg" for i in (0, 1)]

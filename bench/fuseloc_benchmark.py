@@ -38,12 +38,24 @@ from pathlib import Path
 import numpy as np
 
 from fuseloc.jobs.localize_set import (
-    FEATURES_DIR, PipelineConfig, build_codebook_stage, extract_global, extract_local, localize_queries,
-    map_model, pipeline_preset, records_path,
+    FEATURES_DIR,
+    PipelineConfig,
+    build_codebook_stage,
+    extract_global,
+    extract_local,
+    localize_queries,
+    map_model,
+    pipeline_preset,
+    records_path,
 )
-from fuseloc.pipeline.evaluation import Evaluation, evaluate, format_pose_error, threshold_label
-from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
+from fuseloc.pipeline.evaluation import (
+    Evaluation,
+    evaluate,
+    format_pose_error,
+    threshold_label,
+)
+from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.index import IndexConfig
 from fuseloc.pipeline.localize import LocalizerConfig
 from fuseloc.pipeline.pose import PoseConfig
@@ -97,10 +109,11 @@ class Row:
 
 def _strecha(out: Path, hard: bool) -> Path:
     """The three scenes in one map; `hard`: database i % 3 == 0 only (i % 3 == 2 dropped)."""
+    import pycolmap
+
     from fuseloc.storage.colmap import add_posed_image, read_model, write_model
     from fuseloc.storage.manifest import load_manifest, save_manifest
     from fuseloc.storage.strecha import import_strecha
-    import pycolmap
 
     folder = out / "data"
     manifest = folder / "dataset.json"

@@ -235,7 +235,11 @@ def localize_all(localizer, qs: QuerySet):
 
 
 def run_recall(args) -> int:
-    from fuseloc.pipeline.evaluation import estimates_from_records, evaluate, threshold_label
+    from fuseloc.pipeline.evaluation import (
+        estimates_from_records,
+        evaluate,
+        threshold_label,
+    )
     from fuseloc.pipeline.localize import Localizer, LocalizerConfig
     from fuseloc.storage.codebook_file import load_codebook
 

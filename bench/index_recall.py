@@ -44,10 +44,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fuseloc.pipeline.features.base import FeatureConfig
+from fuseloc.core.features import FeatureConfig
 from fuseloc.pipeline.features.registry import get_extractor
-from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.index import IndexConfig, build_index
+from fuseloc.storage.images import read_image
 
 ROOT = Path(__file__).resolve().parents[1]
 STRECHA = ROOT.parent / "shared" / "data" / "strecha"

@@ -81,9 +81,15 @@ def pick_scene(name: str | None = None) -> tuple[str, Path]:
 
 def build_inputs(scene: str, source: Path, out: Path):
     """Codebook (.npz) and encoded query bodies for `scene`, built once into `out`."""
-    from fuseloc.jobs.localize_set import (PipelineConfig, build_codebook_stage, extract_global, extract_local,
-                                           map_model, vlad_for)
-    from fuseloc.pipeline.features.base import FeatureConfig
+    from fuseloc.core.features import FeatureConfig
+    from fuseloc.jobs.localize_set import (
+        PipelineConfig,
+        build_codebook_stage,
+        extract_global,
+        extract_local,
+        map_model,
+        vlad_for,
+    )
     from fuseloc.pipeline.fusion import FusionConfig
     from fuseloc.serving.codec import encode_features
     from fuseloc.storage.codebook_file import read_global_descriptors
@@ -131,7 +137,7 @@ def bench_cache(scene: str) -> dict | None:
 def cached_inputs(query_features: Path, query_globals: Path, queries: Path):
     """Encoded query bodies from precomputed features: a FeatureStore folder, a global
     descriptor .npz and an hloc query list (name, camera)."""
-    from fuseloc.pipeline.errors import FuseLocError
+    from fuseloc.core.errors import FuseLocError
     from fuseloc.serving.codec import encode_features
     from fuseloc.storage.codebook_file import read_global_descriptors
     from fuseloc.storage.feature_store import FeatureStore

@@ -71,7 +71,7 @@ CLOSE_M = 10.0  # retrieval counted correct within this distance (and MAX_ANGLE_
 
 def centre_and_axis(cam_from_world) -> tuple[np.ndarray, np.ndarray]:
     """Camera centre `[3]` and optical axis (camera z in the world) `[3]` of a pycolmap.Rigid3d."""
-    from fuseloc.pipeline.geometry import camera_center
+    from fuseloc.core.geometry import camera_center
 
     return camera_center(cam_from_world), cam_from_world.rotation.matrix()[2]
 

@@ -79,7 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fuseloc.pipeline.evaluation import pose_error
+from fuseloc.core.geometry import pose_error
 
 sys.path.insert(0, str(Path(__file__).parent))
 from fuseloc_benchmark import POSE  # noqa: E402  (one pose setup for the whole benchmark)
@@ -103,9 +103,8 @@ def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: fl
                      pose=POSE, nlist: int | None = None):
     from fuseloc.jobs.localize_set import _localizer
     from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
-    from fuseloc.pipeline.index import build_index
     from fuseloc.pipeline.hloc_baseline import HierarchicalConfig
-    from fuseloc.pipeline.index import INDEX_PRESETS
+    from fuseloc.pipeline.index import INDEX_PRESETS, build_index
     from fuseloc.pipeline.localize import Localizer, LocalizerConfig
     from fuseloc.pipeline.matchers import MatcherConfig
     from fuseloc.storage.codebook_file import load_codebook

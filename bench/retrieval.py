@@ -27,8 +27,15 @@ import numpy as np
 import torch
 from PIL import Image
 
-from fuseloc.pipeline.global_features.registry import get_global_extractor, global_config
-from fuseloc.pipeline.global_features.retrieval import nearest_database_images, pose_neighbours, recall_at_k
+from fuseloc.pipeline.global_features.registry import (
+    get_global_extractor,
+    global_config,
+)
+from fuseloc.pipeline.global_features.retrieval import (
+    nearest_database_images,
+    pose_neighbours,
+    recall_at_k,
+)
 from fuseloc.storage.strecha import scene_cameras
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +64,7 @@ def strecha_set(root: Path, image_max: int):
 def dataset_set(dataset: Path, image_max: int):
     """A FuseLoc dataset folder -> the same tuple as `strecha_set` plus each image's query
     condition (the folder after `query/`, e.g. `query/night/q0001.png`; None for the database)."""
-    from fuseloc.pipeline.geometry import camera_center
+    from fuseloc.core.geometry import camera_center
     from fuseloc.storage.colmap import read_model
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses

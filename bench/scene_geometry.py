@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from fuseloc.core.geometry import to_camera
 from fuseloc.jobs.localize_set import map_model, pipeline_preset
-from fuseloc.pipeline.geometry import to_camera
 from fuseloc.pipeline.scene import read_depth
 from fuseloc.pipeline.scene.layout import KIND_NAMES, load_layout
 from fuseloc.storage.colmap import model_stats, read_model

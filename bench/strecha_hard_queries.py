@@ -21,7 +21,7 @@ sigma 4/255 seeded per image name, 8-bit quantisation (the city renderer's
 `pipeline.scene.render.apply_condition` does the photographing). Budgets 256, 512, 1024:
 SIFT `FeatureConfig(name="sift", max_keypoints=budget, resize_max=1024)` (COLMAP keeps the
 coarsest-scale features); the query's VLAD is computed from those same keypoints with the map's
-fitted vocabulary (`get_global_extractor(codebook.global_config(), codebook.global_state)`).
+fitted vocabulary (`QueryEncoder.from_codebook(codebook)`).
 Query features are cached in outputs/bench/strecha/hard-queries/<condition>-<tag>/ (FeatureStore).
 
 Methods: local-only (vanilla codebook, lambda = 1), light and heavy for the paper l0.5 and the
@@ -133,6 +133,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fuseloc_benchmark import COVIS, INDEX, POSE, ROOT, STRECHA_SCENES  # noqa: E402
 from index_localization import CODEBOOK, load_average, set_threads  # noqa: E402
 
+from fuseloc.pipeline.query_encoder import QueryEncoder
+
 logger = logging.getLogger("strecha_hard_queries")
 
 OUT = ROOT / "outputs" / "bench" / "strecha"
@@ -173,11 +175,11 @@ def night_like(image: np.ndarray, name: str, condition: str = "night", seed: int
 def query_features(condition: str, budget: int, queries, images_root: Path, global_extractor):
     """{name: (LocalFeatures, global `[G]`)} of every query under `condition` with `budget`
     keypoints; local features cached in a FeatureStore, the VLAD recomputed (cheap)."""
-    from fuseloc.pipeline.features.base import FeatureConfig
+    from fuseloc.core.features import FeatureConfig
     from fuseloc.pipeline.features.registry import get_extractor
     from fuseloc.pipeline.features.resize import resize_max_side, to_original_pixels
-    from fuseloc.pipeline.images import read_image
     from fuseloc.storage.feature_store import FeatureStore
+    from fuseloc.storage.images import read_image
 
     config = FeatureConfig(name="sift", max_keypoints=budget, resize_max=RESIZE_MAX)
     store = FeatureStore(CACHE / f"{condition}-{config.tag}")
@@ -225,8 +227,7 @@ def scene_of(name: str) -> str:
 
 
 def run():
-    from fuseloc.pipeline.evaluation import pose_error
-    from fuseloc.pipeline.global_features.registry import get_global_extractor
+    from fuseloc.core.geometry import pose_error
     from fuseloc.storage.codebook_file import load_codebook
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
@@ -240,7 +241,7 @@ def run():
     tags = sorted({t for _, t, _, _ in FUSELOC_METHODS})
     codebooks = {t: load_codebook(OUT / CODEBOOK.format(tag=t)) for t in tags}
     vanilla = codebooks["fuse-l1-random-0"]
-    global_extractor = get_global_extractor(vanilla.global_config(), state=vanilla.global_state)
+    global_extractor = QueryEncoder.from_codebook(vanilla).global_extractor
     localizers = build_localizers(codebooks)
 
     # results[method][(condition, budget)][name] = ((dt, dr) or None if not localized, inliers, matches)

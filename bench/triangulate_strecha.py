@@ -20,7 +20,11 @@ from pathlib import Path
 
 from fuseloc.pipeline.features.registry import default_config
 from fuseloc.pipeline.matchers import MatcherConfig
-from fuseloc.pipeline.triangulation import TriangulationConfig, resize_factor, triangulate_map
+from fuseloc.pipeline.triangulation import (
+    TriangulationConfig,
+    resize_factor,
+    triangulate_map,
+)
 from fuseloc.storage.colmap import model_stats, read_model
 from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.strecha import import_strecha

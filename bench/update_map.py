@@ -53,7 +53,11 @@ from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.global_features.base import GlobalConfig
 from fuseloc.pipeline.map_update import update_map_geometry
 from fuseloc.pipeline.matchers import MatcherConfig
-from fuseloc.pipeline.triangulation import MapPaths, TriangulationConfig, triangulate_map
+from fuseloc.pipeline.triangulation import (
+    MapPaths,
+    TriangulationConfig,
+    triangulate_map,
+)
 from fuseloc.storage.codebook_store import CodebookStore
 from fuseloc.storage.colmap import add_posed_image, read_model
 from fuseloc.storage.manifest import load_manifest

@@ -16,7 +16,7 @@ import re
 import warnings
 from pathlib import Path
 
-from ..pipeline.errors import FormatError
+from ..core.errors import FormatError
 
 DNS1123 = r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$"
 QUANTITY = {"anyOf": [{"type": "integer", "minimum": 0},

@@ -28,7 +28,7 @@ import shlex
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ..pipeline.errors import ConfigError, UnknownNameError
+from ..core.errors import ConfigError, UnknownNameError
 from ..serving.config import ServeConfig, to_serve_config
 
 logger = logging.getLogger(__name__)

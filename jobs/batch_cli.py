@@ -1,7 +1,7 @@
-"""`fuseloc batch localize`: localize and score a whole query set on Ray (jobs.evaluate_job).
+"""`fuseloc batch localize`: localize and score a whole query set on Ray (jobs.batch_localize).
 
-    fuseloc batch localize data/dataset.json --codebook stores/city --variant heavy --out runs/heavy
-    fuseloc batch localize data/dataset.json --codebook map/codebook.npz --variant light --out runs/light \\
+    fuseloc batch localize data/dataset.json --codebook stores/city --localizer heavy --out runs/heavy
+    fuseloc batch localize data/dataset.json --codebook map/codebook.npz --localizer light --out runs/light \\
         --features map/features/sift-k512-r640 --global-descriptors map/global-vlad16-sift-k512-r640-queries.npz
 
 Writes results-{label}.txt, records-{label}.parquet, batch.json and (with ground truth)
@@ -12,15 +12,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .cli_options import add_localizer_args
+
 
 def _config(args):
     from dataclasses import replace
 
-    from .evaluate_job import batch_preset
-    from .localize_set import pose_config
+    from .batch_localize import BatchConfig
+    from .cli_options import localizer_config
 
-    base = batch_preset(args.variant)
-    localizer = replace(base.localizer, ratio=args.ratio, pose=pose_config(base.localizer.pose, args.pose_threshold))
+    base = BatchConfig(localizer=localizer_config(args))
+    localizer = base.localizer
     changes = {k: getattr(args, k) for k in ("batch_size", "extract_actors", "match_actors") if getattr(args, k) is not None}
     if args.actor_cpus is not None:
         changes.update(extract_cpus=args.actor_cpus, match_cpus=args.actor_cpus)
@@ -29,9 +31,9 @@ def _config(args):
 
 
 def _localize(args) -> int:
-    from .evaluate_job import evaluate_queries
+    from .batch_localize import localize_batch
 
-    path = evaluate_queries(args.manifest, args.codebook, _config(args), args.out, address=args.address,
+    path = localize_batch(args.manifest, args.codebook, _config(args), args.out, address=args.address,
                             resume=not args.no_resume)
     print(path)
     return 0
@@ -45,13 +47,11 @@ def register(subparsers) -> None:
     lo.add_argument("manifest", metavar="MANIFEST", help="dataset manifest (dataset.json, or its folder)")
     lo.add_argument("--codebook", required=True, metavar="STORE_OR_NPZ", help="codebook store folder or .npz codebook")
     lo.add_argument("--version", default=None, help="codebook store version (default: the latest)")
-    lo.add_argument("--variant", default="light", choices=["light", "heavy"], help="(default: light)")
+    add_localizer_args(lo)
     lo.add_argument("--out", required=True, type=Path, help="output folder (records parts, results, summary)")
     lo.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS or a local cluster)")
     lo.add_argument("--features", type=Path, default=None, help="precomputed query local features (FeatureStore folder)")
     lo.add_argument("--global-descriptors", type=Path, default=None, help="precomputed query global descriptors (.npz)")
-    lo.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
-    lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
     lo.add_argument("--batch-size", type=int, default=None, help="queries per actor call and records part (default: 8)")
     lo.add_argument("--extract-actors", type=int, default=None, help="feature actors (default: 1)")
     lo.add_argument("--match-actors", type=int, default=None, help="matching + pose actors (default: 1)")

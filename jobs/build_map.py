@@ -36,15 +36,16 @@ import logging
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
-from ..pipeline.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, CodebookError
-from ..pipeline.errors import ConfigError, FuseLocError
+from ..core.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, CodebookError
+from ..core.errors import ConfigError, FuseLocError
+from ..pipeline.codebook import codebook_meta
 from .build.config import BuildConfig
 from .build.reduce import run_reduce
 from .build.rows import raise_row_error, shard_rows
@@ -408,18 +409,11 @@ def plan_image_build(model_path: str | Path, images_root: str | Path, store_url:
     num_shards = _write_shard_inputs(spill, rec, image_ids, point_ids, config.shard_images)
     dim = feature_spec(config.feature.name).dim
     tstate = {k: np.asarray(v) for k, v in truncation_state.items()}
-    meta = {
-        "format": CODEBOOK_FORMAT,
-        "version": CODEBOOK_VERSION,
-        "fusion": config.fusion.to_dict(),
-        "fusion_tag": config.fusion.tag,
-        "truncation": {"name": str(tstate["name"]), "in_dim": int(tstate["in_dim"]), "out_dim": int(tstate["out_dim"])},
-        "local_features": {"name": config.feature.name, "tag": config.feature.tag, "config": asdict(config.feature)},
-        "global_descriptor": {"name": config.global_.name, "config": asdict(config.global_)},
-        "num_observations": 0,  # the store fills it in at publish
-        "build": {"job": "fuseloc.jobs.build_map", "shards": num_shards, "shard_images": config.shard_images,
-                  "fit_sample_images": len(_sample(names, config.fit_sample_images)), "num_images": len(names)},
-    }
+    meta = codebook_meta(config.fusion, tstate, config.feature, config.global_, model=model_path,
+                         feature_store=feature_dir,  # the store publishes num_observations
+                         build={"job": "fuseloc.jobs.build_map", "shards": num_shards,
+                                "shard_images": config.shard_images, "num_images": len(names),
+                                "fit_sample_images": len(_sample(names, config.fit_sample_images))})
     logger.info("plan: %d images in %d shards, %d points in %d ranges, D=%d, G=%d, %s", len(names), num_shards,
                 len(point_ids), -(-len(point_ids) // config.chunk_points), dim, global_dim, config.fusion.tag)
     return ImageBuildPlan(spill=spill, store_url=store_url, images_root=str(images_root),

@@ -8,7 +8,7 @@ import importlib
 import logging
 import sys
 
-from ..pipeline.errors import FuseLocError
+from ..core.errors import FuseLocError
 
 # Modules (relative to fuseloc) that contribute subcommands, in help order.
 COMMAND_MODULES = [

@@ -32,7 +32,7 @@ def add_local_feature_args(p: argparse.ArgumentParser, feature: str | None = "al
 def feature_overrides(args: argparse.Namespace) -> dict:
     """The FeatureConfig fields the flags set (flags left at None are omitted); ConfigError or
     UnknownNameError on a bad value. `--resize-max 0` means full size (resize_max=None)."""
-    from ..pipeline.errors import ConfigError
+    from ..core.errors import ConfigError
     from ..pipeline.features.registry import feature_spec
 
     out = {}
@@ -52,10 +52,69 @@ def feature_overrides(args: argparse.Namespace) -> dict:
 
 def local_feature_config(args: argparse.Namespace):
     """The FeatureConfig the flags describe: the `--feature` preset, then the other flags."""
-    from ..pipeline.errors import ConfigError
+    from ..core.errors import ConfigError
     from ..pipeline.features.registry import default_config
 
     overrides = feature_overrides(args)
     if "name" not in overrides:
         raise ConfigError("--feature is required")
     return default_config(overrides.pop("name"), **overrides)
+
+
+# ----------------------------------------------------------------------------- the localizer
+
+
+def add_localizer_args(p: argparse.ArgumentParser, preset: str | None = "light", variants=("light", "heavy")) -> None:
+    """The LocalizerConfig flags: `--localizer PRESET` (pipeline.localize.LOCALIZER_PRESETS) and
+    overrides of its parts. `preset` None: the flags override the command's own default (a
+    pipeline or serve preset's localizer)."""
+    p.add_argument("--localizer", default=preset, metavar="PRESET",
+                   help="localizer preset: light, heavy, light-covis, light-fast, light-city, ... "
+                        f"(default: {_default_text(preset)})")
+    p.add_argument("--variant", default=None, choices=variants, help="override the preset's variant")
+    p.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
+    p.add_argument("--covisibility", type=int, default=None, metavar="N",
+                   help="keep only matches whose point one of the N database images with the most match votes "
+                        "observes, before RANSAC (0: off; default: the preset's)")
+    p.add_argument("--index", default=None, metavar="PRESET",
+                   help="FAISS index preset: auto, exact, ivf, ivf-fp16, hnsw, ivf-pq (default: the preset's; "
+                        "auto: exact up to 10k points, IVF with fp16 codes above)")
+    p.add_argument("--nprobe", type=int, default=None, help="IVF cells visited per descriptor (default: the preset's)")
+    p.add_argument("--nlist", type=int, default=None, help="IVF cells (default: 4 sqrt(points))")
+    p.add_argument("--pose-threshold", type=float, default=None,
+                   help="RANSAC inlier threshold, original px (default: the preset's, 8)")
+
+
+def localizer_config(args: argparse.Namespace, base=None):
+    """The LocalizerConfig the flags describe: `--localizer` (or `base` when the flag is None),
+    then each given flag on top. Unknown names raise UnknownNameError, bad values ConfigError."""
+    from dataclasses import replace
+
+    from ..core.errors import ConfigError, UnknownNameError
+    from ..pipeline.covisibility import CovisibilityFilterConfig
+    from ..pipeline.index import INDEX_PRESETS
+    from ..pipeline.localize import localizer_preset
+
+    config = localizer_preset(args.localizer) if args.localizer is not None or base is None else base
+    changes = {}
+    if args.variant is not None and args.variant in ("light", "heavy"):
+        changes["variant"] = args.variant
+    if args.ratio is not None:
+        changes["ratio"] = args.ratio
+    if args.covisibility is not None:
+        if args.covisibility < 0:
+            raise ConfigError(f"--covisibility must be >= 0, got {args.covisibility}")
+        changes["covisibility"] = CovisibilityFilterConfig(top_images=args.covisibility) if args.covisibility else None
+    index = config.index
+    if args.index is not None:
+        if args.index not in INDEX_PRESETS:
+            raise UnknownNameError("index preset", args.index, INDEX_PRESETS)
+        index = INDEX_PRESETS[args.index]
+    index_changes = {k: getattr(args, k) for k in ("nprobe", "nlist") if getattr(args, k) is not None}
+    if args.index is not None or index_changes:
+        changes["index"] = replace(index, **index_changes)
+    if args.pose_threshold is not None:
+        if not args.pose_threshold > 0:
+            raise ConfigError(f"--pose-threshold must be > 0 px, got {args.pose_threshold}")
+        changes["pose"] = replace(config.pose, max_reproj_error=args.pose_threshold)
+    return replace(config, **changes)

@@ -43,7 +43,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace) -> dict:
-    from ..pipeline.errors import ConfigError
+    from ..core.errors import ConfigError
 
     given = {"scenes": args.scenes, "hloc_dir": args.hloc_dir, "slices": args.slices}
     allowed = {"cambridge": {"scenes", "hloc_dir"}, "cmu": {"slices"}}.get(args.name, set())
@@ -112,7 +112,7 @@ def _merge_cmu(args: argparse.Namespace) -> int:
 def _cambridge(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from ..pipeline.errors import ConfigError
+    from ..core.errors import ConfigError
     from ..storage.submission import evaluate_cambridge_files, format_cambridge_table
 
     root = Path(args.datasets)

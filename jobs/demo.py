@@ -16,7 +16,6 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-
 logger = logging.getLogger(__name__)
 
 DEMO_PRESETS = ("vanilla", "fuseloc-light", "fuseloc-heavy", "fuseloc-heavy-unit")
@@ -39,12 +38,12 @@ def run_demo(out_dir: str | Path = "outputs/demo", scene: str = "tiny", seed: in
     """Run the demo into `out_dir`; returns the path of comparison.txt. `feature_overrides`
     (e.g. {"max_keypoints": 256}) change the local features of every preset (tests)."""
     from ..pipeline.evaluation import Evaluation, format_comparison
-    from ..pipeline.images import read_image
     from ..pipeline.localize import Localizer
     from ..pipeline.scene import make_scene
     from ..pipeline.viz import plot_error_cdf, plot_matched_points
     from ..storage.codebook_file import load_codebook, read_global_descriptors
     from ..storage.feature_store import FeatureStore
+    from ..storage.images import read_image
     from ..storage.manifest import load_manifest
     from ..storage.poses import read_poses
     from ..storage.queries import read_query_list

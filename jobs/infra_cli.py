@@ -40,8 +40,8 @@ def register(subparsers) -> None:
 def _render(args) -> int:
     from dataclasses import replace
 
+    from ..core.errors import ConfigError
     from ..infra.manifests import CLUSTER_PRESETS, StorageConfig, render_manifests
-    from ..pipeline.errors import ConfigError
     from ..serving.config import ServeConfig, read_serve_config, serve_preset
 
     if args.serve_config and args.serve_preset:

@@ -22,6 +22,7 @@ Configurations are the project's typed dataclasses; `PIPELINE_PRESETS` names com
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
@@ -32,18 +33,21 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..pipeline.codebook import CodebookError
-from ..pipeline.configs import config_from_dict  # noqa: F401  (re-exported: jobs import it from here)
-from ..pipeline.covisibility import CovisibilityFilterConfig
-from ..pipeline.errors import ConfigError, FuseLocError, UnknownNameError
-from ..pipeline.features.base import FeatureConfig
+from ..core.codebook import CodebookError
+from ..core.configs import config_to_dict
+from ..core.errors import ConfigError, FuseLocError, UnknownNameError
+from ..core.features import FeatureConfig
 from ..pipeline.fusion import FusionConfig, TruncationConfig
 from ..pipeline.global_features.base import GlobalConfig
 from ..pipeline.hloc_baseline import HierarchicalConfig
 from ..pipeline.index import IndexConfig
-from ..pipeline.localize import LocalizerConfig
+from ..pipeline.localize import (
+    LOCALIZER_POSE,
+    LOCALIZER_PRESETS,
+    LocalizerConfig,
+    localizer_preset,
+)
 from ..pipeline.matchers import MatcherConfig
-from ..pipeline.pose import PoseConfig
 from ..pipeline.triangulation import TriangulationConfig
 
 logger = logging.getLogger(__name__)
@@ -60,8 +64,6 @@ FEATURES_DIR = "features"
 #: tracks are trustworthy, and a sparse database (the city's) needs them: on the tiny city
 #: COLMAP's defaults (no two-view tracks, 15 inliers per pair) kept 208 points, these 1605.
 MAP_TRIANGULATION = TriangulationConfig(ignore_two_view_tracks=False, min_inliers=8)
-#: RANSAC-PnP at DESIGN.md's calibration of the direct matcher (8 px, original pixels).
-PIPELINE_POSE = PoseConfig(max_reproj_error=8.0)
 
 
 @dataclass(frozen=True)
@@ -126,31 +128,19 @@ def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
                         device=feature.device)
 
 
-def _preset(variant: str, fusion: FusionConfig, method: str = "fuseloc", covisibility: int | None = None,
-            index: IndexConfig = IndexConfig()) -> PipelineConfig:
-    covis = None if covisibility is None else CovisibilityFilterConfig(top_images=covisibility)
-    return PipelineConfig(fusion=fusion, localizer=LocalizerConfig(variant=variant, pose=PIPELINE_POSE, covisibility=covis,
-                                                                   index=index),
-                          method=method, hloc=HierarchicalConfig(pose=PIPELINE_POSE))
+def _preset(localizer: str, fusion: FusionConfig, method: str = "fuseloc") -> PipelineConfig:
+    return PipelineConfig(fusion=fusion, localizer=localizer_preset(localizer), method=method,
+                          hloc=HierarchicalConfig(pose=LOCALIZER_POSE))
 
 
-_UNIT = dict(global_scale="unit")
-#: Named end-to-end configurations: (feature, global, fusion, localizer) in one table. The
-#: paper's formula is `fuseloc-*`; `*-unit` rescales the truncated global to unit norm (see
-#: DESIGN.md: the paper's formula gives the global part a weight of ~sqrt(D/G) only).
+#: Named end-to-end configurations: (feature, global, fusion, localizer) in one table. Every
+#: localizer preset NAME (`pipeline.localize.LOCALIZER_PRESETS`) gives `fuseloc-NAME` with the
+#: paper's formula; `*-unit` rescales the truncated global to unit norm (docs/benchmark.md: the
+#: paper's formula gives the global part a weight of ~sqrt(D/G) only).
 PIPELINE_PRESETS: dict[str, PipelineConfig] = {
-    "fuseloc-light": _preset("light", FusionConfig(lambda_=0.5)),
-    "fuseloc-heavy": _preset("heavy", FusionConfig(lambda_=0.5)),
-    "fuseloc-light-unit": _preset("light", FusionConfig(lambda_=0.5, **_UNIT)),
-    "fuseloc-heavy-unit": _preset("heavy", FusionConfig(lambda_=0.5, **_UNIT)),
-    # the covisibility vote before RANSAC (pipeline.covisibility): same recall, far fewer wrong
-    # poses and 3-8x less PnP time on the rendered city (docs/benchmark.md)
-    "fuseloc-light-covis": _preset("light", FusionConfig(lambda_=0.5), covisibility=10),
-    "fuseloc-heavy-covis": _preset("heavy", FusionConfig(lambda_=0.5), covisibility=10),
-    # the fastest point measured at unchanged recall (bench/query_speed.py): vote on the top 3
-    # images, IVF visiting 4 cells (maps above 10k points; smaller ones are searched exactly)
-    "fuseloc-light-fast": _preset("light", FusionConfig(lambda_=0.5), covisibility=3, index=IndexConfig(nprobe=4)),
-    "fuseloc-heavy-fast": _preset("heavy", FusionConfig(lambda_=0.5), covisibility=3, index=IndexConfig(nprobe=4)),
+    **{f"fuseloc-{name}": _preset(name, FusionConfig(lambda_=0.5)) for name in LOCALIZER_PRESETS},
+    "fuseloc-light-unit": _preset("light", FusionConfig(lambda_=0.5, global_scale="unit")),
+    "fuseloc-heavy-unit": _preset("heavy", FusionConfig(lambda_=0.5, global_scale="unit")),
     "vanilla": _preset("light", FusionConfig(lambda_=1.0)),
     "hloc": _preset("light", FusionConfig(lambda_=1.0), method="hloc"),
 }
@@ -234,9 +224,12 @@ def extract_global(manifest, global_config: GlobalConfig, out_dir: str | Path, n
     extracted into (or read from) `feature_dir` (default `out_dir/features`).
     """
     from ..pipeline.global_features.registry import get_global_extractor
-    from ..pipeline.images import read_image
-    from ..storage.codebook_file import read_global_descriptors, write_global_descriptors
+    from ..storage.codebook_file import (
+        read_global_descriptors,
+        write_global_descriptors,
+    )
     from ..storage.feature_store import FeatureStore
+    from ..storage.images import read_image
 
     if names not in IMAGE_SETS:
         raise UnknownNameError("image set", names, IMAGE_SETS)
@@ -270,7 +263,7 @@ def extract_global(manifest, global_config: GlobalConfig, out_dir: str | Path, n
         # VLAD needs no pixels when the local features are there
         image = None if local is not None else read_image(m.images / name)
         descs.append(extractor.extract(image, local))
-    meta = {"name": global_config.name, "tag": global_tag(global_config), "config": asdict(global_config),
+    meta = {"name": global_config.name, "tag": global_tag(global_config), "config": config_to_dict(global_config),
             "images": names}
     path = write_global_descriptors(path, todo, np.stack(descs), meta=meta, state=extractor.state())
     logger.info("global descriptors: %d x %d -> %s", len(todo), extractor.dim, path)
@@ -303,10 +296,8 @@ def build_codebook_stage(model_path: str | Path, feature_config: FeatureConfig, 
         raise CodebookError(f"map model {model_path} has no 3D points: triangulate it first "
                             "(`fuseloc map triangulate`, or `fuseloc run` with triangulation on)")
     store = feature_store_path(feature_dir, feature_config)
-    local_meta = {"name": feature_config.name, "tag": feature_config.tag, "config": asdict(feature_config),
-                  "store": str(Path(store).resolve()), "model": str(Path(model_path).resolve())}
     t = time.perf_counter()
-    out = build_codebook(model_path, store, global_descriptors, fusion_config, path, local_meta=local_meta)
+    out = build_codebook(model_path, store, global_descriptors, fusion_config, path, feature=feature_config)
     logger.info("codebook %s built in %.1f s", out.name, time.perf_counter() - t)
     return out
 
@@ -316,10 +307,11 @@ def _localizer(codebook, method: str, localizer_config, hloc_config, matcher_con
     if method == "fuseloc":
         from ..pipeline.localize import Localizer
 
-        return Localizer(codebook, config=localizer_config)
+        return Localizer(codebook, localizer_config)
     if not model_path or not feature_store:
-        raise FuseLocError("hloc needs the map model and database features the codebook was built from; "
-                           "this codebook does not record them (build it with build_codebook_stage)")
+        raise ConfigError("hloc needs the map model and the database features the codebook was built from, and "
+                          "this codebook does not record them: build it with `fuseloc codebook build` or "
+                          "`fuseloc run`, which record both")
     from ..pipeline.hloc_baseline import HierarchicalLocalizer
     from ..pipeline.matchers import get_matcher
     from ..storage.colmap import read_model
@@ -329,23 +321,74 @@ def _localizer(codebook, method: str, localizer_config, hloc_config, matcher_con
                                  codebook.db_image_names, matcher=get_matcher(matcher_config), config=hloc_config)
 
 
-def localize_queries(manifest, codebook_path: str | Path, localizer_config: LocalizerConfig | None,
-                     out_dir: str | Path, method: str = "fuseloc", *, feature_dir: str | Path | None = None,
-                     global_dir: str | Path | None = None, hloc_config: HierarchicalConfig | None = None,
-                     matcher_config: MatcherConfig | None = None, label: str | None = None) -> Path:
-    """Localize the manifest's queries against a codebook; returns the results file
-    `out_dir/results-{label}.txt` (benchmark format: `name qw qx qy qz tx ty tz`, unlocalized
-    queries left out) and writes `out_dir/records-{label}.parquet` (`storage.records`) beside it.
+def _state_digest(state: dict) -> str:
+    """Short content hash of a fitted global state (which vocabulary a cached descriptor used)."""
+    h = hashlib.sha1()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(state[k]).tobytes())
+    return h.hexdigest()[:12]
 
-    The query features are extracted (or reused) with the extractors the codebook records:
-    local into `feature_dir` (default: the codebook's folder `features/`), global into
-    `global_dir` (default: the codebook's folder) with the codebook's fitted state.
+
+def encode_queries(encoder, images_root: str | Path, names: Sequence[str], feature_dir: str | Path,
+                   global_dir: str | Path) -> tuple[dict, dict]:
+    """({name: LocalFeatures}, {name: global `[G]`}) of query images through `encoder` (the map's
+    QueryEncoder), cached: local features in the store `feature_dir / feature.tag`, global
+    descriptors in `global_dir/global-{tag}-queries.npz` (recomputed when the fitted state it
+    was made with is not the encoder's). What a cache returns is bit-identical to a fresh run:
+    the store keeps float32."""
+    from ..storage.codebook_file import (
+        read_global_descriptors,
+        write_global_descriptors,
+    )
+    from ..storage.feature_store import FeatureStore
+    from ..storage.images import read_image
+
+    store = FeatureStore(Path(feature_dir) / encoder.feature.tag)
+    gpath = global_path(global_dir, encoder.global_config, "queries")
+    digest = _state_digest(encoder.global_state)
+    cached = {}
+    if gpath.is_file():
+        g = read_global_descriptors(gpath)
+        if g.meta.get("state_digest") == digest:
+            cached = g.as_dict()
+    names = list(names)
+    todo = [n for n in names if n not in store or n not in cached]
+    for name in tqdm(todo, desc=f"query features ({encoder.feature.tag})", unit="img", disable=len(todo) < 2):
+        image = read_image(Path(images_root) / name)
+        local = store.get(name) if name in store else None
+        if local is None:
+            store.put(name, encoder.local(image))
+            local = store.get(name)  # the float32 round trip every later reader sees
+        if name not in cached:
+            cached[name] = encoder.global_(image, local)
+    if todo:
+        meta = {"name": encoder.global_config.name, "tag": global_tag(encoder.global_config),
+                "config": config_to_dict(encoder.global_config), "images": "queries", "state_digest": digest}
+        keep = sorted(cached)
+        write_global_descriptors(gpath, keep, np.stack([cached[n] for n in keep]), meta=meta)
+    return {n: store.get(n) for n in names}, {n: cached[n] for n in names}
+
+
+def localize_queries(manifest, codebook: str | Path, localizer_config: LocalizerConfig | None,
+                     out_dir: str | Path, method: str = "fuseloc", *, version: str | None = None,
+                     feature_dir: str | Path | None = None, global_dir: str | Path | None = None,
+                     hloc_config: HierarchicalConfig | None = None, matcher_config: MatcherConfig | None = None,
+                     label: str | None = None) -> Path:
+    """Localize the manifest's queries against a codebook (a `.npz`, a store folder or URL, at
+    `version`); returns the results file `out_dir/results-{label}.txt` (benchmark format:
+    `name qw qx qy qz tx ty tz`, unlocalized queries left out) and writes
+    `out_dir/records-{label}.parquet` (`storage.records`) beside it.
+
+    Queries are encoded by the codebook's own QueryEncoder, cached (`encode_queries`): local
+    features in `feature_dir` (default: `features/` beside a `.npz`, `out_dir/features` for a
+    store), global descriptors in `global_dir` (default: the same folder's parent).
     method "hloc" uses the codebook's database global descriptors and the model and feature
     store it records (`hloc_config`, `matcher_config`). Per-query timings exclude extraction:
     `timings["localize"]` is the wall time of matching + pose alone.
     """
-    from ..storage.codebook_file import load_codebook, read_global_descriptors
-    from ..storage.feature_store import FeatureStore
+    from ..pipeline.query_encoder import QueryEncoder
+    from ..storage.codebooks import is_store, open_codebook
     from ..storage.poses import write_poses
     from ..storage.queries import read_query_list
     from ..storage.records import write_records
@@ -358,31 +401,22 @@ def localize_queries(manifest, codebook_path: str | Path, localizer_config: Loca
     m = _manifest(manifest)
     if m.queries is None:
         raise FuseLocError(f"dataset {m.name} ({m.source}) has no query list")
-    codebook_path = Path(codebook_path)
-    codebook = load_codebook(codebook_path)
-    local_meta = codebook.meta.get("local_features", {})
-    feature_config, global_config = codebook.local_feature_config(), codebook.global_config()
-    if feature_config is None or global_config is None:
-        raise FuseLocError(f"codebook {codebook_path} does not record its feature and global configurations "
-                           "(build it with build_codebook_stage / `fuseloc codebook build`)")
-    feature_dir = Path(feature_dir) if feature_dir is not None else codebook_path.parent / FEATURES_DIR
-    global_dir = Path(global_dir) if global_dir is not None else codebook_path.parent
+    _, book = open_codebook(codebook, version)
+    encoder = QueryEncoder.from_codebook(book)
+    cache_root = Path(out_dir) if is_store(codebook) else Path(codebook).parent
+    feature_dir = Path(feature_dir) if feature_dir is not None else cache_root / FEATURES_DIR
+    global_dir = Path(global_dir) if global_dir is not None else cache_root
 
     queries = read_query_list(m.queries)
-    names = [q.name for q in queries]
-    store = FeatureStore(extract_local(m, feature_config, feature_dir, names))
-    qglobal = read_global_descriptors(extract_global(m, global_config, global_dir, "queries", feature_dir,
-                                                     state=codebook.global_state)).as_dict()
-    localizer = _localizer(codebook, method, localizer_config, hloc_config, matcher_config,
+    qlocal, qglobal = encode_queries(encoder, m.images, [q.name for q in queries], feature_dir, global_dir)
+    local_meta = book.meta.get("local_features", {})
+    localizer = _localizer(book, method, localizer_config, hloc_config, matcher_config,
                            local_meta.get("model"), local_meta.get("store"))
     label = label or localization_label(method, localizer_config, hloc_config, matcher_config)
     results = []
     for q in tqdm(queries, desc=f"localize ({label})", unit="query", disable=len(queries) < 2):
-        local = store.get(q.name)
-        if q.name not in qglobal:
-            raise FuseLocError(f"no global descriptor for query {q.name}")
         t = time.perf_counter()
-        r = localizer.localize_features(local, qglobal[q.name], q.camera, q.name)
+        r = localizer.localize_features(qlocal[q.name], qglobal[q.name], q.camera, q.name)
         r.timings["localize"] = time.perf_counter() - t
         results.append(r)
     out_dir = Path(out_dir)
@@ -476,11 +510,3 @@ def fusion_config(base: FusionConfig, lambda_: float | None = None, truncation: 
     if global_scale is not None:
         changes["global_scale"] = global_scale
     return replace(base, **changes)
-
-
-def pose_config(base: PoseConfig, max_reproj_error: float | None) -> PoseConfig:
-    if max_reproj_error is None:
-        return base
-    if not max_reproj_error > 0:
-        raise ConfigError(f"pose threshold must be > 0 px, got {max_reproj_error}")
-    return replace(base, max_reproj_error=max_reproj_error)

@@ -16,7 +16,12 @@ from __future__ import annotations
 import argparse
 import logging
 
-from .cli_options import add_local_feature_args, feature_overrides
+from .cli_options import (
+    add_local_feature_args,
+    add_localizer_args,
+    feature_overrides,
+    localizer_config,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +43,7 @@ def _fusion(base, args):
 
 
 def _global_extract(args) -> int:
-    from ..pipeline.features.base import FeatureConfig
+    from ..core.features import FeatureConfig
     from ..pipeline.global_features.registry import global_config
     from .localize_set import extract_global, vlad_for
 
@@ -69,73 +74,35 @@ def _codebook_build(args) -> int:
 
 
 def _localize(args) -> int:
-    from ..pipeline.hloc_baseline import HierarchicalConfig
-    from ..pipeline.index import IndexConfig
-    from ..pipeline.localize import LocalizerConfig
-    from ..pipeline.matchers import MatcherConfig
-    from .localize_set import PIPELINE_POSE, localize_queries, pose_config
-
-    pose = pose_config(PIPELINE_POSE, args.pose_threshold)
-    method = "hloc" if args.variant == "hloc" else "fuseloc"
-    localizer = LocalizerConfig(variant="light" if method == "hloc" else args.variant, ratio=args.ratio, pose=pose,
-                                covisibility=_covisibility(args, None), index=_index(args, IndexConfig()))
-    hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=pose)
-    path = localize_queries(args.manifest, args.codebook, localizer, args.out, method, feature_dir=args.feature_dir,
-                            global_dir=args.global_dir, hloc_config=hloc, matcher_config=MatcherConfig(args.matcher))
-    print(path)
-    return 0
-
-
-def _covisibility(args, default):
-    """--covisibility N -> CovisibilityFilterConfig(top_images=N); 0 turns a preset's off."""
-    from ..pipeline.covisibility import CovisibilityFilterConfig
-
-    if args.covisibility is None:
-        return default
-    return CovisibilityFilterConfig(top_images=args.covisibility) if args.covisibility > 0 else None
-
-
-def _add_covisibility_arg(p) -> None:
-    p.add_argument("--covisibility", type=int, default=None, metavar="N",
-                   help="keep only matches whose point one of the N database images with the most match votes "
-                        "observes, before RANSAC (pipeline.covisibility; 0: off; default: the preset's, off)")
-
-
-def _index(args, default):
-    """--index PRESET / --nprobe N / --nlist N -> IndexConfig (each flag overrides `default`)."""
     from dataclasses import replace
 
-    from ..pipeline.errors import UnknownNameError
-    from ..pipeline.index import INDEX_PRESETS
+    from ..pipeline.hloc_baseline import HierarchicalConfig
+    from ..pipeline.matchers import MatcherConfig
+    from .localize_set import localize_queries
 
-    config = default
-    if args.index is not None:
-        if args.index not in INDEX_PRESETS:
-            raise UnknownNameError("index preset", args.index, INDEX_PRESETS)
-        config = INDEX_PRESETS[args.index]
-    overrides = {k: getattr(args, k) for k in ("nprobe", "nlist") if getattr(args, k) is not None}
-    return replace(config, **overrides) if overrides else config
-
-
-def _add_index_args(p) -> None:
-    p.add_argument("--index", default=None, metavar="PRESET",
-                   help="FAISS index preset: auto, exact, ivf, ivf-fp16, hnsw, ivf-pq (default: auto: exact "
-                        "up to 10k points, IVF with fp16 codes above)")
-    p.add_argument("--nprobe", type=int, default=None, help="IVF cells visited per descriptor (default: 32)")
-    p.add_argument("--nlist", type=int, default=None, help="IVF cells (default: 4 sqrt(points))")
+    method = "hloc" if args.variant == "hloc" else "fuseloc"
+    localizer = localizer_config(args)
+    hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=localizer.pose)
+    if method == "hloc":
+        localizer = replace(localizer, variant="light")
+    path = localize_queries(args.manifest, args.codebook, localizer, args.out, method, version=args.version,
+                            feature_dir=args.feature_dir, global_dir=args.global_dir, hloc_config=hloc,
+                            matcher_config=MatcherConfig(args.matcher))
+    print(path)
+    return 0
 
 
 def _run(args) -> int:
     from dataclasses import replace
 
-    from .localize_set import PIPELINE_PRESETS, pipeline_preset, pose_config, run_pipeline
+    from .localize_set import PIPELINE_PRESETS, pipeline_preset, run_pipeline
 
     if args.list_presets:
         for name, c in PIPELINE_PRESETS.items():
             print(f"{name:<20} {c.method:<8} {c.label:<16} {c.feature.tag:<24} {c.fusion.tag}")
         return 0
     if args.manifest is None or args.out is None:
-        from ..pipeline.errors import ConfigError
+        from ..core.errors import ConfigError
 
         raise ConfigError("fuseloc run needs MANIFEST and --out DIR")
     config = pipeline_preset(args.preset)
@@ -144,12 +111,9 @@ def _run(args) -> int:
         config = config.with_feature(**overrides)
     if args.num_clusters is not None and config.global_descriptor.name == "vlad":
         config = replace(config, global_descriptor=replace(config.global_descriptor, num_clusters=args.num_clusters))
-    pose = pose_config(config.localizer.pose, args.pose_threshold)
-    config = replace(config, fusion=_fusion(config.fusion, args),
-                     localizer=replace(config.localizer, pose=pose, ratio=args.ratio if args.ratio else config.localizer.ratio,
-                                       covisibility=_covisibility(args, config.localizer.covisibility),
-                                       index=_index(args, config.localizer.index)),
-                     hloc=replace(config.hloc, pose=pose))
+    localizer = localizer_config(args, base=config.localizer)
+    config = replace(config, fusion=_fusion(config.fusion, args), localizer=localizer,
+                     hloc=replace(config.hloc, pose=localizer.pose))
     print(run_pipeline(args.manifest, config, args.out, triangulate=not args.no_triangulate, plots=not args.no_plots))
     return 0
 
@@ -194,14 +158,11 @@ def register(subparsers) -> None:
 
     lo = subparsers.add_parser("localize", help="localize a dataset's queries against a codebook")
     lo.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
-    lo.add_argument("codebook", help="codebook .npz (records its feature and global configurations)")
-    lo.add_argument("--variant", default="light", choices=["light", "heavy", "hloc"], help="(default: light)")
-    lo.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
-    _add_covisibility_arg(lo)
-    _add_index_args(lo)
+    lo.add_argument("codebook", help="codebook: a .npz, a store folder or a store URL (s3://...)")
+    lo.add_argument("--version", default=None, help="codebook store version (default: the latest)")
+    add_localizer_args(lo, variants=("light", "heavy", "hloc"))
     lo.add_argument("--num-retrieved", type=int, default=10, help="hloc: database images matched (default: 10)")
     lo.add_argument("--matcher", default="mnn", help="hloc: 2D-2D matcher, mnn or lightglue (default: mnn)")
-    lo.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
     lo.add_argument("--feature-dir", default=None, help="query local features (default: the codebook's folder/features)")
     lo.add_argument("--global-dir", default=None, help="query global descriptors (default: the codebook's folder)")
     lo.add_argument("--out", required=True, help="output folder for results-*.txt and records-*.parquet")
@@ -218,10 +179,7 @@ def register(subparsers) -> None:
     r.add_argument("--no-triangulate", action="store_true", help="fail instead of triangulating a model without points")
     r.add_argument("--no-plots", action="store_true", help="write summary.json only")
     r.add_argument("--num-clusters", type=int, default=None, help="VLAD vocabulary size (default: the preset's)")
-    r.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
-    r.add_argument("--pose-threshold", type=float, default=None, help="RANSAC inlier threshold, original px (default: 8)")
-    _add_covisibility_arg(r)
-    _add_index_args(r)
+    add_localizer_args(r, preset=None)
     add_local_feature_args(r, feature=None, resize_max=None)
     _add_fusion_args(r)
     r.set_defaults(func=_run)

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from .cli_options import add_localizer_args, localizer_config
+
 logger = logging.getLogger(__name__)
 
 
@@ -28,7 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     p.add_argument("--replicas", type=int, default=None, help="number of replicas (turns autoscaling off)")
     p.add_argument("--version", default=None, help="codebook version to serve (default: the latest, followed)")
-    p.add_argument("--variant", default=None, choices=("light", "heavy"), help="default variant")
+    add_localizer_args(p, preset=None)
     p.add_argument("--write-config", default=None, metavar="YAML", help="write the Serve config and exit")
     p.add_argument("--address", default=None, help="existing Ray cluster (default: $RAY_ADDRESS, else a local one)")
     p.set_defaults(func=_serve)
@@ -46,14 +48,15 @@ def register(subparsers) -> None:
 
 def serve_config_from_args(args):
     """ServeConfig from --config / --preset, then the flags on top."""
-    from ..pipeline.errors import ConfigError
+    from ..core.errors import ConfigError
     from ..serving.config import read_serve_config, serve_preset
 
     config = read_serve_config(args.config) if args.config else serve_preset(args.preset or "default")
     if args.config and args.preset:
         raise ConfigError("give --config or --preset, not both")
     changes = {k: v for k, v in (("map", args.map), ("host", args.host), ("port", args.port),
-                                 ("version", args.version), ("variant", args.variant)) if v is not None}
+                                 ("version", args.version)) if v is not None}
+    changes["localizer"] = localizer_config(args, base=config.localizer)
     if args.replicas is not None:
         changes.update(num_replicas=args.replicas, autoscaling=False)
     config = config.replace(**changes)
@@ -66,10 +69,9 @@ def _serve(args) -> int:
     import time
     from pathlib import Path
 
-    from ..pipeline.errors import FormatError
+    from ..core.errors import FormatError
     from ..serving.config import write_serve_config
-
-    from ..serving.maps import is_url
+    from ..storage.codebooks import is_url
 
     config = serve_config_from_args(args)
     if not is_url(config.map):
@@ -82,7 +84,6 @@ def _serve(args) -> int:
     from ray import serve
 
     from ..serving.app import deploy
-
     from .ray_runtime import init_ray
 
     init_ray(address=args.address)
@@ -104,7 +105,7 @@ def _localize_images(args) -> int:
 
     from tqdm import tqdm
 
-    from ..pipeline.errors import ConfigError, ImageReadError
+    from ..core.errors import ConfigError, ImageReadError
     from ..serving.client import LocalizationClient
     from ..storage.poses import write_poses
     from ..storage.queries import read_query_list

@@ -55,12 +55,12 @@ def build_config_for_parent(meta: dict, base=None):
     fusion are the parent's (the query side reads them from the meta); `base` (a BuildConfig)
     gives the runtime settings (actors, shards, reduce tasks, spill). Raises FuseLocError for a
     version that does not record them (not built by `build_map`)."""
-    from ..pipeline.errors import FuseLocError
-    from ..pipeline.features.base import FeatureConfig
+    from ..core.configs import config_from_dict
+    from ..core.errors import FuseLocError
+    from ..core.features import FeatureConfig
     from ..pipeline.fusion import FusionConfig
     from ..pipeline.global_features.base import GlobalConfig
     from .build.config import BuildConfig
-    from ..pipeline.configs import config_from_dict
 
     try:
         feature = config_from_dict(FeatureConfig, meta["local_features"]["config"])
@@ -170,6 +170,7 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
     """
     import ray
 
+    from ..pipeline.codebook import codebook_meta
     from ..pipeline.map_update import UPDATE_FILE, MapUpdateError, NewObservations
     from ..pipeline.triangulation import MapPaths
     from ..storage.codebook_store import CodebookStore
@@ -255,7 +256,9 @@ def update_codebook(updated_map: str | Path, images_root: str | Path, store_url:
     db_global = np.concatenate([parent_global, np.stack([fresh[n] for n in new_names]).astype(np.float32)])
 
     touched = changes.touched_point_ids
-    meta = dict(reader.meta)
+    # the contract's keys describe the child (its map model now holds the new images)
+    meta = {**reader.meta, **codebook_meta(config.fusion, truncation_state, config.feature, config.global_,
+                                           model=paths.model, feature_store=info["features"])}
     meta["update"] = {"job": "fuseloc.jobs.update_map", "parent": parent_version, "map": str(paths.root.resolve()),
                       "new_images": len(new_names), "touched_points": int(len(touched)), "new_points": int(Q),
                       "new_observations": int(len(changes.point_ids))}
@@ -310,8 +313,12 @@ def update_map(map_dir: str | Path, new_images, images_root: str | Path, store_u
     The new images are checked (pose, camera size, name) and the parent version is checked to
     be this map's codebook before any work; nothing is published when anything fails.
     """
-    from ..pipeline.map_update import (MapUpdateError, check_new_images, read_map_info,
-                                       update_map_geometry)
+    from ..pipeline.map_update import (
+        MapUpdateError,
+        check_new_images,
+        read_map_info,
+        update_map_geometry,
+    )
     from ..pipeline.triangulation import MapPaths, _load_reference
     from ..storage.codebook_store import CodebookStore
     from ..storage.colmap import read_model

@@ -7,35 +7,29 @@ to be obviously right, not fast. `iter_fused_observations` is the part both buil
 
     >>> codebook = build_codebook_from(reconstruction, feature_store, globals_by_name,
     ...                                FusionConfig(lambda_=0.5))             # doctest: +SKIP
-    >>> fused_query = codebook.fuser()(query_local, query_global)            # doctest: +SKIP
+    >>> fused_query = codebook_fuser(codebook)(query_local, query_global)          # doctest: +SKIP
 """
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
 
-from .configs import config_from_dict
-from .errors import FuseLocError, ShapeError
-from .features.base import LocalFeatures
-from .fusion import FusionConfig, Fuser, Truncation, make_truncation
-from .shapes import check_finite, check_shape
+from ..core.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, Codebook, CodebookError
+from ..core.configs import config_from_dict, config_to_dict
+from ..core.errors import FuseLocError, ShapeError
+from ..core.features import FeatureConfig, LocalFeatures
+from ..core.shapes import check_finite, check_shape
+from .fusion import Fuser, FusionConfig, Truncation, make_truncation
+from .global_features.base import GlobalConfig
 
 logger = logging.getLogger(__name__)
-
-CODEBOOK_FORMAT = "fuseloc-codebook"
-CODEBOOK_VERSION = 1
-
-
-class CodebookError(FuseLocError, ValueError):
-    """The inputs cannot make a codebook: empty map, points without observations, features or
-    global descriptors that do not belong to the model."""
-
 
 class FeatureSource(Protocol):
     """Local features by database image name (e.g. `storage.feature_store.FeatureStore`)."""
@@ -43,96 +37,59 @@ class FeatureSource(Protocol):
     def get(self, name: str) -> LocalFeatures: ...
 
 
-@dataclass
-class Codebook:
-    """One fused descriptor and one 3D point per map point, plus what the query side needs.
+# ----------------------------------------------------------------------------- the contract
 
-    point_ids: `[P]` int64 pycolmap point3D ids, increasing.
-    xyz: `[P x 3]` float64 world coordinates (pycolmap's precision).
-    descriptors: `[P x D]` float16, `sums / counts` computed in float32 then rounded.
-    sums: `[P x D]` float32 per-point sums of fused descriptors; counts: `[P]` int32 number of
-        observations (track length), so means can be updated incrementally.
-    db_image_names: `[M]` str, database images in pycolmap image-id order.
-    db_global: `[M x G]` float32 untruncated database global descriptors (heavy variant), kept
-        in float32 so the query side fuses exactly what the builder fused.
-    truncation_state: `Truncation.state()` (plain arrays).
-    global_state: the global descriptor's fitted model (e.g. a VLAD vocabulary), plain arrays.
-    meta: JSON-able: format/version, `fusion` (FusionConfig.to_dict()), `truncation`,
-        `local_features` and `global_descriptor` (name/tag/config), `num_observations`.
+
+def codebook_meta(fusion: FusionConfig, truncation_state: Mapping[str, np.ndarray], feature: FeatureConfig | None,
+                  global_: GlobalConfig | None, *, model: str | Path | None = None,
+                  feature_store: str | Path | None = None, num_observations: int = 0, **extra) -> dict:
+    """The `meta` of every codebook, whoever builds it (reference builder, Ray build, update).
+
+    It records what a consumer needs to rebuild the query side from the codebook alone: the
+    fusion, the truncation, the local feature and global descriptor configurations (the fitted
+    global state travels beside it as arrays), and where the map's COLMAP model (covisibility
+    vote) and database features (hloc) are. `extra` adds job-specific records (`build`,
+    `update`, `source`). A feature or global config of None records only what is known (a
+    codebook built from precomputed descriptors); the query encoder then asks for them.
     """
+    tstate = {k: np.asarray(v) for k, v in truncation_state.items()}
+    local = {} if feature is None else {"name": feature.name, "tag": feature.tag, "config": config_to_dict(feature)}
+    if model is not None:
+        local["model"] = str(Path(model).resolve()) if "://" not in str(model) else str(model)
+    if feature_store is not None:
+        local["store"] = str(Path(feature_store).resolve())
+    global_meta = {} if global_ is None else {"name": global_.name, "config": config_to_dict(global_)}
+    meta = {
+        "format": CODEBOOK_FORMAT,
+        "version": CODEBOOK_VERSION,
+        "fusion": fusion.to_dict(),
+        "fusion_tag": fusion.tag,
+        "truncation": {"name": str(tstate["name"]), "in_dim": int(tstate["in_dim"]), "out_dim": int(tstate["out_dim"])},
+        "local_features": local,
+        "global_descriptor": global_meta,
+        "num_observations": int(num_observations),
+        **extra,
+    }
+    return json.loads(json.dumps(meta))  # exactly what a reader gets back (tuples become lists)
 
-    point_ids: np.ndarray
-    xyz: np.ndarray
-    descriptors: np.ndarray
-    sums: np.ndarray
-    counts: np.ndarray
-    db_image_names: np.ndarray
-    db_global: np.ndarray
-    truncation_state: dict[str, np.ndarray] = field(default_factory=dict)
-    global_state: dict[str, np.ndarray] = field(default_factory=dict)
-    meta: dict[str, Any] = field(default_factory=dict)
 
-    def __post_init__(self):
-        self.validate()
+def codebook_fuser(codebook: Codebook) -> Fuser:
+    """The exact transform the map was built with (its FusionConfig and fitted truncation)."""
+    return Fuser(FusionConfig.from_dict(codebook.meta["fusion"]), Truncation.from_state(codebook.truncation_state))
 
-    def validate(self) -> "Codebook":
-        """Shapes and dtypes agree with each other (ShapeError otherwise)."""
-        p = len(self.point_ids)
-        check_shape("point_ids", self.point_ids, (p,))
-        check_shape("xyz", self.xyz, (p, 3))
-        check_shape("descriptors", self.descriptors, (p, None))
-        check_shape("sums", self.sums, self.descriptors.shape)
-        check_shape("counts", self.counts, (p,))
-        m = len(self.db_image_names)
-        check_shape("db_image_names", self.db_image_names, (m,))
-        check_shape("db_global", self.db_global, (m, None))
-        for name, arr, dtype in [("point_ids", self.point_ids, np.int64), ("xyz", self.xyz, np.float64),
-                                 ("descriptors", self.descriptors, np.float16), ("sums", self.sums, np.float32),
-                                 ("counts", self.counts, np.int32), ("db_global", self.db_global, np.float32)]:
-            if arr.dtype != dtype:
-                raise ShapeError(f"codebook {name}: expected {np.dtype(dtype)}, got {arr.dtype}")
-        if self.db_image_names.dtype.kind != "U":
-            raise ShapeError(f"codebook db_image_names: expected str, got {self.db_image_names.dtype}")
-        return self
 
-    @property
-    def num_points(self) -> int:
-        return len(self.point_ids)
+def recorded_feature_config(codebook: Codebook) -> FeatureConfig | None:
+    """The FeatureConfig the map's local features were extracted with (None if unrecorded):
+    queries must be extracted the same way."""
+    config = (codebook.meta.get("local_features") or {}).get("config")
+    return None if config is None else config_from_dict(FeatureConfig, config)
 
-    @property
-    def dim(self) -> int:
-        return self.descriptors.shape[1]
 
-    @property
-    def fusion_config(self) -> FusionConfig:
-        return FusionConfig.from_dict(self.meta["fusion"])
-
-    def truncation(self) -> Truncation:
-        return Truncation.from_state(self.truncation_state)
-
-    def local_feature_config(self):
-        """The FeatureConfig the map's local features were extracted with (None if unrecorded):
-        queries must be extracted the same way."""
-        from .features.base import FeatureConfig
-
-        config = self.meta.get("local_features", {}).get("config")
-        return None if config is None else config_from_dict(FeatureConfig, config)
-
-    def global_config(self):
-        """The GlobalConfig of the map's global descriptor (None if unrecorded); its fitted state
-        is `global_state`."""
-        from .global_features.base import GlobalConfig
-
-        config = self.meta.get("global_descriptor", {}).get("config")
-        return None if config is None else config_from_dict(GlobalConfig, config)
-
-    def fuser(self) -> Fuser:
-        """The exact transform the map was built with, for the query side."""
-        return Fuser(self.fusion_config, self.truncation())
-
-    def mean_descriptors(self) -> np.ndarray:
-        """`[P x D]` float32 means from the sums (the unrounded codebook)."""
-        return self.sums / self.counts[:, None].astype(np.float32)
+def recorded_global_config(codebook: Codebook) -> GlobalConfig | None:
+    """The GlobalConfig of the map's global descriptor (None if unrecorded); its fitted state
+    is `codebook.global_state`."""
+    config = (codebook.meta.get("global_descriptor") or {}).get("config")
+    return None if config is None else config_from_dict(GlobalConfig, config)
 
 
 # ----------------------------------------------------------------------------- observations
@@ -289,9 +246,11 @@ def build_codebook_from(
     config: FusionConfig,
     truncation: Truncation | None = None,
     *,
-    local_meta: dict | None = None,
-    global_meta: dict | None = None,
+    feature: FeatureConfig | None = None,
+    global_: GlobalConfig | None = None,
     global_state: dict[str, np.ndarray] | None = None,
+    model: str | Path | None = None,
+    feature_store: str | Path | None = None,
     block_size: int = 65536,
     keypoint_tolerance_px: float | None = 0.25,
     progress: bool = True,
@@ -301,8 +260,10 @@ def build_codebook_from(
     features: database image name -> LocalFeatures (e.g. a FeatureStore); global_descs: name ->
     `[G]` float32 for every image of the model. `truncation`: a ready (fitted) one, else made
     from `config.truncation` for G -> D and, for pca, fitted on the model's database globals.
-    local_meta / global_meta: name, tag and config of the descriptors (stored in `meta` for the
-    query side); global_state: the global extractor's fitted arrays (VLAD vocabulary...).
+    feature / global_: the configurations the descriptors were extracted with, model /
+    feature_store: where the map's model and database features are (all recorded in `meta`
+    by `codebook_meta`, for the query side); global_state: the global extractor's fitted arrays
+    (VLAD vocabulary...).
     """
     observations = observations_by_image(reconstruction)  # empty map / empty tracks fail here, early
     image_ids = sorted(reconstruction.images.keys())
@@ -338,16 +299,8 @@ def build_codebook_from(
     if not np.all(np.isfinite(descriptors)):
         raise CodebookError("mean descriptors overflow float16 (are the local descriptors normalised?)")
     xyz = np.array([reconstruction.point3D(int(p)).xyz for p in point_ids], dtype=np.float64).reshape(-1, 3)
-    meta = {
-        "format": CODEBOOK_FORMAT,
-        "version": CODEBOOK_VERSION,
-        "fusion": config.to_dict(),
-        "fusion_tag": config.tag,
-        "truncation": {"name": truncation.name, "in_dim": truncation.in_dim, "out_dim": truncation.out_dim},
-        "local_features": dict(local_meta or {}),
-        "global_descriptor": dict(global_meta or {}),
-        "num_observations": int(counts.sum()),
-    }
+    meta = codebook_meta(config, truncation.state(), feature, global_, model=model, feature_store=feature_store,
+                         num_observations=int(counts.sum()))
     logger.info("codebook: %d points, %d observations, %d database images, D=%d, G=%d, %s",
                 len(point_ids), counts.sum(), len(names), local_dim, G, config.tag)
     return Codebook(
@@ -387,12 +340,10 @@ def build_codebook(
     reconstruction = read_model(model_path)
     store = FeatureStore(feature_dir)
     globals_ = read_global_descriptors(global_descs_path)
-    if "local_meta" not in kwargs and reconstruction.num_images():
-        # The store's folder name is the features' provenance tag (FeatureConfig.tag).
-        first = reconstruction.image(min(reconstruction.images.keys())).name
-        feature = store.get(first).meta.get("feature", "") if first in store else ""
-        kwargs["local_meta"] = {"name": feature, "tag": Path(feature_dir).name}
-    kwargs.setdefault("global_meta", globals_.meta)
+    recorded = globals_.meta.get("config")
+    kwargs.setdefault("global_", None if recorded is None else config_from_dict(GlobalConfig, recorded))
     kwargs.setdefault("global_state", globals_.state)
+    kwargs.setdefault("model", model_path)
+    kwargs.setdefault("feature_store", feature_dir)
     codebook = build_codebook_from(reconstruction, store, globals_.as_dict(), fusion_config, **kwargs)
     return save_codebook(codebook, out_path)

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .errors import ConfigError, ShapeError
+from ..core.errors import ConfigError, ShapeError
 
 logger = logging.getLogger(__name__)
 

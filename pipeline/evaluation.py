@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from .errors import FuseLocError
-from .geometry import camera_center, rigid, rotation_angle_deg
-from .results import LocalizationResult
-from .shapes import check_shape
+from ..core.errors import FuseLocError
+from ..core.geometry import pose_error
+from ..core.results import LocalizationResult
+from ..core.shapes import check_shape
 
 logger = logging.getLogger(__name__)
 
@@ -30,30 +30,6 @@ DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 2.0), (0.5, 5.0), 
 # median dominated by failures) as this string; undefined values (a median over zero localized
 # queries) as null.
 JSON_INF = "inf"
-
-
-def _as_rigid(pose) -> pycolmap.Rigid3d:
-    """Accept a pycolmap.Rigid3d or a cam_from_world matrix `[3 x 4]` / `[4 x 4]`."""
-    if isinstance(pose, pycolmap.Rigid3d):
-        return pose
-    m = np.asarray(pose, dtype=np.float64)
-    if m.shape not in ((3, 4), (4, 4)):
-        raise FuseLocError(f"pose must be a pycolmap.Rigid3d or a [3 x 4] matrix, got {type(pose).__name__} {m.shape}")
-    return rigid(m[:3, :3], m[:3, 3])
-
-
-def pose_error(cam_from_world_est, cam_from_world_gt) -> tuple[float, float]:
-    """(translation_error_m, rotation_error_deg) of one estimate.
-
-    translation: |c_est - c_gt|, the distance of the camera centres (not of the translation
-    vectors, which depend on the rotation). rotation: the angle of R_est R_gt^T, projected to
-    SO(3) and measured with atan2, so it stays exact for tiny angles and for rotations that are
-    orthonormal only to ~1e-6. Poses are pycolmap.Rigid3d (or `[3 x 4]` cam_from_world matrices).
-    """
-    est, gt = _as_rigid(cam_from_world_est), _as_rigid(cam_from_world_gt)
-    dt = float(np.linalg.norm(camera_center(est) - camera_center(gt)))
-    dR = est.rotation.matrix() @ gt.rotation.matrix().T
-    return dt, rotation_angle_deg(dR)
 
 
 def threshold_label(t_m: float, r_deg: float) -> str:

@@ -21,13 +21,14 @@ from __future__ import annotations
 import logging
 import re
 from abc import ABC, abstractmethod
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import FuseLocError, ShapeError, UnknownNameError
+from ..core.configs import config_from_dict, config_to_dict
+from ..core.errors import FuseLocError, ShapeError, UnknownNameError
+from ..core.shapes import check_finite, check_shape
 from .global_features.base import l2_normalise
-from .shapes import check_finite, check_shape
 
 logger = logging.getLogger(__name__)
 
@@ -121,17 +122,12 @@ class FusionConfig:
         return tag
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FusionConfig":
         """Inverse of `to_dict` (e.g. from a codebook's meta)."""
-        d = dict(d)
-        try:
-            d["truncation"] = TruncationConfig(**d.get("truncation", {}))
-            return cls(**d)
-        except TypeError as e:  # unknown or missing keys
-            raise FuseLocError(f"not a fusion configuration {d}: {e}") from None
+        return config_from_dict(cls, d)
 
 
 #: Named configurations. `paper`: the paper's formula and default lambda; `vanilla`: local only.
@@ -367,7 +363,7 @@ def fuse(local: np.ndarray, global_truncated: np.ndarray, config: FusionConfig) 
 class Fuser:
     """A FusionConfig with its (fitted) Truncation: `fuser(local [N x D], global [G]) -> [N x D]`.
 
-    The query side rebuilds it from the codebook (`Codebook.fuser()`); the builders use it so
+    The query side rebuilds it from the codebook (`pipeline.codebook.codebook_fuser`); the builders use it so
     that both sides apply one transform.
     """
 

@@ -19,13 +19,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from .errors import ConfigError, ShapeError, UnknownNameError
-from .features.base import LocalFeatures
+from ..core.errors import ConfigError, ShapeError, UnknownNameError
+from ..core.features import LocalFeatures
+from ..core.results import LocalizationResult
+from ..core.shapes import check_finite, check_shape
 from .global_features.retrieval import RetrievalIndex
 from .localize import failure, localize_image, pose_result
 from .pose import PoseConfig, estimate_pose
-from .results import LocalizationResult
-from .shapes import check_finite, check_shape
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ class HierarchicalLocalizer:
     variant = VARIANT
 
     def __init__(self, reconstruction: pycolmap.Reconstruction, feature_store, db_global: np.ndarray,
-                 db_names, local_extractor=None, global_extractor=None, matcher=None,
+                 db_names, encoder=None, matcher=None,
                  config: HierarchicalConfig = HierarchicalConfig()):
         db_global = check_finite("db_global", np.asarray(db_global, dtype=np.float32))
         self.db_names = [str(n) for n in db_names]
@@ -70,7 +70,7 @@ class HierarchicalLocalizer:
             raise ConfigError("HierarchicalLocalizer needs a matcher (pipeline.matchers.get_matcher)")
         self.reconstruction, self.feature_store, self.db_global = reconstruction, feature_store, db_global
         self.retrieval = RetrievalIndex(db_global)
-        self.local_extractor, self.global_extractor, self.matcher = local_extractor, global_extractor, matcher
+        self.encoder, self.matcher = encoder, matcher  # encoder: a QueryEncoder, for `localize(image)`
         self.config = config
         self._lifts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 

@@ -24,8 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .errors import ConfigError, MissingDependencyError, ShapeError, UnknownNameError
-from .shapes import check_finite
+from ..core.errors import (
+    ConfigError,
+    MissingDependencyError,
+    ShapeError,
+    UnknownNameError,
+)
+from ..core.shapes import check_finite
 
 logger = logging.getLogger(__name__)
 

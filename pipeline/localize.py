@@ -6,49 +6,60 @@ light: each query keypoint's descriptor is fused with the query's own truncated 
     `Fuser` (its FusionConfig and truncation state), so query descriptors go through exactly the
     transform the map was built with. With lambda = 1 both reduce to local-only matching.
 
-    >>> localizer = Localizer(codebook, local_extractor, global_extractor, LocalizerConfig("heavy"))  # doctest: +SKIP
-    >>> result = localizer.localize(image, camera, "query.jpg")                                       # doctest: +SKIP
+    >>> localizer = Localizer(codebook, localizer_preset("heavy"))        # doctest: +SKIP
+    >>> result = localizer.localize(image, camera, "query.jpg")          # doctest: +SKIP
 
-The global extractor must be the one the map was built with, with its fitted state
-(`get_global_extractor(config, state=codebook.global_state)`).
+Images are encoded by the map's own `QueryEncoder` (built from the codebook on first use), so
+query descriptors come from exactly the extractors and fitted state the database used.
 """
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pycolmap
 
-from .codebook import Codebook
+from ..core.codebook import Codebook
+from ..core.errors import ConfigError, ShapeError, UnknownNameError
+from ..core.features import LocalFeatures
+from ..core.results import LocalizationResult
+from ..core.shapes import check_finite
+from .codebook import codebook_fuser
 from .covisibility import CovisibilityFilterConfig, PointVisibility
-from .errors import ConfigError, ShapeError, UnknownNameError
-from .features.base import LocalFeatureExtractor, LocalFeatures
 from .global_features.retrieval import RetrievalIndex
 from .index import DescriptorIndex, IndexConfig, build_index
 from .pose import PoseConfig, PoseEstimate, estimate_pose
-from .results import LocalizationResult
-from .shapes import check_finite
+from .query_encoder import QueryEncoder
 
 logger = logging.getLogger(__name__)
 
 VARIANTS = ("light", "heavy")
 
 
+#: RANSAC-PnP of the direct matcher: 8 px in original pixels, calibrated on the Strecha scenes
+#: (docs/benchmark.md); PoseLib's own 12 px default lets more wrong poses through.
+LOCALIZER_POSE = PoseConfig(max_reproj_error=8.0)
+
+
 @dataclass(frozen=True)
 class LocalizerConfig:
-    """variant: "light" | "heavy". ratio: Lowe's ratio test on L2 distances to the two nearest
+    """How a query is localized against a codebook: one configuration for `fuseloc localize`,
+    `fuseloc run`, `fuseloc batch localize`, the service and the benchmarks.
+
+    variant: "light" | "heavy". ratio: Lowe's ratio test on L2 distances to the two nearest
     codebook points (k=2 search; None: plain nearest neighbour, as in the paper).
     covisibility: vote the matches down to those the best-supported database views observe
     before RANSAC (`pipeline.covisibility`; None: every match goes to RANSAC, as in the paper).
+    index: the FAISS index; pose: RANSAC-PnP.
     """
 
     variant: str = "light"
     ratio: float | None = None
     covisibility: CovisibilityFilterConfig | None = None
     index: IndexConfig = field(default_factory=IndexConfig)
-    pose: PoseConfig = field(default_factory=PoseConfig)
+    pose: PoseConfig = field(default_factory=lambda: LOCALIZER_POSE)
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -56,16 +67,49 @@ class LocalizerConfig:
         if self.ratio is not None and not 0 < self.ratio <= 1:
             raise ConfigError(f"LocalizerConfig.ratio must be in (0, 1], got {self.ratio}")
 
+    def replace(self, **changes) -> "LocalizerConfig":
+        return replace(self, **changes)
 
-#: Named configurations (CLI / service).
-LOCALIZER_PRESETS: dict[str, LocalizerConfig] = {
-    "light": LocalizerConfig(variant="light"),
-    "heavy": LocalizerConfig(variant="heavy"),
-    "light-ratio": LocalizerConfig(variant="light", ratio=0.9),
-    "heavy-ratio": LocalizerConfig(variant="heavy", ratio=0.9),
-    "light-covis": LocalizerConfig(variant="light", covisibility=CovisibilityFilterConfig()),
-    "heavy-covis": LocalizerConfig(variant="heavy", covisibility=CovisibilityFilterConfig()),
-}
+    def for_variant(self, variant: str) -> "LocalizerConfig":
+        """The same settings for the other variant (the service serves both from one config)."""
+        return replace(self, variant=variant)
+
+
+def _presets() -> dict[str, LocalizerConfig]:
+    covis10 = CovisibilityFilterConfig(top_images=10)
+    settings = {
+        "": {},
+        "-ratio": {"ratio": 0.9},
+        # the covisibility vote before RANSAC: same recall, far fewer wrong poses and 3-8x less
+        # PnP time on the rendered city (docs/benchmark.md)
+        "-covis": {"covisibility": covis10},
+        # the fastest point measured at unchanged recall (bench/query_speed.py): vote on the top
+        # 3 images, IVF visiting 4 cells (maps above 10k points; smaller ones are searched exactly)
+        "-fast": {"covisibility": CovisibilityFilterConfig(top_images=3), "index": IndexConfig(nprobe=4)},
+        # city-scale serving (10^4+ points, ~10 % inliers): IVF visiting 12 cells, RANSAC capped
+        # at 10^4 iterations (bounds the p99 latency), the vote on the top 10 views
+        "-city": {"covisibility": covis10, "index": IndexConfig(kind="ivf-flat", nprobe=12),
+                  "pose": replace(LOCALIZER_POSE, max_iterations=10_000)},
+    }
+    return {f"{v}{suffix}": LocalizerConfig(variant=v, **kw) for suffix, kw in settings.items() for v in VARIANTS}
+
+
+#: Named localizer configurations: `fuseloc localize --localizer NAME`, the pipeline presets
+#: (`fuseloc-NAME`), the serve presets and the benchmarks all take theirs from this table.
+LOCALIZER_PRESETS: dict[str, LocalizerConfig] = _presets()
+
+
+def localizer_preset(name: str, **overrides) -> LocalizerConfig:
+    """The named LocalizerConfig with `overrides` replacing fields. Raises UnknownNameError."""
+    if name not in LOCALIZER_PRESETS:
+        raise UnknownNameError("localizer preset", name, LOCALIZER_PRESETS)
+    return replace(LOCALIZER_PRESETS[name], **overrides)
+
+
+def localizer_preset_name(config: LocalizerConfig) -> str | None:
+    """The preset `config` is, ignoring thread counts (None for a custom configuration)."""
+    plain = replace(config, index=replace(config.index, num_threads=None))
+    return next((n for n, c in LOCALIZER_PRESETS.items() if c == plain), None)
 
 
 def match_to_codebook(index: DescriptorIndex, descriptors: np.ndarray, ratio: float | None):
@@ -104,19 +148,11 @@ def pose_result(name: str, variant: str, estimate: PoseEstimate | None, num_matc
 
 def localize_image(localizer, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
     """Image `[H x W x 3]` uint8 RGB -> `localizer.localize_features(local, global, camera, name)`
-    with both extractions timed ("extract", "global"); the `localize` of every localizer that
-    has `local_extractor`, `global_extractor` and `localize_features` (Localizer, hloc's)."""
-    if localizer.local_extractor is None or localizer.global_extractor is None:
-        raise ConfigError(f"{type(localizer).__name__}.localize needs local and global extractors; "
-                          "use localize_features for precomputed descriptors")
-    t = time.perf_counter()
-    local = localizer.local_extractor.extract(image)
-    t_local = time.perf_counter() - t
-    t = time.perf_counter()
-    global_desc = localizer.global_extractor.extract(image, local)
-    t_global = time.perf_counter() - t
-    result = localizer.localize_features(local, global_desc, camera, name)
-    result.timings = {"extract": t_local, "global": t_global, **result.timings}
+    through `localizer.encoder` (a QueryEncoder), both extractions timed ("extract", "global");
+    the `localize` of every localizer (Localizer, hloc's)."""
+    encoded = localizer.encoder.encode(image)
+    result = localizer.localize_features(encoded.local, encoded.global_desc, camera, name)
+    result.timings = {**encoded.timings, **result.timings}
     return result
 
 
@@ -126,12 +162,12 @@ class Localizer:
     With `config.covisibility`, the point-to-image incidence comes from `visibility` or, when
     None, from the COLMAP model the codebook records (`meta["local_features"]["model"]`)."""
 
-    def __init__(self, codebook: Codebook, local_extractor: LocalFeatureExtractor | None = None,
-                 global_extractor=None, config: LocalizerConfig = LocalizerConfig(),
-                 index: DescriptorIndex | None = None, visibility: PointVisibility | None = None):
+    def __init__(self, codebook: Codebook, config: LocalizerConfig = LocalizerConfig(), *,
+                 encoder: QueryEncoder | None = None, index: DescriptorIndex | None = None,
+                 visibility: PointVisibility | None = None):
         self.codebook, self.config = codebook, config
-        self.local_extractor, self.global_extractor = local_extractor, global_extractor
-        self.fuser = codebook.fuser()
+        self._encoder = encoder
+        self.fuser = codebook_fuser(codebook)
         if self.fuser.truncation.out_dim != codebook.dim:
             raise ShapeError(f"codebook descriptors have dimension {codebook.dim} but its truncation "
                              f"produces {self.fuser.truncation.out_dim}")
@@ -155,6 +191,14 @@ class Localizer:
     @property
     def variant(self) -> str:
         return self.config.variant
+
+    @property
+    def encoder(self) -> QueryEncoder:
+        """The map's query encoder (built from the codebook on first use: ConfigError when the
+        codebook does not record its extractors)."""
+        if self._encoder is None:
+            self._encoder = QueryEncoder.from_codebook(self.codebook)
+        return self._encoder
 
     def localize(self, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
         """Image `[H x W x 3]` uint8 RGB -> LocalizationResult (extraction timed too)."""

@@ -45,11 +45,17 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from .errors import FuseLocError
-from .features.base import FeatureConfig
+from ..core.errors import FuseLocError
+from ..core.features import FeatureConfig
 from .pairs import CovisibilityConfig, Pair, exhaustive_pairs, pairs_from_covisibility
-from .triangulation import (MapPaths, TriangulationConfig, _load_reference, _pipeline_options,
-                            calibrated_two_view_geometry, verify_matches)
+from .triangulation import (
+    MapPaths,
+    TriangulationConfig,
+    _load_reference,
+    _pipeline_options,
+    calibrated_two_view_geometry,
+    verify_matches,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -91,7 +97,7 @@ class NewObservations:
 
     @classmethod
     def load(cls, path: str | Path) -> "NewObservations":
-        from .errors import FormatError
+        from ..core.errors import FormatError
 
         try:
             with np.load(path, allow_pickle=False) as data:
@@ -107,7 +113,7 @@ def check_new_images(map_rec: pycolmap.Reconstruction, new_rec: pycolmap.Reconst
     """The new images' names (sorted) after checking each can join the map: it has a pose, its
     camera's size is the image file's size, and its name is not in the map. Raises
     MapUpdateError naming every offending image (so a user fixes them in one go)."""
-    from .images import image_size
+    from ..storage.images import image_size
 
     if new_rec.num_images() == 0:
         raise MapUpdateError(f"{where}: no images to add")
@@ -142,7 +148,7 @@ def read_map_info(map_dir: str | Path) -> dict:
     try:
         return json.loads(paths.info.read_text())
     except json.JSONDecodeError as e:
-        from .errors import FormatError
+        from ..core.errors import FormatError
 
         raise FormatError(paths.info, e.lineno, f"not valid JSON: {e.msg}") from None
 
@@ -165,7 +171,7 @@ def pairs_for_new_images(union: pycolmap.Reconstruction, new_names: list[str],
         return [p for p in exhaustive_pairs(names) if p[0] in new or p[1] in new]
     from scipy.spatial import cKDTree
 
-    from .geometry import camera_center
+    from ..core.geometry import camera_center
 
     images = [im for im in union.images.values() if im.has_pose]
     centers = np.array([camera_center(im.cam_from_world()) for im in images])
@@ -191,7 +197,7 @@ def _filter_new_observations(rec: pycolmap.Reconstruction, manager: pycolmap.Obs
     """Delete new images' observations of old points that reproject worse than `max_error_px`
     (COLMAP's triangulator continues tracks on an angular threshold; the full build's bundle
     adjustment filter is in pixels). Old observations are never touched."""
-    from .geometry import project
+    from ..core.geometry import project
 
     removed = 0
     for image_id in sorted(new_image_ids):

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import FormatError, ShapeError, UnknownNameError
-from .features.base import LocalFeatures
+from ..core.errors import FormatError, ShapeError, UnknownNameError
+from ..core.features import LocalFeatures
 from .features.weights import ShippedWeights, load_checkpoint, resolve_weights
 
 logger = logging.getLogger(__name__)

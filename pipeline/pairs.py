@@ -18,8 +18,8 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
-from .errors import FuseLocError
-from .geometry import camera_center, project
+from ..core.errors import FuseLocError
+from ..core.geometry import camera_center, project
 
 logger = logging.getLogger(__name__)
 

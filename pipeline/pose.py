@@ -18,9 +18,9 @@ import numpy as np
 import poselib
 import pycolmap
 
-from .errors import ConfigError, UnknownNameError
-from .geometry import rigid
-from .shapes import check_finite, check_shape
+from ..core.errors import ConfigError, UnknownNameError
+from ..core.geometry import rigid
+from ..core.shapes import check_finite, check_shape
 
 logger = logging.getLogger(__name__)
 

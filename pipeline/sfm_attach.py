@@ -25,8 +25,8 @@ import pycolmap
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from .errors import ConfigError, FuseLocError
-from .features.base import FeatureConfig
+from ..core.errors import ConfigError, FuseLocError
+from ..core.features import FeatureConfig
 
 logger = logging.getLogger(__name__)
 

@@ -34,8 +34,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from .errors import ConfigError, FuseLocError
-from .features.base import FeatureConfig, LocalFeatures
+from ..core.errors import ConfigError, FuseLocError
+from ..core.features import FeatureConfig, LocalFeatures
 from .pairs import pairs_from_covisibility
 
 logger = logging.getLogger(__name__)

@@ -19,11 +19,11 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
-from .errors import FuseLocError, ShapeError
+from ..core.errors import FuseLocError, ShapeError
+from ..core.geometry import camera_center, project, to_camera
+from ..core.shapes import check_shape
+from ..storage.images import read_image
 from .evaluation import Evaluation, threshold_label
-from .geometry import camera_center, project, to_camera
-from .images import read_image
-from .shapes import check_shape
 
 logger = logging.getLogger(__name__)
 

@@ -30,12 +30,29 @@ from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse
 from ray import serve
 
-from ..pipeline.errors import ConfigError, FormatError, FuseLocError, ImageReadError, ShapeError, UnknownNameError
-from ..pipeline.images import decode_image
+from ..core.errors import (
+    ConfigError,
+    FormatError,
+    FuseLocError,
+    ImageReadError,
+    ShapeError,
+    UnknownNameError,
+)
 from ..pipeline.localize import FusedQuery
 from ..pipeline.pose import camera_to_poselib
-from .codec import (FEATURES_CONTENT_TYPE, Conflict, IMAGE_CONTENT_TYPES, PayloadTooLarge, RequestError, UnsupportedMediaType,
-                    Unprocessable, decode_features, parse_camera, result_to_dict)
+from ..storage.images import decode_image
+from .codec import (
+    FEATURES_CONTENT_TYPE,
+    IMAGE_CONTENT_TYPES,
+    Conflict,
+    PayloadTooLarge,
+    RequestError,
+    Unprocessable,
+    UnsupportedMediaType,
+    decode_features,
+    parse_camera,
+    result_to_dict,
+)
 from .config import DEPLOYMENT_NAME, ServeConfig, deployment_options, to_serve_config
 from .maps import LoadedMap, is_store, latest_version, load_map, published_versions
 
@@ -335,7 +352,7 @@ class LocalizationService:
         raise Conflict(f"map {state.name} version {version} is published but this service serves {state.version}")
 
     async def _extract(self, state: LoadedMap, image: bytes, camera_text: str | None):
-        if state.extractors is None:
+        if state.encoder is None:
             raise Unprocessable(f"images are not accepted: {state.no_extraction_reason}")
         camera = parse_camera(camera_text or "")  # missing intrinsics: 400 before any decoding
         w, h = probe_image(image, self.config)
@@ -344,8 +361,8 @@ class LocalizationService:
         t = time.perf_counter()
         pixels = await asyncio.to_thread(decode_image, image, "<request body>")
         t_decode = time.perf_counter() - t
-        local, global_desc, timings = await asyncio.to_thread(state.extractors.extract, pixels)
-        return local, global_desc, camera, {"decode": t_decode, **timings}
+        encoded = await asyncio.to_thread(state.encoder.encode, pixels)
+        return encoded.local, encoded.global_desc, camera, {"decode": t_decode, **encoded.timings}
 
     # ------------------------------------------------------------------ dynamic batching
 

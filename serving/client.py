@@ -17,10 +17,15 @@ import httpx
 import numpy as np
 import pycolmap
 
-from ..pipeline.errors import FuseLocError
-from ..pipeline.features.base import LocalFeatures
-from ..pipeline.results import LocalizationResult
-from .codec import FEATURES_CONTENT_TYPE, camera_to_dict, encode_features, result_from_dict
+from ..core.errors import FuseLocError
+from ..core.features import LocalFeatures
+from ..core.results import LocalizationResult
+from .codec import (
+    FEATURES_CONTENT_TYPE,
+    camera_to_dict,
+    encode_features,
+    result_from_dict,
+)
 
 
 class ServiceError(FuseLocError):

@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from ..pipeline.errors import FuseLocError
-from ..pipeline.features.base import LocalFeatures
-from ..pipeline.geometry import camera_center, quat_wxyz, rotation_from_wxyz
-from ..pipeline.results import LocalizationResult
+from ..core.errors import FuseLocError
+from ..core.features import LocalFeatures
+from ..core.geometry import camera_center, quat_wxyz, rotation_from_wxyz
+from ..core.results import LocalizationResult
 from ..storage.queries import camera_model_param_counts
 
 FEATURES_CONTENT_TYPE = "application/x-fuseloc-features"

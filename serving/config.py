@@ -12,14 +12,12 @@ replicas without a restart.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from ..pipeline.errors import ConfigError, FormatError, UnknownNameError
-from ..pipeline.index import INDEX_PRESETS
-from ..pipeline.covisibility import CovisibilityFilterConfig
-from ..pipeline.localize import VARIANTS, LocalizerConfig
-from ..pipeline.pose import POSE_PRESETS
+from ..core.configs import config_from_dict, config_to_dict
+from ..core.errors import ConfigError, FormatError, FuseLocError, UnknownNameError
+from ..pipeline.localize import LocalizerConfig, localizer_preset
 
 APP_IMPORT_PATH = "fuseloc.serving.app:build_app"
 DEPLOYMENT_NAME = "Localizer"
@@ -34,12 +32,10 @@ class ServeConfig:
     map: a codebook store folder (`storage.codebook_store`) or a reference `.npz` codebook.
     version: the store version to serve (None: the latest); follow_latest: with version None,
         replicas poll the store every `poll_interval_s` and hot-swap to a newly published one.
-    variant: default FUSELOC variant (light|heavy; a request's `variant` overrides it).
-    pose / index: PoseConfig and IndexConfig preset names (`pipeline.pose.POSE_PRESETS`,
-        `pipeline.index.INDEX_PRESETS`); nprobe: IVF cells visited (None: the preset's);
-        ratio: Lowe ratio at query time (None: plain NN); covisibility: keep the matches the
-        N most-voted database views observe before RANSAC (`pipeline.covisibility`; needs the
-        map model the codebook records, read once per replica; None: off).
+    localizer: the LocalizerConfig every replica runs (`pipeline.localize.LOCALIZER_PRESETS`,
+        the same table `fuseloc run` and `fuseloc batch localize` use); its variant is the
+        default one, a request's `variant` picks the other with the same settings. A
+        covisibility vote needs the map model the codebook records (read once per replica).
     extract: load the map's local and global networks in each replica so clients may send
         images; without it only precomputed features are accepted.
     Limits (checked before any heavy work): max_body_bytes (413), max_keypoints (413),
@@ -55,12 +51,7 @@ class ServeConfig:
     version: str | None = None
     follow_latest: bool = True
     poll_interval_s: float = 5.0
-    variant: str = "light"
-    pose: str = "default"
-    index: str = "auto"
-    nprobe: int | None = None
-    ratio: float | None = None
-    covisibility: int | None = None
+    localizer: LocalizerConfig = field(default_factory=lambda: localizer_preset("light"))
     extract: bool = True
     max_body_bytes: int = 32 << 20
     max_keypoints: int = 16384
@@ -83,18 +74,8 @@ class ServeConfig:
     app_name: str = "fuseloc"
 
     def __post_init__(self):
-        if self.variant not in VARIANTS:
-            raise UnknownNameError("localizer variant", self.variant, VARIANTS)
-        if self.pose not in POSE_PRESETS:
-            raise UnknownNameError("pose preset", self.pose, POSE_PRESETS)
-        if self.index not in INDEX_PRESETS:
-            raise UnknownNameError("index preset", self.index, INDEX_PRESETS)
-        if self.nprobe is not None and self.nprobe < 1:
-            raise ConfigError(f"ServeConfig.nprobe must be >= 1, got {self.nprobe}")
-        if self.ratio is not None and not 0 < self.ratio <= 1:
-            raise ConfigError(f"ServeConfig.ratio must be in (0, 1], got {self.ratio}")
-        if self.covisibility is not None and self.covisibility < 1:
-            raise ConfigError(f"ServeConfig.covisibility must be >= 1 (or None), got {self.covisibility}")
+        if not isinstance(self.localizer, LocalizerConfig):
+            raise ConfigError(f"ServeConfig.localizer must be a LocalizerConfig, got {type(self.localizer).__name__}")
         for name in ("max_body_bytes", "max_keypoints", "max_image_side", "max_image_pixels", "max_batch_size",
                      "max_ongoing_requests", "num_replicas", "min_replicas", "max_replicas"):
             if getattr(self, name) < 1:
@@ -112,29 +93,28 @@ class ServeConfig:
         if not self.route_prefix.startswith("/"):
             raise ConfigError(f"ServeConfig.route_prefix must start with '/', got {self.route_prefix!r}")
 
+    @property
+    def variant(self) -> str:
+        """The default variant (a request may ask for the other)."""
+        return self.localizer.variant
+
     def localizer_config(self, variant: str) -> LocalizerConfig:
-        """The query side this service runs for `variant` (the batch benchmark reuses it, so both
-        localize with the same settings). One FAISS thread: replicas are the unit of parallelism
-        (see replica_cpus)."""
-        index = replace(INDEX_PRESETS[self.index], num_threads=1,
-                        **({} if self.nprobe is None else {"nprobe": self.nprobe}))
-        covisibility = None if self.covisibility is None else CovisibilityFilterConfig(top_images=self.covisibility)
-        return LocalizerConfig(variant=variant, ratio=self.ratio, index=index, pose=POSE_PRESETS[self.pose],
-                               covisibility=covisibility)
+        """The query side this service runs for `variant`: `localizer` for that variant with one
+        FAISS thread (replicas are the unit of parallelism, see replica_cpus)."""
+        return self.localizer.replace(variant=variant, index=replace(self.localizer.index, num_threads=1))
 
     def replace(self, **changes) -> "ServeConfig":
         return replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ServeConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"ServeConfig: unknown field(s) {unknown}; known: {', '.join(sorted(known))}")
-        return cls(**d)
+        try:
+            return config_from_dict(cls, d)
+        except FuseLocError as e:
+            raise ConfigError(f"{e}; known fields: {', '.join(sorted(f.name for f in fields(cls)))}") from None
 
     def user_config(self) -> dict:
         """What replicas read in `reconfigure` (changing it hot-swaps the map)."""
@@ -157,11 +137,9 @@ SERVE_PRESETS: dict[str, ServeConfig] = {
     "autoscaling": ServeConfig(autoscaling=True, min_replicas=1, max_replicas=4),
     # precomputed features only: no networks in the replicas (smaller, faster to start)
     "features-only": ServeConfig(extract=False),
-    # city-scale maps (10^4+ points, ~10% inliers): IVF search visiting 12 cells (~20x less work
-    # than flat), the benchmark's pose setup with RANSAC capped at 10^4 iterations, and the
-    # covisibility vote (top 10 database views) so RANSAC sees mostly inliers and stops early;
-    # bench/load_test.py scores the service's recall beside the batch benchmark's.
-    "city": ServeConfig(pose="capped", index="ivf", nprobe=12, covisibility=10),
+    # city-scale maps: the `light-city` localizer (IVF visiting 12 cells, RANSAC capped at 10^4
+    # iterations, the covisibility vote); bench/load_test.py scores its recall beside the batch job's.
+    "city": ServeConfig(localizer=localizer_preset("light-city")),
 }
 
 

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..pipeline.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, Codebook
-from ..pipeline.errors import FormatError, FuseLocError
-from ..pipeline.shapes import check_finite, check_shape
+from ..core.codebook import CODEBOOK_FORMAT, CODEBOOK_VERSION, Codebook
+from ..core.errors import FormatError, FuseLocError
+from ..core.shapes import check_finite, check_shape
 from .atomic import atomic_open
 
 _ARRAYS = ("point_ids", "xyz", "descriptors", "sums", "counts", "db_image_names", "db_global")

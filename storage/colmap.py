@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..pipeline.errors import FormatError, FuseLocError
+from ..core.errors import FormatError, FuseLocError
 
 logger = logging.getLogger(__name__)
 

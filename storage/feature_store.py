@@ -17,8 +17,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from ..pipeline.errors import FormatError, FuseLocError
-from ..pipeline.features.base import LocalFeatures
+from ..core.errors import FormatError, FuseLocError
+from ..core.features import LocalFeatures
 from .atomic import atomic_open
 
 SUFFIX = ".npz"

@@ -19,7 +19,7 @@ import os
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from ..pipeline.errors import FormatError
+from ..core.errors import FormatError
 from .atomic import write_text_atomic
 
 MANIFEST_FORMAT = "fuseloc-dataset"

@@ -36,8 +36,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from ..pipeline.errors import FormatError
-from ..pipeline.geometry import camera_center, quat_wxyz, rigid, rotation_from_wxyz
+from ..core.errors import FormatError
+from ..core.geometry import camera_center, quat_wxyz, rigid, rotation_from_wxyz
 from .colmap import add_posed_image
 from .text import format_float, parse_float, parse_floats
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections.abc import Collection, Iterable
 from pathlib import Path
 
-from ..pipeline.errors import FormatError, FuseLocError
+from ..core.errors import FormatError, FuseLocError
 from .atomic import write_text_atomic
 
 Pair = tuple[str, str]

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..pipeline.errors import FormatError
-from ..pipeline.geometry import quat_wxyz, rotation_from_wxyz
+from ..core.errors import FormatError
+from ..core.geometry import quat_wxyz, rotation_from_wxyz
 from .atomic import write_text_atomic
 from .text import format_float, parse_floats, read_lines
 

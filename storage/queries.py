@@ -17,7 +17,7 @@ from types import MappingProxyType
 
 import pycolmap
 
-from ..pipeline.errors import FormatError
+from ..core.errors import FormatError
 from .atomic import write_text_atomic
 from .text import format_float, parse_floats, parse_positive_int, read_lines
 

@@ -16,9 +16,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pycolmap
 
-from ..pipeline.errors import FormatError
-from ..pipeline.geometry import quat_wxyz, rotation_from_wxyz
-from ..pipeline.results import LocalizationResult
+from ..core.errors import FormatError
+from ..core.geometry import quat_wxyz, rotation_from_wxyz
+from ..core.results import LocalizationResult
 from .atomic import atomic_output  # noqa: F401 (re-exported: the helper used to live here)
 
 TIME_PREFIX = "time_"

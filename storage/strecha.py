@@ -3,7 +3,7 @@
 Layout of one scene folder: `images/NNNN.jpg`, `images/K.txt`, and `gt_dense_cameras/NNNN.jpg.camera`,
 9 lines: K (3 lines), distortion `0 0 0`, R camera-to-world (3 lines), the centre C, `width height`.
 A world point X projects to x ~ K R^T (X - C), so cam_from_world = (R^T, -R^T C). The rotations
-are orthonormal only to ~1e-6, so they go through `pipeline.geometry.rigid` (projection to SO(3)).
+are orthonormal only to ~1e-6, so they go through `core.geometry.rigid` (projection to SO(3)).
 
 Pixel convention (decided here, used by every Strecha import): COLMAP puts the centre of the
 top-left pixel at (0.5, 0.5); we take the Strecha K to put it at (0, 0), so the COLMAP cameras
@@ -44,8 +44,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..pipeline.errors import ConfigError, FormatError
-from ..pipeline.geometry import project_to_so3, rigid
+from ..core.errors import ConfigError, FormatError
+from ..core.geometry import project_to_so3, rigid
 from .colmap import add_posed_image, write_model
 from .manifest import DatasetManifest, save_manifest
 from .poses import write_poses

@@ -20,8 +20,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..pipeline.errors import FormatError, FuseLocError, UnknownNameError
-from ..pipeline.evaluation import DEFAULT_THRESHOLDS, Evaluation, evaluate, format_pose_error
+from ..core.errors import FormatError, FuseLocError, UnknownNameError
+from ..pipeline.evaluation import (
+    DEFAULT_THRESHOLDS,
+    Evaluation,
+    evaluate,
+    format_pose_error,
+)
 from .poses import read_poses, write_poses
 
 logger = logging.getLogger(__name__)

@@ -10,7 +10,7 @@ import math
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..pipeline.errors import FormatError
+from ..core.errors import FormatError
 
 
 def read_lines(path: str | Path, what: str, skip_comments: bool = True) -> list[tuple[int, list[str]]]:

@@ -6,7 +6,13 @@ import stat
 
 import pytest
 
-from fuseloc.storage.atomic import atomic_open, atomic_output, create_exclusive, write_bytes_atomic, write_text_atomic
+from fuseloc.storage.atomic import (
+    atomic_open,
+    atomic_output,
+    create_exclusive,
+    write_bytes_atomic,
+    write_text_atomic,
+)
 
 
 def test_interrupted_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):

@@ -1,4 +1,4 @@
-"""Batch localization on Ray Data (jobs.evaluate_job) against the single-process localizer.
+"""Batch localization on Ray Data (jobs.batch_localize) against the single-process localizer.
 
 Real data end to end: Strecha fountain-P11 (7 map images with ground-truth poses), a map
 triangulated from SIFT (~640 px, 512 keypoints), a VLAD-16 vocabulary over the same SIFT
@@ -16,11 +16,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from fuseloc.core.errors import FuseLocError
+from fuseloc.jobs.batch_localize import BATCH_PRESETS, PARTS_DIR, localize_batch
 from fuseloc.jobs.cli import main
-from fuseloc.jobs.evaluate_job import BATCH_PRESETS, PARTS_DIR, evaluate_queries
-from fuseloc.jobs.localize_set import (PIPELINE_PRESETS, build_codebook_stage, extract_global, extract_local,
-                                       global_path, localize_queries, map_model, records_path)
-from fuseloc.pipeline.errors import FuseLocError
+from fuseloc.jobs.localize_set import (
+    PIPELINE_PRESETS,
+    build_codebook_stage,
+    extract_global,
+    extract_local,
+    global_path,
+    localize_queries,
+    map_model,
+    records_path,
+)
 from fuseloc.storage.codebook_store import VersionNotFound, import_codebook
 from fuseloc.storage.feature_store import MissingFeaturesError
 from fuseloc.storage.manifest import load_manifest, save_manifest
@@ -102,7 +110,7 @@ def test_batch_equals_single_process_and_resumes(fountain, ray_session, tmp_path
     out = tmp_path / "run"
 
     # run 1, Python API: the subset, features extracted from the images by the stage-1 actors
-    summary = evaluate_queries(fountain["subset"], fountain["codebook"], SMALL_RUN, out)
+    summary = localize_batch(fountain["subset"], fountain["codebook"], SMALL_RUN, out)
     first = _part_names(out)
     assert sorted(n for names in first.values() for n in names) == sorted(
         [r.name for r in fountain["single"][:2]] + [OTHER_SCENE])
@@ -135,21 +143,21 @@ def test_batch_equals_single_process_and_resumes(fountain, ray_session, tmp_path
     assert s["num_queries"] == 5 and s["recall"][0] == pytest.approx(0.8)  # the other scene is a failure
 
     # a third run finds every record and computes nothing (no Ray work)
-    evaluate_queries(fountain["full"], fountain["codebook"], SMALL_RUN, out)
+    localize_batch(fountain["full"], fountain["codebook"], SMALL_RUN, out)
     batch = json.loads((out / "batch.json").read_text())
     assert (batch["resumed"], batch["computed"]) == (5, 0) and _part_names(out) == parts
 
     # records of this run are not resumed by another configuration
     with pytest.raises(FuseLocError, match="another codebook or localizer configuration"):
-        evaluate_queries(fountain["full"], fountain["codebook"], replace(SMALL_RUN, localizer=replace(
+        localize_batch(fountain["full"], fountain["codebook"], replace(SMALL_RUN, localizer=replace(
             SMALL_RUN.localizer, variant="light")), out)
 
 
 def test_bad_inputs_fail_before_any_work(fountain, tmp_path):
     with pytest.raises(MissingFeaturesError, match="no features"):
-        evaluate_queries(fountain["full"], fountain["codebook"], replace(SMALL_RUN, features=tmp_path / "empty"), tmp_path / "a")
+        localize_batch(fountain["full"], fountain["codebook"], replace(SMALL_RUN, features=tmp_path / "empty"), tmp_path / "a")
     with pytest.raises(VersionNotFound):
-        evaluate_queries(fountain["full"], fountain["store"], replace(SMALL_RUN, version="v000099"), tmp_path / "b")
+        localize_batch(fountain["full"], fountain["store"], replace(SMALL_RUN, version="v000099"), tmp_path / "b")
     assert main(["batch", "localize", str(fountain["full"]), "--codebook", str(tmp_path / "missing.npz"),
                  "--out", str(tmp_path / "c")]) == 2
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -21,15 +21,19 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-
 import test_build_map
+from test_build_map import _assert_equal_codebooks, _config, _numpy_sums, _reference
+
+from fuseloc.core.errors import FuseLocError
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.spill import SpillDir
-from fuseloc.jobs.build_map import StoreMismatchError, build_from_observations, build_map
-from fuseloc.pipeline.errors import FuseLocError
+from fuseloc.jobs.build_map import (
+    StoreMismatchError,
+    build_from_observations,
+    build_map,
+)
 from fuseloc.storage.codebook_store import CodebookStore
 from fuseloc.storage.feature_store import FeatureStore
-from test_build_map import _assert_equal_codebooks, _config, _numpy_sums, _reference
 
 # the triangulated fountain map of the build tests (a module fixture, registered here too)
 fountain = test_build_map.fountain

@@ -18,16 +18,26 @@ import pytest
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.reduce import reduce_range
 from fuseloc.jobs.build.spill import SpillDir, SpillMismatchError, preaggregate
-from fuseloc.jobs.build_map import (build_from_observations, build_map, plan_image_build, run_image_shards,
-                                    run_observation_shards, write_point_tables)
+from fuseloc.jobs.build_map import (
+    build_from_observations,
+    build_map,
+    plan_image_build,
+    run_image_shards,
+    run_observation_shards,
+    write_point_tables,
+)
 from fuseloc.jobs.cli import main
-from fuseloc.pipeline.codebook import build_codebook_from
+from fuseloc.pipeline.codebook import build_codebook_from, codebook_fuser
 from fuseloc.pipeline.features.registry import default_config
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.global_features.base import GlobalConfig
 from fuseloc.pipeline.global_features.registry import get_global_extractor
 from fuseloc.pipeline.matchers import MatcherConfig
-from fuseloc.pipeline.triangulation import MapPaths, TriangulationConfig, triangulate_map
+from fuseloc.pipeline.triangulation import (
+    MapPaths,
+    TriangulationConfig,
+    triangulate_map,
+)
 from fuseloc.storage.codebook_store import CodebookStore
 from fuseloc.storage.colmap import read_model
 from fuseloc.storage.feature_store import FeatureStore
@@ -65,7 +75,7 @@ def _reference(fountain, reader, fusion: FusionConfig | None = None):
     store = FeatureStore(fountain["features"])
     rec = fountain["rec"]
     globals_ = {im.name: extractor.extract(None, store.get(im.name)) for im in rec.images.values()}
-    return build_codebook_from(rec, store, globals_, fusion or built.fusion_config, built.truncation(), progress=False)
+    return build_codebook_from(rec, store, globals_, fusion or codebook_fuser(built).config, codebook_fuser(built).truncation, progress=False)
 
 
 def _assert_equal_codebooks(got, want):
@@ -238,8 +248,8 @@ def test_cli_map_build(ray_session, fountain, tmp_path, capsys):
 def test_features_that_do_not_match_the_model_fail_the_build(ray_session, fountain, tmp_path):
     """An actor's error reaches the caller as the specific FuseLocError (not a Ray wrapper), and
     nothing is published."""
-    from fuseloc.pipeline.codebook import CodebookError
-    from fuseloc.pipeline.features.base import LocalFeatures
+    from fuseloc.core.codebook import CodebookError
+    from fuseloc.core.features import LocalFeatures
 
     source = FeatureStore(fountain["features"])
     moved = FeatureStore(tmp_path / "features")

@@ -19,11 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 import pytest
+
+from fuseloc.core.codebook import CodebookError
+from fuseloc.core.errors import FuseLocError
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.spill import SpillDir, WorkerRetriesExceeded
 from fuseloc.jobs.build_map import build_from_observations, check_build_model
-from fuseloc.pipeline.codebook import CodebookError
-from fuseloc.pipeline.errors import FuseLocError
 from fuseloc.pipeline.map_update import MapUpdateError, check_new_images
 from fuseloc.storage.codebook_store import CodebookStore
 from fuseloc.storage.colmap import add_posed_image

@@ -9,22 +9,26 @@ import numpy as np
 import pycolmap
 import pytest
 
+from fuseloc.core.codebook import Codebook, CodebookError
+from fuseloc.core.errors import FormatError, ShapeError
+from fuseloc.core.features import FeatureConfig, LocalFeatures
+from fuseloc.core.geometry import project
 from fuseloc.pipeline.codebook import (
-    Codebook,
-    CodebookError,
     build_codebook,
     build_codebook_from,
+    codebook_fuser,
     iter_fused_observations,
     observations_by_image,
 )
-from fuseloc.pipeline.errors import FormatError, ShapeError
-from fuseloc.pipeline.features.base import LocalFeatures
 from fuseloc.pipeline.features.registry import default_config, get_extractor
-from fuseloc.pipeline.fusion import FusionConfig, Fuser, TruncationConfig, make_truncation
-from fuseloc.pipeline.geometry import project
+from fuseloc.pipeline.fusion import (
+    Fuser,
+    FusionConfig,
+    TruncationConfig,
+    make_truncation,
+)
 from fuseloc.pipeline.global_features.base import GlobalConfig
 from fuseloc.pipeline.global_features.registry import get_global_extractor
-from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.matchers import MatcherConfig, MutualNearestNeighbour
 from fuseloc.storage.codebook_file import (
     load_codebook,
@@ -34,6 +38,7 @@ from fuseloc.storage.codebook_file import (
 )
 from fuseloc.storage.colmap import add_posed_image, write_model
 from fuseloc.storage.feature_store import FeatureStore
+from fuseloc.storage.images import read_image
 from fuseloc.storage.strecha import read_strecha_camera
 
 NAMES = ["0000.jpg", "0002.jpg", "0003.jpg"]  # database images (i % 3 != 1)
@@ -106,7 +111,7 @@ def test_codebook_equals_brute_force(scene):
     rec, feats, globals_ = scene["rec"], scene["feats"], scene["globals"]
     config = FusionConfig(lambda_=0.3)
     cb = build_codebook_from(rec, feats, globals_, config, progress=False,
-                             local_meta={"name": "sift", "tag": "sift-k512-r640"}, global_state=scene["vlad_state"])
+                             feature=FeatureConfig("sift", 512, 640), global_state=scene["vlad_state"])
     P, D, G = rec.num_points3D(), 128, 8 * 128
     assert cb.num_points == P and cb.dim == D and cb.db_global.shape == (3, G)
     assert np.array_equal(cb.point_ids, sorted(rec.point3D_ids()))
@@ -171,7 +176,7 @@ def test_save_load_round_trip_and_query_side(scene, tmp_path, caplog):
     config = FusionConfig(lambda_=0.4, truncation=TruncationConfig("pca"), global_scale="unit")
     with caplog.at_level(logging.WARNING):  # 3 database images: only 2 principal directions
         cb = build_codebook_from(rec, feats, globals_, config, progress=False, global_state=scene["vlad_state"],
-                                 global_meta={"name": "vlad", "num_clusters": 8})
+                                 global_=GlobalConfig(name="vlad", num_clusters=8, local="sift"))
     assert "only 2 directions of variance" in caplog.text
     path = save_codebook(cb, tmp_path / "map" / "codebook.npz")
     save_codebook(cb, path)  # overwriting is atomic too
@@ -186,7 +191,7 @@ def test_save_load_round_trip_and_query_side(scene, tmp_path, caplog):
     assert np.array_equal(back.global_state["vlad_centroids"], scene["vlad_state"]["vlad_centroids"])
 
     # the query side rebuilds exactly the transform the map was built with
-    fuser = back.fuser()
+    fuser = codebook_fuser(back)
     assert fuser.config == config and fuser.truncation.name == "pca"
     query = feats["0003.jpg"].descriptors[:20]
     built_with = Fuser(config, make_truncation(config.truncation, 1024, 128).fit(cb.db_global))
@@ -207,8 +212,10 @@ def test_build_codebook_stage(scene, tmp_path):
     cb = load_codebook(out)
     direct = build_codebook_from(rec, feats, globals_, config, progress=False)
     assert np.array_equal(cb.sums, direct.sums) and np.array_equal(cb.point_ids, direct.point_ids)
-    assert cb.meta["local_features"] == {"name": "sift", "tag": "sift-k512-r640"}
-    assert cb.meta["global_descriptor"] == {"name": "vlad", "tag": "vlad-sift-8"}
+    # what is known is recorded (the map model, the feature store); the descriptors' configs
+    # were not given, so the query encoder will ask for them instead of guessing
+    assert cb.meta["local_features"] == {"model": str(model.resolve()), "store": str(store.root.resolve())}
+    assert cb.meta["global_descriptor"] == {}
     assert np.array_equal(cb.global_state["vlad_centroids"], scene["vlad_state"]["vlad_centroids"])
     # the plain name -> vector npz is accepted too
     np.savez(tmp_path / "plain.npz", **globals_)

@@ -18,13 +18,23 @@ import numpy as np
 import pytest
 import zarr
 
-from fuseloc.pipeline.codebook import Codebook
-from fuseloc.pipeline.errors import ShapeError
+from fuseloc.core.codebook import Codebook
+from fuseloc.core.errors import ShapeError
+from fuseloc.pipeline.codebook import codebook_fuser
 from fuseloc.pipeline.fusion import FusionConfig, TruncationConfig, make_truncation
 from fuseloc.storage.codebook_file import load_codebook, save_codebook
-from fuseloc.storage.codebook_store import (CodebookStore, CodebookStoreError, CorruptVersionError,
-                                            EmptyStoreError, IncompleteVersionError, MisalignedRangeError,
-                                            StagingNotFound, VersionNotFound, export_codebook, import_codebook)
+from fuseloc.storage.codebook_store import (
+    CodebookStore,
+    CodebookStoreError,
+    CorruptVersionError,
+    EmptyStoreError,
+    IncompleteVersionError,
+    MisalignedRangeError,
+    StagingNotFound,
+    VersionNotFound,
+    export_codebook,
+    import_codebook,
+)
 from fuseloc.storage.codebook_store.layout import POINT_ARRAYS, chunk_key
 
 P, D, M, G, CHUNK = 300, 16, 5, 32, 64  # 5 chunks, the last one 44 points
@@ -154,7 +164,7 @@ def test_round_trip_to_codebook(store):
     assert_codebooks_equal(back, cb)
     # the query side rebuilds exactly the fusion the map was built with
     q_local, q_global = np.random.default_rng(1).normal(size=(3, D)), np.random.default_rng(2).normal(size=G)
-    assert np.array_equal(back.fuser()(q_local, q_global), cb.fuser()(q_local, q_global))
+    assert np.array_equal(codebook_fuser(back)(q_local, q_global), codebook_fuser(cb)(q_local, q_global))
     chunks = list(reader.iter_chunks())
     assert [(c.start, c.stop) for c in chunks] == [(0, 64), (64, 128), (128, 192), (192, 256), (256, 300)]
     assert np.array_equal(np.concatenate([c.descriptors for c in chunks]), cb.descriptors)

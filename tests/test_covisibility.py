@@ -4,8 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
+
+from fuseloc.core.errors import ConfigError, ShapeError
 from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
-from fuseloc.pipeline.errors import ConfigError, ShapeError
 from fuseloc.storage.colmap import add_posed_image
 
 # 5 points, 4 images: p0 in {0, 1}, p1 in {1}, p2 in {2}, p3 in {2, 3}, p4 in {3}

@@ -11,11 +11,11 @@ import numpy as np
 import pycolmap
 import pytest
 from PIL import Image
+from test_nvm import max_reprojection_error
 
+from fuseloc.core.errors import FormatError, FuseLocError
+from fuseloc.core.geometry import camera_center, pose_error, project, rigid
 from fuseloc.jobs.cli import main as cli
-from fuseloc.pipeline.errors import FormatError, FuseLocError
-from fuseloc.pipeline.evaluation import pose_error
-from fuseloc.pipeline.geometry import camera_center, project, rigid
 from fuseloc.storage.colmap import add_posed_image, read_model, write_model
 from fuseloc.storage.datasets import DatasetCheckError, check_dataset, prepare_dataset
 from fuseloc.storage.datasets.cambridge import HLOC_FOLDER
@@ -23,9 +23,13 @@ from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.nvm import NVMCamera, NVMModel, to_centered, write_nvm
 from fuseloc.storage.poses import read_poses, write_poses
 from fuseloc.storage.queries import read_query_list
-from fuseloc.storage.submission import (evaluate_cambridge, format_cambridge_table, merge_cmu_slices, submission_path,
-                                        write_submission)
-from test_nvm import max_reprojection_error
+from fuseloc.storage.submission import (
+    evaluate_cambridge,
+    format_cambridge_table,
+    merge_cmu_slices,
+    submission_path,
+    write_submission,
+)
 
 
 # ---------------------------------------------------------------- fixture building blocks

@@ -10,15 +10,20 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
+from fuseloc.core.errors import FormatError, FuseLocError
+from fuseloc.core.geometry import camera_center, pose_error, rigid
+from fuseloc.core.results import LocalizationResult
 from fuseloc.jobs.cli import main
-from fuseloc.pipeline.errors import FormatError, FuseLocError
-from fuseloc.pipeline.evaluation import (DEFAULT_THRESHOLDS, Evaluation, estimates_from_records, evaluate,
-                                         format_comparison, pose_error)
-from fuseloc.pipeline.geometry import camera_center, rigid
-from fuseloc.pipeline.results import LocalizationResult
+from fuseloc.pipeline.evaluation import (
+    DEFAULT_THRESHOLDS,
+    Evaluation,
+    estimates_from_records,
+    evaluate,
+    format_comparison,
+)
 from fuseloc.storage.poses import write_poses
-from fuseloc.storage.strecha import scene_cameras
 from fuseloc.storage.records import read_records, write_records
+from fuseloc.storage.strecha import scene_cameras
 
 AXIS = np.array([2.0, -1.0, 3.0]) / np.linalg.norm([2.0, -1.0, 3.0])
 

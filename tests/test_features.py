@@ -8,13 +8,28 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from fuseloc.pipeline.errors import FormatError, ImageReadError, MissingDependencyError, UnknownNameError
-from fuseloc.pipeline.features import FEATURES, FeatureConfig, LocalFeatures, default_config, get_extractor
+from fuseloc.core.errors import (
+    FormatError,
+    ImageReadError,
+    MissingDependencyError,
+    UnknownNameError,
+)
+from fuseloc.pipeline.features import (
+    FEATURES,
+    FeatureConfig,
+    LocalFeatures,
+    default_config,
+    get_extractor,
+)
 from fuseloc.pipeline.features.extract import extract_features, feature_store_path
 from fuseloc.pipeline.features.resize import resize_max_side
 from fuseloc.pipeline.features.weights import ShippedWeights
-from fuseloc.pipeline.images import read_image
-from fuseloc.storage.feature_store import FeatureStore, InvalidImageNameError, MissingFeaturesError
+from fuseloc.storage.feature_store import (
+    FeatureStore,
+    InvalidImageNameError,
+    MissingFeaturesError,
+)
+from fuseloc.storage.images import read_image
 
 # Small budgets: the CPU is shared and the whole file must stay well under a minute.
 RESIZE, KEYPOINTS = 512, 256

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fuseloc.pipeline.errors import FuseLocError, ShapeError, UnknownNameError
+from fuseloc.core.errors import FuseLocError, ShapeError, UnknownNameError
 from fuseloc.pipeline.fusion import (
     FUSION_PRESETS,
-    FusionConfig,
     Fuser,
+    FusionConfig,
     NotFittedTruncationError,
     Truncation,
     TruncationConfig,

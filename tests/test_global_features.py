@@ -12,18 +12,22 @@ import textwrap
 import numpy as np
 import pytest
 import torch
+from conftest import STRECHA_SCENES
 from PIL import Image
 
-from fuseloc.pipeline.errors import FormatError, FuseLocError, ShapeError, UnknownNameError
-from fuseloc.pipeline.features.base import LocalFeatures
+from fuseloc.core.errors import FormatError, FuseLocError, ShapeError, UnknownNameError
+from fuseloc.core.features import LocalFeatures
 from fuseloc.pipeline.features.resize import resize_max_side
-from fuseloc.pipeline.global_features import (GlobalConfig, NotFittedError, get_global_extractor,
-                                              global_config, nearest_database_images)
+from fuseloc.pipeline.global_features import (
+    GlobalConfig,
+    NotFittedError,
+    get_global_extractor,
+    global_config,
+    nearest_database_images,
+)
 from fuseloc.pipeline.global_features.checkpoint import build_netvlad
 from fuseloc.pipeline.global_features.retrieval import pose_neighbours, recall_at_k
 from fuseloc.storage.strecha import scene_cameras
-
-from conftest import STRECHA_SCENES
 
 SIZE = 320  # network input (longest side): small, the CPU is shared
 
@@ -69,7 +73,7 @@ def gem_descs(strecha_set, gem):
 def local_features(strecha_set):
     """SIFT local features (cheap on a shared CPU; VLAD does not care which) of 5 database
     images of fountain-P11 and Herz-Jesus-P25."""
-    from fuseloc.pipeline.features.base import FeatureConfig
+    from fuseloc.core.features import FeatureConfig
     from fuseloc.pipeline.features.registry import get_extractor
 
     images, scene, _, _, query = strecha_set

@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from fuseloc.pipeline.errors import ConfigError, MissingDependencyError, ShapeError, UnknownNameError
-from fuseloc.pipeline.features.base import FeatureConfig
+from fuseloc.core.errors import (
+    ConfigError,
+    MissingDependencyError,
+    ShapeError,
+    UnknownNameError,
+)
+from fuseloc.core.features import FeatureConfig
 from fuseloc.pipeline.features.registry import get_extractor
-from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.index import (
     INDEX_PRESETS,
     CoarseQuantizer,
@@ -21,6 +25,7 @@ from fuseloc.pipeline.index import (
     resolve_kind,
     resolve_nlist,
 )
+from fuseloc.storage.images import read_image
 
 
 @pytest.fixture(scope="module")

@@ -11,18 +11,18 @@ from __future__ import annotations
 import copy
 import re
 import shlex
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 import yaml
 from packaging.requirements import Requirement
 
+from fuseloc.core.errors import ConfigError, FormatError
 from fuseloc.infra import manifests as m
 from fuseloc.infra.kuberay_schema import check_files, validate_manifest
 from fuseloc.jobs.build.config import BUILD_PRESETS
 from fuseloc.jobs.cli import build_parser, main
-from fuseloc.pipeline.errors import ConfigError, FormatError
 from fuseloc.serving.config import ServeConfig, from_serve_config, to_serve_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,29 +12,31 @@ import numpy as np
 import pycolmap
 import pytest
 
+from fuseloc.core.errors import ConfigError, ShapeError, UnknownNameError
+from fuseloc.core.features import FeatureConfig, LocalFeatures
+from fuseloc.core.geometry import pose_error
 from fuseloc.pipeline.codebook import build_codebook_from
 from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
-from fuseloc.pipeline.errors import ConfigError, ShapeError, UnknownNameError
-from fuseloc.pipeline.evaluation import pose_error
-from fuseloc.pipeline.features.base import FeatureConfig, LocalFeatures
 from fuseloc.pipeline.features.registry import get_extractor
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.global_features.base import GlobalConfig
 from fuseloc.pipeline.global_features.registry import get_global_extractor
 from fuseloc.pipeline.hloc_baseline import HierarchicalConfig, HierarchicalLocalizer
-from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.index import IndexConfig, build_index
 from fuseloc.pipeline.localize import Localizer, LocalizerConfig
 from fuseloc.pipeline.matchers import MatcherConfig, get_matcher
 from fuseloc.pipeline.pose import PoseConfig, estimate_pose
+from fuseloc.pipeline.query_encoder import QueryEncoder
 from fuseloc.storage.colmap import add_posed_image
 from fuseloc.storage.feature_store import FeatureStore
+from fuseloc.storage.images import read_image
 from fuseloc.storage.strecha import scene_cameras
 
 DATABASE = ["0002.jpg", "0003.jpg", "0005.jpg", "0006.jpg"]  # i % 3 != 1, around the query
 QUERY = "0004.jpg"  # i % 3 == 1: a query of the project's split, never in the map
 FEATURES = FeatureConfig(name="sift", max_keypoints=2048, resize_max=800)
-GLOBAL = GlobalConfig(name="vlad", num_clusters=16, local="sift")
+# VLAD over exactly FEATURES, so database and query globals aggregate the same keypoints
+GLOBAL = GlobalConfig(name="vlad", num_clusters=16, local="sift", local_max_keypoints=2048, resize_max=800)
 POSE = PoseConfig(max_reproj_error=8.0)
 MAX_TRIANGULATION_ERROR_PX = 2.0
 
@@ -117,7 +119,8 @@ def codebook_for(fountain, lambda_: float):
     cache = fountain.setdefault("codebooks", {})
     if lambda_ not in cache:
         cache[lambda_] = build_codebook_from(fountain["rec"], fountain["features"], fountain["globals"],
-                                             FusionConfig(lambda_=lambda_), progress=False)
+                                             FusionConfig(lambda_=lambda_), progress=False, feature=FEATURES,
+                                             global_=GLOBAL, global_state=fountain["global_extractor"].state())
     return cache[lambda_]
 
 
@@ -153,8 +156,9 @@ def test_lambda_one_is_local_only_for_both_variants(fountain):
 def test_fused_codebook_localizes_real_query(fountain, variant):
     """lambda = 0.5 (the paper's formula): the full path, extraction included."""
     codebook = codebook_for(fountain, 0.5)
-    localizer = Localizer(codebook, fountain["extractor"], fountain["global_extractor"],
-                          LocalizerConfig(variant=variant, ratio=0.95, pose=POSE))
+    # the encoder the codebook records, with the fixture's already loaded SIFT
+    encoder = QueryEncoder.from_codebook(codebook, local_cache={FEATURES: fountain["extractor"]})
+    localizer = Localizer(codebook, LocalizerConfig(variant=variant, ratio=0.95, pose=POSE), encoder=encoder)
     if variant == "light":
         result = localizer.localize(fountain["query_image"], fountain["camera"], QUERY)
         assert {"extract", "global", "fuse", "search", "pose"} <= set(result.timings)
@@ -195,9 +199,8 @@ def test_hloc_baseline_localizes_real_query(fountain, tmp_path):
     for name, f in fountain["features"].items():
         store.put(name, f)
     db_global = np.stack([fountain["globals"][n] for n in DATABASE])
-    hloc = HierarchicalLocalizer(fountain["rec"], store, db_global, DATABASE, fountain["extractor"],
-                                 fountain["global_extractor"], fountain["matcher"],
-                                 HierarchicalConfig(num_retrieved=2, pose=POSE))
+    hloc = HierarchicalLocalizer(fountain["rec"], store, db_global, DATABASE, matcher=fountain["matcher"],
+                                 config=HierarchicalConfig(num_retrieved=2, pose=POSE))
     result = hloc.localize_features(fountain["query_local"], fountain["query_global"], fountain["camera"], QUERY)
     assert set(result.info["retrieved"]) == {"0003.jpg", "0005.jpg"}
     assert_accurate(result, fountain["truth"])

@@ -4,10 +4,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fuseloc.pipeline.errors import ShapeError, UnknownNameError
+from fuseloc.core.errors import ShapeError, UnknownNameError
 from fuseloc.pipeline.features import FeatureConfig, LocalFeatures, get_extractor
-from fuseloc.pipeline.images import read_image
-from fuseloc.pipeline.matchers import LIGHTGLUE_WEIGHTS, LightGlueMatcher, MatcherConfig, get_matcher
+from fuseloc.pipeline.matchers import (
+    LIGHTGLUE_WEIGHTS,
+    LightGlueMatcher,
+    MatcherConfig,
+    get_matcher,
+)
+from fuseloc.storage.images import read_image
 from fuseloc.storage.strecha import read_strecha_camera
 
 PAIR = ("0000", "0001")

@@ -9,10 +9,18 @@ import numpy as np
 import pycolmap
 import pytest
 
-from fuseloc.pipeline.errors import FormatError
-from fuseloc.pipeline.geometry import camera_center, project, rigid
-from fuseloc.storage.nvm import (NVMCamera, NVMModel, colmap_camera, nvm_to_reconstruction, radial_conversion_error_px,
-                                 read_nvm, to_centered, write_nvm)
+from fuseloc.core.errors import FormatError
+from fuseloc.core.geometry import camera_center, project, rigid
+from fuseloc.storage.nvm import (
+    NVMCamera,
+    NVMModel,
+    colmap_camera,
+    nvm_to_reconstruction,
+    radial_conversion_error_px,
+    read_nvm,
+    to_centered,
+    write_nvm,
+)
 
 W, H, F = 160, 120, 140.0
 

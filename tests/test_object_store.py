@@ -23,14 +23,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fuseloc.storage.codebook_store import CodebookStore
-
 # Every store test that takes the `store` fixture is collected here again, with the fixture
 # below: the object-store path passes the same codebook and versioning tests as the local one.
-from test_codebook_store import (CHUNK, _write_worker, assert_codebooks_equal, begin_for, make_codebook,  # noqa: F401
-                                 test_misaligned_and_bad_writes_raise, test_publish_is_atomic_and_abort_leaves_nothing,
-                                 test_remove_and_gc, test_round_trip_to_codebook,
-                                 test_unknown_version_and_empty_store, write_ranges)
+from test_codebook_store import (  # noqa: F401
+    CHUNK,
+    _write_worker,
+    assert_codebooks_equal,
+    begin_for,
+    make_codebook,
+    test_misaligned_and_bad_writes_raise,
+    test_publish_is_atomic_and_abort_leaves_nothing,
+    test_remove_and_gc,
+    test_round_trip_to_codebook,
+    test_unknown_version_and_empty_store,
+    write_ranges,
+)
+
+from fuseloc.storage.codebook_store import CodebookStore
 
 BUCKET = "fuseloc-test"
 SPAWN = mp.get_context("spawn")  # zarr and s3fs run event-loop threads: never fork them

@@ -9,9 +9,8 @@ import poselib
 import pycolmap
 import pytest
 
-from fuseloc.pipeline.errors import ConfigError, ShapeError, UnknownNameError
-from fuseloc.pipeline.evaluation import pose_error
-from fuseloc.pipeline.geometry import project, rigid
+from fuseloc.core.errors import ConfigError, ShapeError, UnknownNameError
+from fuseloc.core.geometry import pose_error, project, rigid
 from fuseloc.pipeline.pose import (
     POSELIB_CAMERA_MODELS,
     PoseConfig,

@@ -10,14 +10,19 @@ import numpy as np
 import pycolmap
 import pytest
 
-from fuseloc.pipeline.errors import FuseLocError, UnknownNameError
-from fuseloc.pipeline.geometry import project
-from fuseloc.pipeline.images import read_image
+from fuseloc.core.errors import FuseLocError, UnknownNameError
+from fuseloc.core.geometry import project
 from fuseloc.pipeline.scene import get_preset, load_layout, make_scene, read_depth
 from fuseloc.pipeline.scene.layout import FACADE, build_city
-from fuseloc.pipeline.scene.render import DATABASE_CONDITION, Intrinsics, SceneAssets, render_view
+from fuseloc.pipeline.scene.render import (
+    DATABASE_CONDITION,
+    Intrinsics,
+    SceneAssets,
+    render_view,
+)
 from fuseloc.pipeline.scene.trajectories import database_poses
 from fuseloc.storage.colmap import read_model
+from fuseloc.storage.images import read_image
 from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.poses import read_poses
 from fuseloc.storage.queries import read_query_list
@@ -143,7 +148,7 @@ def test_neighbouring_depth_maps_agree(tiny, model):
 
 @pytest.fixture(scope="module")
 def sift():
-    from fuseloc.pipeline.features.base import FeatureConfig
+    from fuseloc.core.features import FeatureConfig
     from fuseloc.pipeline.features.registry import get_extractor
 
     return get_extractor(FeatureConfig(name="sift", max_keypoints=2048, resize_max=None))

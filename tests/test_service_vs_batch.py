@@ -3,7 +3,7 @@
 The scene is rendered here (no shared data needed), the map triangulated from SIFT at full size
 (the demo's features, 256 keypoints to stay quick), VLAD-16 over the same SIFT descriptors (the
 real offline global descriptor; no published place-recognition weights can be had here), and the
-fused codebook published into a codebook store. Then the batch job (`evaluate_queries`, Ray Data,
+fused codebook published into a codebook store. Then the batch job (`localize_batch`, Ray Data,
 features extracted from the images by its stage-1 actors) localizes every query, and the real Ray
 Serve application on 127.0.0.1 serving the same store gets every query image over HTTP (extracted
 on the server with the networks the codebook records). Both use the same pose settings (the
@@ -19,10 +19,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from fuseloc.jobs.batch_localize import BATCH_PRESETS, localize_batch
 from fuseloc.jobs.demo import DEMO_FEATURES
-from fuseloc.jobs.evaluate_job import BATCH_PRESETS, evaluate_queries
-from fuseloc.jobs.localize_set import (build_codebook_stage, extract_global, extract_local, map_model,
-                                       pipeline_preset)
+from fuseloc.jobs.localize_set import (
+    build_codebook_stage,
+    extract_global,
+    extract_local,
+    map_model,
+    pipeline_preset,
+)
 from fuseloc.pipeline.index import INDEX_PRESETS
 from fuseloc.pipeline.pose import POSE_PRESETS
 from fuseloc.pipeline.scene import make_scene
@@ -69,7 +74,7 @@ def tiny(tmp_path_factory):
 @pytest.fixture(scope="module")
 def batch(ray_session, tiny):
     """The batch job's records, by query name (images extracted by its stage-1 actors)."""
-    evaluate_queries(tiny["manifest"], tiny["store"], BATCH, tiny["out"] / "batch")
+    localize_batch(tiny["manifest"], tiny["store"], BATCH, tiny["out"] / "batch")
     return {r.name: r for r in read_records(tiny["out"] / "batch" / "records-heavy.parquet")}
 
 

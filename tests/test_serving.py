@@ -18,22 +18,39 @@ import httpx
 import numpy as np
 import pytest
 
-from fuseloc.jobs.localize_set import (PipelineConfig, build_codebook_stage, config_from_dict, extract_global,
-                                       extract_local, map_model, vlad_for)
-from fuseloc.pipeline.errors import ConfigError, FormatError
-from fuseloc.pipeline.evaluation import pose_error
-from fuseloc.pipeline.features.base import FeatureConfig
+from fuseloc.core.errors import ConfigError, FormatError
+from fuseloc.core.features import FeatureConfig
+from fuseloc.core.geometry import pose_error
+from fuseloc.jobs.localize_set import (
+    PipelineConfig,
+    build_codebook_stage,
+    config_from_dict,
+    extract_global,
+    extract_local,
+    map_model,
+    vlad_for,
+)
 from fuseloc.pipeline.features.registry import get_extractor
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.global_features.base import GlobalConfig
 from fuseloc.pipeline.global_features.registry import get_global_extractor
-from fuseloc.pipeline.images import read_image
 from fuseloc.pipeline.localize import Localizer, LocalizerConfig
-from fuseloc.serving.codec import FEATURES_CONTENT_TYPE, RequestError, decode_features, encode_features
-from fuseloc.serving.config import ServeConfig, read_serve_config, to_serve_config, write_serve_config
+from fuseloc.serving.codec import (
+    FEATURES_CONTENT_TYPE,
+    RequestError,
+    decode_features,
+    encode_features,
+)
+from fuseloc.serving.config import (
+    ServeConfig,
+    read_serve_config,
+    to_serve_config,
+    write_serve_config,
+)
 from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
 from fuseloc.storage.codebook_store import CodebookStore, import_codebook
 from fuseloc.storage.feature_store import FeatureStore
+from fuseloc.storage.images import read_image
 from fuseloc.storage.poses import read_poses
 from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.strecha import import_strecha

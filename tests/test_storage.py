@@ -11,12 +11,23 @@ import numpy as np
 import pycolmap
 import pytest
 
-from fuseloc.pipeline.errors import FormatError
-from fuseloc.pipeline.geometry import project, rigid
-from fuseloc.storage.colmap import ModelError, add_posed_image, model_stats, read_model, write_model
+from fuseloc.core.errors import FormatError
+from fuseloc.core.geometry import project, rigid
+from fuseloc.storage.colmap import (
+    ModelError,
+    add_posed_image,
+    model_stats,
+    read_model,
+    write_model,
+)
 from fuseloc.storage.manifest import DatasetManifest, load_manifest, save_manifest
 from fuseloc.storage.poses import read_poses, write_poses
-from fuseloc.storage.queries import QueryEntry, camera_model_param_counts, read_query_list, write_query_list
+from fuseloc.storage.queries import (
+    QueryEntry,
+    camera_model_param_counts,
+    read_query_list,
+    write_query_list,
+)
 
 
 def _rot(axis, deg):

@@ -8,9 +8,9 @@ import pycolmap
 import pytest
 from PIL import Image
 
+from fuseloc.core.errors import FormatError
+from fuseloc.core.geometry import project, project_to_so3
 from fuseloc.jobs.cli import main as cli_main
-from fuseloc.pipeline.errors import FormatError
-from fuseloc.pipeline.geometry import project, project_to_so3
 from fuseloc.storage.colmap import read_model
 from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.poses import read_poses

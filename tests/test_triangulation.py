@@ -9,14 +9,19 @@ import numpy as np
 import pycolmap
 import pytest
 
+from fuseloc.core.errors import FormatError, FuseLocError
+from fuseloc.core.geometry import project, rigid
 from fuseloc.jobs.cli import main as cli_main
-from fuseloc.pipeline.errors import FormatError, FuseLocError
 from fuseloc.pipeline.features.registry import default_config
-from fuseloc.pipeline.geometry import project, rigid
 from fuseloc.pipeline.matchers import MatcherConfig
 from fuseloc.pipeline.pairs import CovisibilityConfig, pairs_from_covisibility
 from fuseloc.pipeline.sfm_attach import assign_nearest, attach_features_to_model
-from fuseloc.pipeline.triangulation import MapPaths, TriangulationConfig, resize_factor, triangulate_map
+from fuseloc.pipeline.triangulation import (
+    MapPaths,
+    TriangulationConfig,
+    resize_factor,
+    triangulate_map,
+)
 from fuseloc.storage.colmap import add_posed_image, model_stats, read_model
 from fuseloc.storage.feature_store import FeatureStore
 from fuseloc.storage.manifest import load_manifest

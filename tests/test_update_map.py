@@ -22,7 +22,7 @@ from fuseloc.jobs.build import BuildConfig
 from fuseloc.jobs.build_map import build_map
 from fuseloc.jobs.cli import main
 from fuseloc.jobs.update_map import update_map
-from fuseloc.pipeline.codebook import build_codebook_from
+from fuseloc.pipeline.codebook import build_codebook_from, codebook_fuser
 from fuseloc.pipeline.features.registry import default_config
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.global_features.base import GlobalConfig
@@ -149,8 +149,8 @@ def test_update_adds_only_new_observations_and_shares_untouched_chunks(fountain,
     assert shared >= 1 and len(touched_chunks) >= 2
 
     # the update equals the reference builder over the updated model (the same fused descriptors)
-    want = build_codebook_from(rec1, FeatureStore(fountain["features"]), _globals(parent, rec1, fountain["features"]), child.fusion_config,
-                               child.truncation(), progress=False)
+    want = build_codebook_from(rec1, FeatureStore(fountain["features"]), _globals(parent, rec1, fountain["features"]), codebook_fuser(child).config,
+                               codebook_fuser(child).truncation, progress=False)
     np.testing.assert_array_equal(child.point_ids, want.point_ids)
     np.testing.assert_array_equal(child.counts, want.counts)
     np.testing.assert_allclose(child.sums, want.sums, rtol=1e-5, atol=1e-4)
@@ -170,7 +170,7 @@ def test_update_agrees_with_a_from_scratch_build_where_the_tracks_agree(fountain
     child = store.open(updated["v2"]).to_codebook()
     rec_u, rec_s = read_model(updated["map1"] / "model"), read_model(union)
     scratch = build_codebook_from(rec_s, FeatureStore(fountain["features"]), _globals(child, rec_s, fountain["features"]),
-                                  child.fusion_config, child.truncation(), progress=False)
+                                  codebook_fuser(child).config, codebook_fuser(child).truncation, progress=False)
 
     def tracks(rec):
         return {frozenset((rec.image(e.image_id).name, e.point2D_idx) for e in p.track.elements): pid

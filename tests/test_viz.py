@@ -9,12 +9,12 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
+from fuseloc.core.errors import FuseLocError, ShapeError
+from fuseloc.core.geometry import camera_center, project, rigid
 from fuseloc.pipeline import viz
-from fuseloc.pipeline.errors import FuseLocError, ShapeError
 from fuseloc.pipeline.evaluation import evaluate
-from fuseloc.pipeline.geometry import camera_center, project, rigid
-from fuseloc.pipeline.images import read_image
 from fuseloc.storage.colmap import add_posed_image
+from fuseloc.storage.images import read_image
 from fuseloc.storage.strecha import scene_cameras
 
 

@@ -5,8 +5,8 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, field, replace
 
-from ...pipeline.errors import ConfigError, UnknownNameError
-from ...pipeline.features.base import FeatureConfig
+from ...core.errors import ConfigError, UnknownNameError
+from ...core.features import FeatureConfig
 from ...pipeline.fusion import FusionConfig
 from ...pipeline.global_features.base import GlobalConfig
 from ...pipeline.global_features.registry import DEFAULT_PRESET, global_config

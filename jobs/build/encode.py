@@ -12,24 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ...core.errors import ImageReadError
+from ...core.features import FeatureConfig, LocalFeatures
 from ...pipeline.codebook import ImageObservations, _check_features
-from ...pipeline.errors import ImageReadError
-from ...pipeline.features.base import FeatureConfig, LocalFeatures
 from ...pipeline.fusion import Fuser, FusionConfig, Truncation
 from ...pipeline.global_features.base import GlobalConfig
-from ...pipeline.images import read_image
+from ...pipeline.query_encoder import global_reuses_local
+from ...storage.images import read_image
 from .rows import shard_rows
 from .spill import SpillDir, spill_partials, spill_skipped
 
 logger = logging.getLogger(__name__)
-
-
-def vlad_uses_build_features(feature: FeatureConfig, global_: GlobalConfig) -> bool:
-    """True when the global descriptor is a VLAD over exactly the build's local features, so
-    those can be handed to it instead of running a second local extractor."""
-    return (global_.name == "vlad" and global_.local == feature.name
-            and global_.local_max_keypoints == feature.max_keypoints and global_.resize_max == feature.resize_max
-            and feature.weights is None)
 
 
 class ImageEncoder:
@@ -49,7 +42,7 @@ class ImageEncoder:
         self.images_root = Path(images_root)
         self.store = FeatureStore(feature_dir) if feature_dir is not None else None
         self.global_extractor = get_global_extractor(global_, state=global_state or None)
-        self.share_local = vlad_uses_build_features(feature, global_)
+        self.share_local = global_reuses_local(feature, global_)  # the query side's rule too
         self._local_extractor = None
         self.seconds = {"read": 0.0, "local": 0.0, "global": 0.0}
 

@@ -15,7 +15,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from ...pipeline.codebook import CodebookError
+from ...core.codebook import CodebookError
 from .spill import SpillDir, read_partials
 
 logger = logging.getLogger(__name__)

@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from ...pipeline.errors import FuseLocError
+from ...core.errors import FuseLocError
 
 
 class ShardFailedError(FuseLocError):

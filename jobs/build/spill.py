@@ -31,10 +31,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.ipc  # noqa: F401  (pa.ipc)
 
-from ...pipeline.errors import FormatError, FuseLocError, ShapeError
-from ...pipeline.shapes import check_shape
+from ...core.errors import FormatError, FuseLocError, ShapeError
+from ...core.shapes import check_shape
 from ...storage.atomic import atomic_output
-
 
 PARTIAL_SUFFIX = ".arrow"
 

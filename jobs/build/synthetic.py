@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...pipeline.errors import ConfigError, ShapeError
+from ...core.errors import ConfigError, ShapeError
 
 
 class ObservationSource(ABC):

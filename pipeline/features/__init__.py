@@ -1,5 +1,6 @@
 """Local features: the extractor interface, the registry of shipped extractors, the stage function."""
-from .base import FeatureConfig, LocalFeatureExtractor, LocalFeatures
+from ...core.features import FeatureConfig, LocalFeatures
+from .base import LocalFeatureExtractor
 from .registry import FEATURES, FeatureSpec, default_config, feature_spec, get_extractor
 
 __all__ = [

@@ -6,9 +6,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ...core.features import FeatureConfig
 from ...storage.feature_store import FeatureStore
-from ..images import read_image
-from .base import FeatureConfig
+from ...storage.images import read_image
 from .registry import get_extractor
 
 logger = logging.getLogger(__name__)

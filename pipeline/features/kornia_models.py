@@ -15,8 +15,9 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from ..shapes import check_shape
-from .base import FeatureConfig, LocalFeatureExtractor, LocalFeatures
+from ...core.features import FeatureConfig, LocalFeatures
+from ...core.shapes import check_shape
+from .base import LocalFeatureExtractor
 from .registry import feature_spec
 from .resize import resize_max_side, to_original_pixels
 from .weights import load_checkpoint, load_into, resolve_weights

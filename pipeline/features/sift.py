@@ -6,8 +6,9 @@ import logging
 import numpy as np
 from PIL import Image
 
-from ..shapes import check_shape
-from .base import FeatureConfig, LocalFeatureExtractor, LocalFeatures
+from ...core.features import FeatureConfig, LocalFeatures
+from ...core.shapes import check_shape
+from .base import LocalFeatureExtractor
 from .resize import resize_max_side, to_original_pixels
 
 logger = logging.getLogger(__name__)

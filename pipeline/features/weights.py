@@ -14,7 +14,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import FormatError, MissingDependencyError
+from ...core.errors import FormatError, MissingDependencyError
 
 logger = logging.getLogger(__name__)
 

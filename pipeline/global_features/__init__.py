@@ -5,7 +5,12 @@
     g = ex.extract(image)  # [G] float32, unit norm
 """
 from .base import GlobalConfig, GlobalExtractor, NotFittedError
-from .registry import DEFAULT_PRESET, GLOBAL_PRESETS, get_global_extractor, global_config
+from .registry import (
+    DEFAULT_PRESET,
+    GLOBAL_PRESETS,
+    get_global_extractor,
+    global_config,
+)
 from .retrieval import nearest_database_images
 
 __all__ = ["GlobalConfig", "GlobalExtractor", "NotFittedError", "DEFAULT_PRESET", "GLOBAL_PRESETS",

@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 
-from ..errors import ShapeError, UnknownNameError
+from ...core.errors import ShapeError, UnknownNameError
 from ..features.registry import feature_spec
 from ..features.resize import resize_max_side
 from ..features.weights import load_checkpoint, load_into, resolve_weights

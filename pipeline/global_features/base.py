@@ -7,9 +7,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from ..errors import FuseLocError, ShapeError
-from ..features.base import LocalFeatures
-from ..shapes import check_finite, check_shape
+from ...core.errors import FuseLocError, ShapeError
+from ...core.features import LocalFeatures
+from ...core.shapes import check_finite, check_shape
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

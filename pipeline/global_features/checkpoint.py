@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError, FuseLocError, MissingDependencyError
-from ..features.base import LocalFeatures
+from ...core.errors import FormatError, FuseLocError, MissingDependencyError
+from ...core.features import LocalFeatures
 from ..features.weights import load_checkpoint as load_weights_file
 from .backbones import image_to_tensor
 from .base import GlobalConfig, GlobalExtractor, check_image, finish

@@ -12,10 +12,18 @@ from typing import Iterable
 import numpy as np
 from tqdm import tqdm
 
-from ..features.base import LocalFeatures
-from ..shapes import check_shape
+from ...core.features import LocalFeatures
+from ...core.shapes import check_shape
 from .backbones import DenseBackbone, image_to_tensor
-from .base import GlobalConfig, GlobalExtractor, NotFittedError, check_image, finish, l2_normalise, require_state
+from .base import (
+    GlobalConfig,
+    GlobalExtractor,
+    NotFittedError,
+    check_image,
+    finish,
+    l2_normalise,
+    require_state,
+)
 from .pca import apply_pca, fit_pca_whitening
 
 logger = logging.getLogger(__name__)

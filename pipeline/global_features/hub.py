@@ -13,8 +13,8 @@ import logging
 
 import numpy as np
 
-from ..errors import FuseLocError, MissingDependencyError
-from ..features.base import LocalFeatures
+from ...core.errors import FuseLocError, MissingDependencyError
+from ...core.features import LocalFeatures
 from .backbones import image_to_tensor
 from .base import GlobalConfig, GlobalExtractor, check_image, finish
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import ShapeError
-from ..shapes import check_shape
+from ...core.errors import ShapeError
+from ...core.shapes import check_shape
 from .base import l2_normalise
 
 

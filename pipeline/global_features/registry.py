@@ -6,7 +6,7 @@ publish them, through torch.hub).
 """
 from __future__ import annotations
 
-from ..errors import UnknownNameError
+from ...core.errors import UnknownNameError
 from .base import GlobalConfig, GlobalExtractor
 
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import ShapeError
-from ..shapes import check_finite, check_shape
+from ...core.errors import ShapeError
+from ...core.shapes import check_finite, check_shape
 
 
 class RetrievalIndex:

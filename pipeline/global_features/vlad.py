@@ -13,11 +13,19 @@ from typing import Iterable
 import numpy as np
 from tqdm import tqdm
 
-from ..errors import ShapeError
-from ..features.base import FeatureConfig, LocalFeatures
+from ...core.errors import ShapeError
+from ...core.features import FeatureConfig, LocalFeatures
+from ...core.shapes import check_shape
 from ..features.registry import feature_spec, get_extractor
-from ..shapes import check_shape
-from .base import GlobalConfig, GlobalExtractor, NotFittedError, check_image, finish, l2_normalise, require_state
+from .base import (
+    GlobalConfig,
+    GlobalExtractor,
+    NotFittedError,
+    check_image,
+    finish,
+    l2_normalise,
+    require_state,
+)
 from .pca import apply_pca, fit_pca_whitening
 
 logger = logging.getLogger(__name__)

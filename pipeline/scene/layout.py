@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError
+from ...core.errors import FormatError
 from .presets import ScenePreset
 from .textures import all_colour_photos
 

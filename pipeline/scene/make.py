@@ -28,17 +28,17 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ..errors import FuseLocError
+from ...core.errors import FuseLocError
 from .layout import CityLayout, build_city
 from .presets import ScenePreset, get_preset
 from .render import (
     CONDITIONS,
     DATABASE_CONDITION,
-    build_texture,
     Condition,
     Intrinsics,
     SceneAssets,
     _visible_quads,
+    build_texture,
     render_view,
 )
 from .textures import MipTexture
@@ -126,12 +126,13 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
     """Render the procedural city of `preset` for `seed` into `out_dir` (layout in the module
     docstring) on `workers` processes (None: all cores; 1: in this process). Returns the path of
     the dataset manifest `out_dir/dataset.json`."""
+    import pycolmap
+
+    from ...core.geometry import rigid
     from ...storage.colmap import add_posed_image, write_model
     from ...storage.manifest import DatasetManifest, save_manifest
     from ...storage.poses import write_poses
     from ...storage.queries import QueryEntry, write_query_list
-    from ..geometry import rigid
-    import pycolmap
 
     p = get_preset(preset)
     conditions = [CONDITIONS[c] for c in p.conditions]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..errors import UnknownNameError
+from ...core.errors import UnknownNameError
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..errors import UnknownNameError
+from ...core.errors import UnknownNameError
 from .layout import ROOF, CityLayout
-from .textures import MipTexture, ValueNoise, box_filtered_stripes, make_facade, make_material
+from .textures import (
+    MipTexture,
+    ValueNoise,
+    box_filtered_stripes,
+    make_facade,
+    make_material,
+)
 
 log = logging.getLogger(__name__)
 

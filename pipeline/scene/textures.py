@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ..errors import MissingDependencyError
-from ..images import read_image
+from ...core.errors import MissingDependencyError
+from ...storage.images import read_image
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,15 @@
 """The versioned, chunked Zarr codebook store: `CodebookStore` (see store.py and
 docs/codebook-format.md)."""
-from .layout import (DEFAULT_CHUNK_POINTS, CodebookStoreError, CorruptVersionError, EmptyStoreError,
-                     IncompleteVersionError, MisalignedRangeError, StagingNotFound, VersionNotFound)
+from .layout import (
+    DEFAULT_CHUNK_POINTS,
+    CodebookStoreError,
+    CorruptVersionError,
+    EmptyStoreError,
+    IncompleteVersionError,
+    MisalignedRangeError,
+    StagingNotFound,
+    VersionNotFound,
+)
 from .reader import CodebookReader, PointRange
 from .store import CodebookStore, export_codebook, import_codebook
 from .writer import VersionWriter, finalise_means

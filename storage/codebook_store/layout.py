@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ...pipeline.errors import FormatError, FuseLocError
+from ...core.errors import FormatError, FuseLocError
 
 STORE_FORMAT = "fuseloc-codebook-store"
 VERSION_FORMAT = "fuseloc-codebook-zarr"

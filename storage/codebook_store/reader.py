@@ -8,9 +8,16 @@ from dataclasses import dataclass
 import numpy as np
 import zarr
 
-from ...pipeline.codebook import Codebook
-from .layout import (CHECKSUM, FORMAT_VERSION, POINT_ARRAYS, TRANSFORM, VERSION_FORMAT, CorruptVersionError,
-                     chunk_checksum)
+from ...core.codebook import Codebook
+from .layout import (
+    CHECKSUM,
+    FORMAT_VERSION,
+    POINT_ARRAYS,
+    TRANSFORM,
+    VERSION_FORMAT,
+    CorruptVersionError,
+    chunk_checksum,
+)
 
 logger = logging.getLogger(__name__)
 

@@ -20,13 +20,32 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from ...pipeline.codebook import Codebook
-from ...pipeline.errors import FormatError, ShapeError
-from ...pipeline.shapes import check_shape
+from ...core.codebook import Codebook
+from ...core.errors import FormatError, ShapeError
+from ...core.shapes import check_shape
 from .backend import Root, open_root
-from .layout import (DATA, DEFAULT_CHUNK_POINTS, FORMAT_VERSION, POINT_ARRAYS, STAGING, STORE_FILE, STORE_FORMAT,
-                     TRANSFORM, VERSION_FORMAT, VERSIONS, CodebookStoreError, EmptyStoreError, StagingNotFound,
-                     VersionNotFound, chunk_key, from_json, new_staging_id, to_json, utc_now, version_number)
+from .layout import (
+    DATA,
+    DEFAULT_CHUNK_POINTS,
+    FORMAT_VERSION,
+    POINT_ARRAYS,
+    STAGING,
+    STORE_FILE,
+    STORE_FORMAT,
+    TRANSFORM,
+    VERSION_FORMAT,
+    VERSIONS,
+    CodebookStoreError,
+    EmptyStoreError,
+    StagingNotFound,
+    VersionNotFound,
+    chunk_key,
+    from_json,
+    new_staging_id,
+    to_json,
+    utc_now,
+    version_number,
+)
 from .reader import CodebookReader
 from .writer import VersionWriter
 

@@ -14,11 +14,24 @@ from typing import TYPE_CHECKING
 import numpy as np
 import zarr
 
-from ...pipeline.errors import ShapeError
-from ...pipeline.shapes import check_shape
-from .layout import (CHECKSUM, POINT_ARRAYS, STAGING, VERSIONS, CodebookStoreError, IncompleteVersionError,
-                     MisalignedRangeError, chunk_checksum, chunk_key, from_json, to_json, utc_now,
-                     version_name, version_number)
+from ...core.errors import ShapeError
+from ...core.shapes import check_shape
+from .layout import (
+    CHECKSUM,
+    POINT_ARRAYS,
+    STAGING,
+    VERSIONS,
+    CodebookStoreError,
+    IncompleteVersionError,
+    MisalignedRangeError,
+    chunk_checksum,
+    chunk_key,
+    from_json,
+    to_json,
+    utc_now,
+    version_name,
+    version_number,
+)
 from .reader import PointRange, read_point_range
 
 if TYPE_CHECKING:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from ...pipeline.errors import UnknownNameError
+from ...core.errors import UnknownNameError
 from .common import CheckReport, DatasetCheckError
 
 

@@ -31,14 +31,19 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ...pipeline.errors import FormatError, FuseLocError
-from ...pipeline.evaluation import pose_error
-from ...pipeline.geometry import rigid, rotation_from_wxyz
+from ...core.errors import FormatError, FuseLocError
+from ...core.geometry import pose_error, rigid, rotation_from_wxyz
 from ..colmap import read_model
 from ..nvm import colmap_camera, nvm_to_reconstruction, read_nvm, subset_nvm
 from ..queries import QueryEntry
 from ..text import parse_floats, read_lines
-from .common import CheckReport, read_image_sizes, rescale_to_images, resolve_image_name, write_prepared
+from .common import (
+    CheckReport,
+    read_image_sizes,
+    rescale_to_images,
+    resolve_image_name,
+    write_prepared,
+)
 
 logger = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pycolmap
 
-from ...pipeline.errors import FormatError, FuseLocError
+from ...core.errors import FormatError, FuseLocError
 from ..colmap import detect_model_format, read_model
 from ..nvm import nvm_to_reconstruction, read_nvm
 from ..queries import QueryEntry, parse_camera_fields

@@ -16,9 +16,9 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from ...pipeline.errors import FormatError, FuseLocError, ImageReadError
-from ...pipeline.images import image_size
+from ...core.errors import FormatError, FuseLocError, ImageReadError
 from ..colmap import write_model
+from ..images import image_size
 from ..manifest import DatasetManifest, save_manifest
 from ..poses import write_poses
 from ..queries import QueryEntry, write_query_list

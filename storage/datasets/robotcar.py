@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pycolmap
 
-from ...pipeline.errors import FormatError
+from ...core.errors import FormatError
 from ..nvm import nvm_to_reconstruction, read_nvm
 from ..queries import QueryEntry
 from ..text import parse_float, read_lines

@@ -1,6 +1,6 @@
 """Batch localization and evaluation of a whole query set on Ray Data.
 
-    summary = evaluate_queries("data/dataset.json", "stores/city", BATCH_PRESETS["heavy"], "runs/heavy")
+    summary = localize_batch("data/dataset.json", "stores/city", BATCH_PRESETS["heavy"], "runs/heavy")
 
 The query list becomes a Ray dataset (`ray.data.from_items`) run through two pipelined
 `map_batches` stages, each on its own actor pool (`ActorPoolStrategy`):
@@ -41,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..pipeline.errors import ConfigError, FuseLocError, ShapeError, UnknownNameError
-from ..pipeline.localize import LocalizerConfig
+from ..core.errors import ConfigError, FuseLocError, ShapeError, UnknownNameError
+from ..pipeline.localize import LOCALIZER_PRESETS, LocalizerConfig
 
 logger = logging.getLogger(__name__)
 
@@ -90,14 +90,9 @@ class BatchConfig:
                 raise ConfigError(f"BatchConfig.{name} must be > 0, got {getattr(self, name)}")
 
 
-def _presets() -> dict[str, BatchConfig]:
-    from .localize_set import PIPELINE_POSE  # the pipeline's RANSAC calibration (8 px)
-
-    return {v: BatchConfig(localizer=LocalizerConfig(variant=v, pose=PIPELINE_POSE)) for v in ("light", "heavy")}
-
-
-#: Named configurations (`fuseloc batch localize --variant`): the pipeline's localizer presets.
-BATCH_PRESETS: dict[str, BatchConfig] = _presets()
+#: Named configurations (`fuseloc batch localize --localizer NAME`): one per localizer preset
+#: (`pipeline.localize.LOCALIZER_PRESETS`), so a batch run localizes as `fuseloc run` does.
+BATCH_PRESETS: dict[str, BatchConfig] = {name: BatchConfig(localizer=c) for name, c in LOCALIZER_PRESETS.items()}
 
 
 def batch_preset(name: str) -> BatchConfig:
@@ -135,7 +130,7 @@ def _camera(text: str):
 def _as_stored(local):
     """`local` as a FeatureStore round trip returns it (float32 arrays, no meta): what the
     single-process path localizes with, so both paths see the very same numbers."""
-    from ..pipeline.features.base import LocalFeatures
+    from ..core.features import LocalFeatures
 
     return LocalFeatures(keypoints=np.asarray(local.keypoints, np.float32),
                          descriptors=np.asarray(local.descriptors, np.float32),
@@ -163,49 +158,41 @@ def _limit_threads(num_threads: int) -> None:
 class QueryFeatureActor:
     """Stage 1: query rows (name, camera) -> rows with local features and a global descriptor.
 
-    Networks (or the precomputed sources) are loaded once per actor. An unreadable image
-    becomes a row with `error` set (a failure record downstream), not a crashed job."""
+    The map's QueryEncoder (its networks load once per actor) or the precomputed sources
+    encode the queries. An unreadable image becomes a row with `error` set (a failure record
+    downstream), not a crashed job."""
 
-    def __init__(self, feature_config: dict, global_config: dict, global_state_ref: list, images_root: str,
-                 features: str | None, global_descriptors: str | None, num_threads: int):
-        from ..pipeline.features.base import FeatureConfig
-        from ..pipeline.global_features.base import GlobalConfig
+    def __init__(self, encoder_ref: list, images_root: str, features: str | None,
+                 global_descriptors: str | None, num_threads: int):
+        import ray
+
+        from ..pipeline.query_encoder import QueryEncoder
         from ..storage.codebook_file import read_global_descriptors
         from ..storage.feature_store import FeatureStore
-        from ..pipeline.configs import config_from_dict
 
         self.images_root = Path(images_root)
-        self.feature_config = config_from_dict(FeatureConfig, feature_config)
-        self.global_config = config_from_dict(GlobalConfig, global_config)
+        # (FeatureConfig, GlobalConfig, fitted state) of the map's encoder, not the whole codebook
+        self.encoder = QueryEncoder(*ray.get(encoder_ref[0]))
         self.store = FeatureStore(features) if features else None
         self.global_table = read_global_descriptors(global_descriptors).as_dict() if global_descriptors else None
-        self.local_extractor = self.global_extractor = None
         if self.store is None:
-            from ..pipeline.features.registry import get_extractor
-
-            self.local_extractor = get_extractor(self.feature_config)
+            self.encoder.local_extractor  # load the networks now, before the first batch
         if self.global_table is None:
-            from ..pipeline.global_features.registry import get_global_extractor
-
-            import ray
-
-            state = ray.get(global_state_ref[0])  # the fitted vocabulary / PCA: via the object store, once
-            self.global_extractor = get_global_extractor(self.global_config, state=state or None)
-        # VLAD over the codebook's own local features aggregates exactly those (as extract_global does)
-        g = self.global_config
-        self.global_from_local = (g.name == "vlad" and self.global_extractor is not None
-                                  and self.global_extractor.local_config == self.feature_config)
+            self.encoder.global_extractor
         _limit_threads(num_threads)
+
+    def _needs_pixels(self) -> bool:
+        return self.store is None or (self.global_table is None and self.encoder.needs_image_for_global())
 
     def __call__(self, batch):
         import pyarrow as pa
 
-        from ..pipeline.images import read_image
+        from ..storage.images import read_image
 
         names = batch.column("name").to_pylist()
         cameras = batch.column("camera").to_pylist()
         images, errors, timings = {}, {}, {n: {} for n in names}
-        if self.local_extractor is not None or (self.global_extractor is not None and not self.global_from_local):
+        if self._needs_pixels():
             for name in names:
                 t = time.perf_counter()
                 try:
@@ -219,7 +206,7 @@ class QueryFeatureActor:
         else:
             todo = [n for n in names if n in images]
             t = time.perf_counter()
-            extracted = self.local_extractor.extract_batch([images[n] for n in todo]) if todo else []
+            extracted = self.encoder.local_batch([images[n] for n in todo]) if todo else []
             for n, f in zip(todo, extracted):
                 locals_[n] = _as_stored(f)
                 timings[n]["extract"] = (time.perf_counter() - t) / len(todo)
@@ -232,7 +219,7 @@ class QueryFeatureActor:
                 if self.global_table is not None:
                     gdesc = self.global_table[name]
                 else:
-                    gdesc = self.global_extractor.extract(images.get(name), local if self.global_from_local else None)
+                    gdesc = self.encoder.global_(images.get(name), local)
                 timings[name]["global"] = time.perf_counter() - t
             ok = local is not None and gdesc is not None
             rows["name"].append(name)
@@ -273,7 +260,7 @@ class QueryLocalizerActor:
     def __call__(self, batch):
         import pyarrow as pa
 
-        from ..pipeline.features.base import LocalFeatures
+        from ..core.features import LocalFeatures
         from ..pipeline.localize import failure
         from ..storage.records import write_records
 
@@ -333,7 +320,7 @@ def done_names(parts_dir: str | Path) -> set[str]:
     """Query names that already have a record in the part files of `parts_dir`."""
     import pyarrow.parquet as pq
 
-    from ..pipeline.errors import FormatError
+    from ..core.errors import FormatError
 
     done = set()
     for part in sorted(Path(parts_dir).glob(PART_GLOB)):
@@ -408,7 +395,7 @@ def _check_precomputed(config: BatchConfig, names: list[str], dim: int, global_d
                               f"{g.descriptors.shape[1]}, the codebook expects {global_dim}")
 
 
-def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, out_dir: str | Path, *,
+def localize_batch(manifest, codebook: str | Path, config: BatchConfig | str, out_dir: str | Path, *,
                      address: str | None = None, resume: bool = True) -> Path:
     """Localize the manifest's queries against `codebook` (a store folder or a .npz) on Ray and
     score them. Returns `out_dir/summary.json` (the evaluation) when the manifest has ground
@@ -419,15 +406,16 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
     from ray.data import ActorPoolStrategy
     from tqdm import tqdm
 
-    from ..pipeline.features.base import FeatureConfig
+    from ..pipeline.codebook import codebook_fuser
     from ..pipeline.hloc_baseline import HierarchicalConfig
     from ..pipeline.matchers import MatcherConfig
-    from ..serving.maps import open_codebook
+    from ..pipeline.query_encoder import QueryEncoder
+    from ..storage.codebooks import open_codebook
     from ..storage.poses import write_poses
     from ..storage.queries import read_query_list
     from ..storage.records import write_records
     from .evaluate_cli import evaluate_files
-    from .localize_set import _manifest, config_from_dict, localization_label, records_path
+    from .localize_set import _manifest, localization_label, records_path
     from .ray_runtime import init_ray
 
     if isinstance(config, str):
@@ -436,14 +424,10 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
     if m.queries is None:
         raise FuseLocError(f"dataset {m.name} ({m.source}) has no query list")
     version, book = open_codebook(codebook, config.version)
-    local_meta, global_meta = book.meta.get("local_features", {}), book.meta.get("global_descriptor", {})
-    if "config" not in local_meta or "config" not in global_meta:
-        raise FuseLocError(f"codebook {codebook} does not record its feature and global configurations "
-                           "(build it with build_codebook_stage / `fuseloc codebook build`)")
-    fuser = book.fuser()
+    encoder = QueryEncoder.from_codebook(book)  # ConfigError here, not in an actor
+    fuser = codebook_fuser(book)
     if config.localizer.variant == "heavy" and len(book.db_global) == 0:  # fail here, not in an actor
         raise ShapeError(f"heavy variant: codebook {codebook} holds no database global descriptors")
-    config_from_dict(FeatureConfig, local_meta["config"])  # fail here, not in an actor
     label = config.label or localization_label("fuseloc", config.localizer, HierarchicalConfig(), MatcherConfig())
     queries = read_query_list(m.queries)
     names = [q.name for q in queries]
@@ -473,8 +457,8 @@ def evaluate_queries(manifest, codebook: str | Path, config: BatchConfig | str, 
             QueryFeatureActor, batch_size=config.batch_size, batch_format="pyarrow",
             compute=ActorPoolStrategy(size=config.extract_actors), num_cpus=config.extract_cpus,
             fn_constructor_kwargs=dict(
-                feature_config=local_meta["config"], global_config=global_meta["config"],
-                global_state_ref=[ray.put(book.global_state)], images_root=str(m.images),
+                encoder_ref=[ray.put((encoder.feature, encoder.global_config, encoder.global_state))],
+                images_root=str(m.images),
                 features=None if config.features is None else str(Path(config.features).resolve()),
                 global_descriptors=None if config.global_descriptors is None else str(Path(config.global_descriptors).resolve()),
                 num_threads=config.num_threads))

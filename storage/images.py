@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from .errors import ImageReadError
+from ..core.errors import ImageReadError
 
 
 def _decode(fp, source) -> np.ndarray:
