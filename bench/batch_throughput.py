@@ -120,8 +120,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32])
     p.add_argument("--match-actors", type=int, nargs="+", default=[1])
     p.add_argument("--repeat", type=int, default=100, help="copies of the query list in the long run (default: 100)")
-    p.add_argument("--variant", default="light", choices=["light", "heavy"])
-    p.add_argument("--pose", default="default", help="pose preset, as the load test's --pose (default: default)")
+    p.add_argument("--localizer", default="light", help="localizer preset (default: light)")
     p.add_argument("--scene", default=None, choices=["city-small", "city-tiny", "strecha-fountain"],
                    help="map to measure (default: city-small if its map is built, else strecha-fountain)")
     p.add_argument("--bench-cache", action="store_true",
@@ -136,8 +135,7 @@ def main(argv=None) -> int:
 
     from fuseloc.jobs.batch_localize import BatchConfig
     from fuseloc.jobs.ray_runtime import init_ray
-    from fuseloc.pipeline.localize import LocalizerConfig
-    from fuseloc.pipeline.pose import POSE_PRESETS
+    from fuseloc.pipeline.localize import localizer_preset, localizer_preset_name
     from fuseloc.storage.records import read_records
 
     if args.bench_cache:  # the load test's default inputs: the same codebook and queries
@@ -152,13 +150,12 @@ def main(argv=None) -> int:
         codebook, _ = build_inputs(scene, source, work)
         scene_manifest = work / "data" / "dataset.json" if scene.startswith("strecha") else source  # as build_inputs
     out = ROOT / "outputs" / "batch-bench" / scene
-    localizer = LocalizerConfig(variant=args.variant, pose=POSE_PRESETS[args.pose])
+    localizer = localizer_preset(args.localizer)
     if args.serve_preset:  # exactly the service's query-side settings
         from fuseloc.serving.config import serve_preset
 
-        sc = serve_preset(args.serve_preset)
-        localizer = sc.localizer_config(args.variant)
-        args.pose = f"{sc.pose} (serve preset {args.serve_preset}: {sc.index} nprobe {sc.nprobe}, covisibility {sc.covisibility})"
+        localizer = serve_preset(args.serve_preset).localizer_config(localizer.variant)
+        args.localizer = f"{localizer_preset_name(localizer) or 'custom'} (serve preset {args.serve_preset})"
     # One FAISS thread, as in the actors and the service's replicas (OpenMP spinning on shared cores
     # would otherwise make the reference look slow).
     single_config = replace(localizer, index=replace(localizer.index, num_threads=1))
@@ -191,7 +188,7 @@ def main(argv=None) -> int:
     single = single_process_rate(codebook, queries, store, table, single_config)
 
     print(f"\nscene {scene}: {len(queries)} queries x {args.repeat}, codebook {codebook.name}, "
-          f"variant {args.variant}, pose {args.pose}; single process (matching + pose, 1 thread): {single:.1f} q/s")
+          f"localizer {args.localizer}; single process (matching + pose, 1 thread): {single:.1f} q/s")
     print(f"{'batch':>5} {'m.act':>5} {'queries':>7} {'localized':>9} {'wall s':>7} {'q/s':>6} "
           f"{'short run s':>11} {'steady q/s':>10} {'match cap. q/s':>14}")
     for r in rows:

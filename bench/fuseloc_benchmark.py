@@ -5,7 +5,7 @@
     .venv/bin/python bench/fuseloc_benchmark.py --datasets strecha strecha-hard city-small --out outputs/bench --docs docs/benchmark.md
 
 Datasets: `strecha` (the three Strecha scenes merged into one map, i % 3 == 1 queries),
-`strecha-hard` (same queries, only i % 3 == 0 in the database: DESIGN.md's harder split),
+`strecha-hard` (same queries, only i % 3 == 0 in the database: the harder split),
 `city-small` (the embedded city, `fuseloc scene make --preset small --seed 0 outputs/city-small`,
 rendered here when missing; the queries of 4 of its 8 conditions, `CITY_CONDITIONS`, and a
 smaller fusion sweep, `CITY_FUSIONS`, to fit a shared 2-core machine). Per dataset the map (triangulated from the

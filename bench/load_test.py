@@ -247,20 +247,19 @@ def main(argv=None) -> int:
     p.add_argument("--no-score", action="store_true", help="skip the scored pass over all queries")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--batch-wait", type=float, default=0.005, help="batch_wait_timeout_s")
-    p.add_argument("--pose", default="capped", help="pose preset (default, capped, fast, strict, hloc)")
-    p.add_argument("--index", default="ivf", help="index preset (auto, exact, ivf, ...)")
-    p.add_argument("--nprobe", type=int, default=12, help="IVF cells visited (0: the preset's, 32)")
-    p.add_argument("--variant", default="light", choices=("light", "heavy"))
-    p.add_argument("--covisibility", type=int, default=10,
-                   help="covisibility vote: top database images kept before RANSAC (0: off; default 10, the city preset's)")
+    p.add_argument("--localizer", default="light-city",
+                   help="localizer preset (pipeline.localize.LOCALIZER_PRESETS; default: light-city, the city serve preset's)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
     import ray
     from ray import serve
 
+    from fuseloc.pipeline.localize import localizer_preset
     from fuseloc.serving.app import deploy
     from fuseloc.serving.config import ServeConfig
+
+    localizer = localizer_preset(args.localizer)
 
     given = [args.codebook, args.query_features, args.query_globals, args.queries]
     cache = bench_cache(args.scene or "city-small") if not any(given) else None
@@ -289,9 +288,8 @@ def main(argv=None) -> int:
         for replicas in args.replicas:
             config = ServeConfig(map=str(codebook), port=port, num_replicas=replicas, extract=False,
                                  replica_cpus=2.0 / max(args.replicas), max_batch_size=args.batch_size,
-                                 max_ongoing_requests=max(32, args.batch_size), pose=args.pose,
-                                 index=args.index, nprobe=args.nprobe or None, variant=args.variant, batch_wait_timeout_s=args.batch_wait,
-                                 covisibility=args.covisibility or None)
+                                 max_ongoing_requests=max(32, args.batch_size), localizer=localizer,
+                                 batch_wait_timeout_s=args.batch_wait)
             url = deploy(config)
             run_cell(url, bodies, 1, 1.0, 10)  # warm-up
             if ground_truth and not args.no_score and replicas == args.replicas[0]:
@@ -306,9 +304,8 @@ def main(argv=None) -> int:
         serve.shutdown()
         ray.shutdown()
 
-    print(f"\nscene {scene}: {len(bodies)} queries, codebook {codebook.name}, variant {args.variant}, "
-          f"batch {args.batch_size} wait {args.batch_wait * 1000:g} ms, pose {args.pose}, index {args.index} nprobe {args.nprobe or 'preset'}, "
-          f"covisibility {args.covisibility or 'off'}")
+    print(f"\nscene {scene}: {len(bodies)} queries, codebook {codebook.name}, localizer {args.localizer}, "
+          f"batch {args.batch_size} wait {args.batch_wait * 1000:g} ms")
     print("stage columns: median ms in the replica (queue, search, pose), http = client latency - replica total; "
           "load = 1-min load average at the end of the cell")
     print(f"{'replicas':>8} {'clients':>7} {'requests':>8} {'errors':>6} {'loc/s':>7} {'p50 ms':>7} "

@@ -113,7 +113,7 @@ def _cambridge(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..core.errors import ConfigError
-    from ..storage.submission import evaluate_cambridge_files, format_cambridge_table
+    from ..pipeline.cambridge_table import evaluate_cambridge_files, format_cambridge_table
 
     root = Path(args.datasets)
     scenes = sorted(p.parent.name for p in root.glob("*/dataset.json"))

@@ -117,7 +117,7 @@ def ransac_iteration_bound(num_matches: int, num_inliers: int, success_prob: flo
 
 
 #: Named configurations. "hloc": hloc's localization threshold (12 px); "strict": 8 px, the
-#: DESIGN calibration of the direct matcher; "fast": fewer minimum RANSAC iterations.
+#: the calibration of the direct matcher (8 px); "fast": fewer minimum RANSAC iterations.
 POSE_PRESETS: dict[str, PoseConfig] = {
     "default": PoseConfig(),
     "hloc": PoseConfig(max_reproj_error=12.0),

@@ -81,7 +81,7 @@ class ServeConfig:
             if getattr(self, name) < 1:
                 raise ConfigError(f"ServeConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_ongoing_requests < self.max_batch_size:
-            # DESIGN.md: a replica never fills a batch it may not hold requests for.
+            # docs/dependencies.md: a replica never fills a batch it may not hold requests for.
             raise ConfigError(f"ServeConfig.max_ongoing_requests ({self.max_ongoing_requests}) must be >= "
                               f"max_batch_size ({self.max_batch_size})")
         if self.autoscaling and not self.min_replicas <= self.max_replicas:

@@ -16,6 +16,7 @@ from test_nvm import max_reprojection_error
 from fuseloc.core.errors import FormatError, FuseLocError
 from fuseloc.core.geometry import camera_center, pose_error, project, rigid
 from fuseloc.jobs.cli import main as cli
+from fuseloc.pipeline.cambridge_table import evaluate_cambridge, format_cambridge_table
 from fuseloc.storage.colmap import add_posed_image, read_model, write_model
 from fuseloc.storage.datasets import DatasetCheckError, check_dataset, prepare_dataset
 from fuseloc.storage.datasets.cambridge import HLOC_FOLDER
@@ -24,8 +25,6 @@ from fuseloc.storage.nvm import NVMCamera, NVMModel, to_centered, write_nvm
 from fuseloc.storage.poses import read_poses, write_poses
 from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.submission import (
-    evaluate_cambridge,
-    format_cambridge_table,
     merge_cmu_slices,
     submission_path,
     write_submission,

@@ -28,10 +28,8 @@ from fuseloc.jobs.localize_set import (
     map_model,
     pipeline_preset,
 )
-from fuseloc.pipeline.index import INDEX_PRESETS
-from fuseloc.pipeline.pose import POSE_PRESETS
 from fuseloc.pipeline.scene import make_scene
-from fuseloc.serving.config import ServeConfig
+from fuseloc.serving.config import serve_preset
 from fuseloc.storage.codebook_store import import_codebook
 from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.queries import read_query_list
@@ -41,8 +39,6 @@ CONFIG = pipeline_preset("fuseloc-heavy").with_feature(**{**DEMO_FEATURES, "max_
 CONFIG = replace(CONFIG, global_descriptor=replace(CONFIG.global_descriptor, num_clusters=16))
 # Two 0.5-CPU actors fit the test session's 2 CPUs beside the Serve replica (0.5 CPU).
 BATCH = replace(BATCH_PRESETS["heavy"], batch_size=4, extract_cpus=0.5, match_cpus=0.5)
-# The service's pose preset equal to the batch job's (PIPELINE_POSE: 8 px, seed 0).
-SERVE_POSE = "strict"
 # Measured on seed 0 (256 SIFT keypoints, VLAD-16, heavy): 6 of the 8 queries (0.75) localized,
 # the same 6 by both paths (512 keypoints: 7 of 8, ~15 s slower); the floor leaves room for one
 # query lost to platform differences.
@@ -89,8 +85,10 @@ def service(ray_session, tiny, batch):
 
     port = free_port()
     serve.start(http_options={"host": "127.0.0.1", "port": port})
-    config = ServeConfig(map=str(tiny["store"]), port=port, variant="heavy", pose=SERVE_POSE, index="auto",
-                         replica_cpus=0.5, health_check_period_s=2.0, follow_latest=False)
+    # the service's own default localizer for the heavy variant: the batch preset's, not coupled here
+    config = serve_preset("default", map=str(tiny["store"]), port=port, replica_cpus=0.5,
+                          health_check_period_s=2.0, follow_latest=False)
+    config = config.replace(localizer=config.localizer.for_variant("heavy"))
     try:
         with LocalizationClient(deploy(config), timeout=120) as client:
             yield {"client": client, "config": config}
@@ -99,14 +97,11 @@ def service(ray_session, tiny, batch):
 
 
 def test_both_paths_use_the_same_localizer_settings(service):
-    served = service["config"]
-    assert POSE_PRESETS[served.pose] == BATCH.localizer.pose  # same RANSAC threshold, iterations, seed
-    assert BATCH.localizer.pose.seed == POSE_PRESETS[served.pose].seed == 0
-    assert served.ratio == BATCH.localizer.ratio is None
-    # both set FAISS to one thread; everything else of the index is the same preset
-    assert dataclasses.replace(INDEX_PRESETS[served.index], num_threads=None) == \
-        dataclasses.replace(BATCH.localizer.index, num_threads=None)
-    assert served.variant == BATCH.localizer.variant == "heavy"
+    """The service's default heavy localizer and the batch preset are one LocalizerConfig (the
+    service sets FAISS to one thread per replica; nothing else differs)."""
+    served = service["config"].localizer_config("heavy")
+    assert dataclasses.replace(served, index=dataclasses.replace(served.index, num_threads=None)) == BATCH.localizer
+    assert served.pose.seed == 0 and served.variant == "heavy"
 
 
 def test_images_over_http_give_the_batch_poses(tiny, batch, service):

@@ -24,16 +24,12 @@ from fuseloc.core.geometry import pose_error
 from fuseloc.jobs.localize_set import (
     PipelineConfig,
     build_codebook_stage,
-    config_from_dict,
     extract_global,
     extract_local,
     map_model,
     vlad_for,
 )
-from fuseloc.pipeline.features.registry import get_extractor
 from fuseloc.pipeline.fusion import FusionConfig
-from fuseloc.pipeline.global_features.base import GlobalConfig
-from fuseloc.pipeline.global_features.registry import get_global_extractor
 from fuseloc.pipeline.localize import Localizer, LocalizerConfig
 from fuseloc.serving.codec import (
     FEATURES_CONTENT_TYPE,
@@ -205,11 +201,9 @@ def test_concurrent_requests_are_batched_without_changing_results(fountain, clie
 def test_image_over_http_equals_in_process_extraction(fountain, client, service, strecha_root):
     q = next(q for q in fountain["queries"] if q.name == IMAGE_QUERY)
     codebook = load_codebook(fountain["codebooks"][0])
-    local_ex = get_extractor(config_from_dict(FeatureConfig, codebook.meta["local_features"]["config"]))
-    global_ex = get_global_extractor(config_from_dict(GlobalConfig, codebook.meta["global_descriptor"]["config"]),
-                                     state=codebook.global_state)
     path = strecha_root / q.name
-    expected = Localizer(codebook, local_ex, global_ex, LocalizerConfig("light")).localize(read_image(path), q.camera, q.name)
+    # the codebook's own QueryEncoder, as every consumer builds it
+    expected = Localizer(codebook, LocalizerConfig("light")).localize(read_image(path), q.camera, q.name)
     remote = client.localize_image(path, q.camera, name=q.name)  # multipart: image part + camera field
     assert_same_pose(remote, expected)
     assert remote.name == q.name and remote.timings["extract"] > 0
@@ -378,8 +372,9 @@ def test_covisibility_vote_in_the_service_equals_in_process(fountain, service, c
     from fuseloc.serving.app import deploy
 
     with pytest.raises(ConfigError, match="covisibility"):
-        service["config"].replace(covisibility=0)
-    deploy(service["config"].replace(version="v000001", follow_latest=False, covisibility=2))
+        service["config"].replace(localizer=service["config"].localizer.replace(covisibility=CovisibilityFilterConfig(0)))
+    deploy(service["config"].replace(version="v000001", follow_latest=False,
+                                     localizer=service["config"].localizer.replace(covisibility=CovisibilityFilterConfig(2))))
     codebook = load_codebook(fountain["codebooks"][0])
     voted = Localizer(codebook, config=LocalizerConfig(variant="heavy", covisibility=CovisibilityFilterConfig(2)))
     q = fountain["queries"][0]

@@ -5,7 +5,7 @@ A reducer holds one range at a time (`[chunk_points x D]` float64 sums plus the 
 read), so memory does not grow with the map. Ranges the staged version already records as
 written are skipped, which is what makes a killed reduce resumable. Ray's `groupby` /
 `map_groups` are not used: the first materialises its input in the object store, the second
-needs each group in one worker's memory (DESIGN.md).
+needs each group in one worker's memory (docs/dependencies.md).
 """
 from __future__ import annotations
 

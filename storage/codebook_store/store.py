@@ -51,7 +51,7 @@ from .writer import VersionWriter
 
 logger = logging.getLogger(__name__)
 
-# DESIGN.md: lz4 costs next to nothing; zstd halves fp16 write speed for ~15% less disk.
+# docs/dependencies.md: lz4 costs next to nothing; zstd halves fp16 write speed for ~15% less disk.
 COMPRESSOR = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
 NAMES_CHUNK = 65536
 
