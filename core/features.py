@@ -20,7 +20,7 @@ class FeatureConfig:
     """
 
     name: str = "aliked-n16"
-    max_keypoints: int = 2048
+    max_keypoints: int = 1024
     resize_max: int | None = 1024
     detection_threshold: float | None = None
     weights: str | None = None

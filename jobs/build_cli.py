@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from .cli_options import add_local_feature_args, local_feature_config
+from .cli_options import add_local_feature_args, map_feature_config
 
 
 def register_build(map_subparsers) -> None:
@@ -25,8 +25,9 @@ def register_build(map_subparsers) -> None:
     p.add_argument("--images", required=True, help="folder the model's image names are relative to")
     p.add_argument("--store", required=True, help="codebook store (folder or URL)")
     p.add_argument("--preset", default="cpu", help="build preset: cpu-small, cpu, gpu (default: cpu)")
-    add_local_feature_args(p)
-    p.add_argument("--feature-dir", default=None, help="FeatureStore folder with precomputed features to reuse")
+    add_local_feature_args(p, feature=None, resize_max=None)
+    p.add_argument("--feature-dir", default=None,
+                   help="FeatureStore folder with precomputed features to reuse (default: the map's, from map.json)")
     p.add_argument("--global", dest="global_preset", default=None,
                    help="global descriptor preset (default: VLAD over the local features)")
     p.add_argument("--vlad-clusters", type=int, default=64, help="VLAD vocabulary size for the default (default: 64)")
@@ -53,16 +54,14 @@ def config_from_args(args: argparse.Namespace):
     from dataclasses import replace
 
     from ..pipeline.fusion import TruncationConfig, fusion_preset
-    from ..pipeline.global_features.base import GlobalConfig
-    from ..pipeline.global_features.registry import global_config
+    from ..pipeline.global_features.registry import global_config, vlad_for
     from .build.config import build_preset
 
-    feature = local_feature_config(args)
+    feature, _ = map_feature_config(args, args.model)
     if args.global_preset:
         global_ = global_config(args.global_preset)
     else:  # VLAD over the build's own local features: no second network to run
-        global_ = GlobalConfig(name="vlad", num_clusters=args.vlad_clusters, local=feature.name,
-                               local_max_keypoints=feature.max_keypoints, resize_max=feature.resize_max)
+        global_ = vlad_for(feature, args.vlad_clusters)
     fusion = fusion_preset(args.fusion)
     if args.lambda_ is not None:
         fusion = replace(fusion, lambda_=args.lambda_)
@@ -84,8 +83,10 @@ def _build(args) -> int:
     from .ray_runtime import init_ray
 
     config = config_from_args(args)
+    _, map_store = map_feature_config(args, args.model)
+    feature_dir = args.feature_dir if args.feature_dir is not None else map_store
     init_ray(address=args.address, num_cpus=args.num_cpus, temp_dir=args.ray_temp_dir)
-    version = build_map(args.model, args.images, args.store, config, feature_dir=args.feature_dir,
+    version = build_map(args.model, args.images, args.store, config, feature_dir=feature_dir,
                         spill_dir=args.spill_dir)
     print(version)
     return 0

@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "jobs.dataset_cli",
     "jobs.scene_cli",
     "jobs.pipeline_cli",
+    "jobs.codebook_cli",
     "jobs.batch_cli",
     "jobs.datasets_cli",
     "jobs.serve_cli",

@@ -118,3 +118,38 @@ def localizer_config(args: argparse.Namespace, base=None):
             raise ConfigError(f"--pose-threshold must be > 0 px, got {args.pose_threshold}")
         changes["pose"] = replace(config.pose, max_reproj_error=args.pose_threshold)
     return replace(config, **changes)
+
+
+def map_feature_config(args: argparse.Namespace, model):
+    """(FeatureConfig, FeatureStore folder or None) for a stage that consumes the map `model`:
+    the map's own record (map.json beside it, written by `map triangulate` / `map attach`), then
+    the flags given on top; the project default when the model has no map.json. The store is
+    the map's only while the flags leave its feature as recorded."""
+    from dataclasses import replace
+
+    from ..pipeline.features.registry import DEFAULT_FEATURE
+    from ..storage.map_info import read_map_info
+
+    info = read_map_info(model)
+    base = info.feature if info is not None else DEFAULT_FEATURE
+    feature = replace(base, **feature_overrides(args))
+    store = info.features if info is not None and feature == info.feature else None
+    return feature, store
+
+
+# ----------------------------------------------------------------------------- fusion
+
+
+def add_fusion_args(p: argparse.ArgumentParser) -> None:
+    """`--lambda`, `--truncation`, `--normalize`, `--global-scale`: overrides of a fusion preset."""
+    p.add_argument("--lambda", dest="lambda_", type=float, default=None, help="weight of the local descriptor, [0, 1]")
+    p.add_argument("--truncation", default=None, help="random-K, first, center, last, gaussian-K, pca")
+    p.add_argument("--normalize", default=None, help="none, before, after, both")
+    p.add_argument("--global-scale", default=None, help="none (paper) or unit")
+
+
+def fusion_from_args(base, args):
+    """`base` (a FusionConfig) with the fusion flags that were given."""
+    from .localize_set import fusion_config
+
+    return fusion_config(base, args.lambda_, args.truncation, args.normalize, args.global_scale)

@@ -37,8 +37,10 @@ from ..core.codebook import CodebookError
 from ..core.configs import config_to_dict
 from ..core.errors import ConfigError, FuseLocError, UnknownNameError
 from ..core.features import FeatureConfig
+from ..pipeline.features.registry import DEFAULT_FEATURE
 from ..pipeline.fusion import FusionConfig, TruncationConfig
 from ..pipeline.global_features.base import GlobalConfig
+from ..pipeline.global_features.registry import vlad_for
 from ..pipeline.hloc_baseline import HierarchicalConfig
 from ..pipeline.index import IndexConfig
 from ..pipeline.localize import (
@@ -73,8 +75,8 @@ class PipelineConfig:
     `matcher` + PnP; it still builds the codebook file for the database global descriptors).
     `matcher` also builds the map's tracks when the model has no points (`triangulation`)."""
 
-    feature: FeatureConfig = field(default_factory=lambda: FeatureConfig("aliked-n16", max_keypoints=1024, resize_max=1024))
-    global_descriptor: GlobalConfig = field(default_factory=lambda: vlad_for(FeatureConfig("aliked-n16", 1024, 1024)))
+    feature: FeatureConfig = field(default_factory=lambda: DEFAULT_FEATURE)
+    global_descriptor: GlobalConfig = field(default_factory=lambda: vlad_for(DEFAULT_FEATURE))
     fusion: FusionConfig = field(default_factory=FusionConfig)
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
     method: str = "fuseloc"
@@ -119,13 +121,6 @@ def index_label(index: IndexConfig) -> str:
         + ([f"nlist{index.nlist}"] if index.nlist is not None else []) \
         + ([f"nprobe{index.nprobe}"] if index.nprobe != default.nprobe else [])
     return "".join(f"-{p}" for p in parts)
-
-
-def vlad_for(feature: FeatureConfig, num_clusters: int = 64) -> GlobalConfig:
-    """VLAD over exactly `feature`'s local descriptors (same extractor, budget and size)."""
-    return GlobalConfig(name="vlad", num_clusters=num_clusters, local=feature.name,
-                        local_max_keypoints=feature.max_keypoints, resize_max=feature.resize_max,
-                        device=feature.device)
 
 
 def _preset(localizer: str, fusion: FusionConfig, method: str = "fuseloc") -> PipelineConfig:

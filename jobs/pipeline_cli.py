@@ -1,10 +1,9 @@
-"""`fuseloc global extract | codebook build | localize | run | demo`: the end-to-end pipeline.
+"""`fuseloc global extract | localize | run | demo`: the end-to-end pipeline (`fuseloc codebook`
+is jobs/codebook_cli.py).
 
     fuseloc run data/fountain/dataset.json --preset fuseloc-heavy --out runs/fountain
     fuseloc run data/fountain/dataset.json --preset vanilla --out runs/fountain    # reuses the caches
     fuseloc global extract data/fountain/dataset.json --preset vlad-aliked-64 --names db --out runs/fountain
-    fuseloc codebook build data/fountain/dataset.json --model runs/fountain/map-.../model \\
-        --global runs/fountain/global-...-db.npz --fusion paper --lambda 0.3 --out runs/fountain
     fuseloc localize data/fountain/dataset.json runs/fountain/codebook-....npz --variant heavy --out runs/fountain/heavy
     fuseloc demo [OUT]
 
@@ -13,30 +12,18 @@ configurations in one table, `jobs.localize_set.PIPELINE_PRESETS`; the flags ove
 """
 from __future__ import annotations
 
-import argparse
 import logging
 
 from .cli_options import (
+    add_fusion_args,
     add_local_feature_args,
     add_localizer_args,
     feature_overrides,
+    fusion_from_args,
     localizer_config,
 )
 
 logger = logging.getLogger(__name__)
-
-
-def _add_fusion_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--lambda", dest="lambda_", type=float, default=None, help="weight of the local descriptor, [0, 1]")
-    p.add_argument("--truncation", default=None, help="random-K, first, center, last, gaussian-K, pca")
-    p.add_argument("--normalize", default=None, help="none, before, after, both")
-    p.add_argument("--global-scale", default=None, help="none (paper) or unit")
-
-
-def _fusion(base, args):
-    from .localize_set import fusion_config
-
-    return fusion_config(base, args.lambda_, args.truncation, args.normalize, args.global_scale)
 
 
 # ----------------------------------------------------------------------------- handlers
@@ -55,21 +42,6 @@ def _global_extract(args) -> int:
     path = extract_global(args.manifest, config, args.out, names=args.names, feature_dir=args.feature_dir,
                           overwrite=args.overwrite)
     print(path)
-    return 0
-
-
-def _codebook_build(args) -> int:
-    from pathlib import Path
-
-    from ..pipeline.features.registry import default_config
-    from ..pipeline.fusion import fusion_preset
-    from .localize_set import FEATURES_DIR, build_codebook_stage
-
-    feature = default_config(**{"name": "aliked-n16", **feature_overrides(args)})
-    feature_dir = Path(args.feature_dir) if args.feature_dir else Path(args.out) / FEATURES_DIR
-    fusion = _fusion(fusion_preset(args.fusion), args)
-    print(build_codebook_stage(args.model, feature, feature_dir, args.global_descriptors, fusion, args.out,
-                               overwrite=args.overwrite))
     return 0
 
 
@@ -112,7 +84,7 @@ def _run(args) -> int:
     if args.num_clusters is not None and config.global_descriptor.name == "vlad":
         config = replace(config, global_descriptor=replace(config.global_descriptor, num_clusters=args.num_clusters))
     localizer = localizer_config(args, base=config.localizer)
-    config = replace(config, fusion=_fusion(config.fusion, args), localizer=localizer,
+    config = replace(config, fusion=fusion_from_args(config.fusion, args), localizer=localizer,
                      hloc=replace(config.hloc, pose=localizer.pose))
     print(run_pipeline(args.manifest, config, args.out, triangulate=not args.no_triangulate, plots=not args.no_plots))
     return 0
@@ -143,19 +115,6 @@ def register(subparsers) -> None:
     add_local_feature_args(ge, feature=None, resize_max=None)
     ge.set_defaults(func=_global_extract)
 
-    c = subparsers.add_parser("codebook", help="fused codebooks")
-    csub = c.add_subparsers(dest="codebook_command", metavar="ACTION", required=True)
-    cb = csub.add_parser("build", help="COLMAP model + local features + database globals -> codebook-....npz")
-    cb.add_argument("--model", required=True, help="COLMAP model whose points2D are the stored keypoints")
-    cb.add_argument("--global", dest="global_descriptors", required=True, help="database global descriptors (.npz)")
-    cb.add_argument("--fusion", default="paper", help="fusion preset: paper, vanilla, unit-global, ... (default: paper)")
-    cb.add_argument("--out", required=True, help="output folder")
-    cb.add_argument("--feature-dir", default=None, help="local features folder (default: OUT/features)")
-    cb.add_argument("--overwrite", action="store_true", help="rebuild even if the file exists")
-    add_local_feature_args(cb, max_keypoints=1024)
-    _add_fusion_args(cb)
-    cb.set_defaults(func=_codebook_build)
-
     lo = subparsers.add_parser("localize", help="localize a dataset's queries against a codebook")
     lo.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
     lo.add_argument("codebook", help="codebook: a .npz, a store folder or a store URL (s3://...)")
@@ -181,7 +140,7 @@ def register(subparsers) -> None:
     r.add_argument("--num-clusters", type=int, default=None, help="VLAD vocabulary size (default: the preset's)")
     add_localizer_args(r, preset=None)
     add_local_feature_args(r, feature=None, resize_max=None)
-    _add_fusion_args(r)
+    add_fusion_args(r)
     r.set_defaults(func=_run)
 
     d = subparsers.add_parser("demo", help="render the tiny city, build the map, compare light / heavy / vanilla")

@@ -7,9 +7,10 @@ from dataclasses import asdict, dataclass, field, replace
 
 from ...core.errors import ConfigError, UnknownNameError
 from ...core.features import FeatureConfig
+from ...pipeline.features.registry import DEFAULT_FEATURE
 from ...pipeline.fusion import FusionConfig
 from ...pipeline.global_features.base import GlobalConfig
-from ...pipeline.global_features.registry import DEFAULT_PRESET, global_config
+from ...pipeline.global_features.registry import vlad_for
 
 
 @dataclass(frozen=True)
@@ -42,8 +43,8 @@ class BuildConfig:
         version's meta under build.skipped_images) instead of failing the build naming the image.
     """
 
-    feature: FeatureConfig = field(default_factory=lambda: FeatureConfig("aliked-n16", max_keypoints=2048))
-    global_: GlobalConfig = field(default_factory=lambda: global_config(DEFAULT_PRESET))
+    feature: FeatureConfig = field(default_factory=lambda: DEFAULT_FEATURE)
+    global_: GlobalConfig = field(default_factory=lambda: vlad_for(DEFAULT_FEATURE))
     fusion: FusionConfig = field(default_factory=FusionConfig)
     chunk_points: int = 65536
     shard_images: int = 16

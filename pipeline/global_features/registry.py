@@ -7,6 +7,8 @@ publish them, through torch.hub).
 from __future__ import annotations
 
 from ...core.errors import UnknownNameError
+from ...core.features import FeatureConfig
+from ..features.registry import DEFAULT_FEATURE, default_config
 from .base import GlobalConfig, GlobalExtractor
 
 
@@ -22,13 +24,21 @@ def _builders() -> dict[str, type[GlobalExtractor]]:
 
 METHODS = ("vlad", "gem", "hub", "netvlad")
 
+def vlad_for(feature: FeatureConfig, num_clusters: int = 64, **changes) -> GlobalConfig:
+    """VLAD over exactly `feature`'s local descriptors (same extractor, budget and size), so the
+    database side and the query side hand it the local features they already have."""
+    return GlobalConfig(name="vlad", num_clusters=num_clusters, local=feature.name,
+                        local_max_keypoints=feature.max_keypoints, resize_max=feature.resize_max,
+                        device=feature.device, **changes)
+
+
 GLOBAL_PRESETS: dict[str, GlobalConfig] = {
-    # offline, from the shipped local-feature weights
-    "vlad-aliked-64": GlobalConfig(name="vlad", num_clusters=64, local="aliked-n16"),
-    "vlad-aliked-16": GlobalConfig(name="vlad", num_clusters=16, local="aliked-n16"),
+    # offline, from the shipped local-feature weights: VLAD over the default local features
+    "vlad-aliked-64": vlad_for(DEFAULT_FEATURE),
+    "vlad-aliked-16": vlad_for(DEFAULT_FEATURE, 16),
     # PCA-whitened on the database VLADs: best measured on the rendered city (at most N_db - 1 dims)
-    "vlad-aliked-64-pca256": GlobalConfig(name="vlad", num_clusters=64, local="aliked-n16", pca_dim=256),
-    "vlad-sift-64": GlobalConfig(name="vlad", num_clusters=64, local="sift"),
+    "vlad-aliked-64-pca256": vlad_for(DEFAULT_FEATURE, pca_dim=256),
+    "vlad-sift-64": vlad_for(default_config("sift")),
     "gem-aliked": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4"),
     "gem-aliked-rmac": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4", pyramid=2),
     "gem-xfeat": GlobalConfig(name="gem", backbone="xfeat", layer="block5"),
