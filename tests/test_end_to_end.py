@@ -108,16 +108,21 @@ def test_localize_index_flags(runs, manifest, tmp_path, capsys):
 
 
 def test_index_flags_override_the_default():
-    from argparse import Namespace
+    from argparse import ArgumentParser
 
-    from fuseloc.jobs.pipeline_cli import _index
+    from fuseloc.jobs.cli_options import add_localizer_args, localizer_config
     from fuseloc.pipeline.index import IndexConfig
+    from fuseloc.pipeline.localize import localizer_preset
 
-    default = IndexConfig(nprobe=12)
-    assert _index(Namespace(index=None, nprobe=None, nlist=None), default) is default
-    assert _index(Namespace(index=None, nprobe=3, nlist=None), default) == IndexConfig(nprobe=3)
-    config = _index(Namespace(index="ivf-fp16", nprobe=None, nlist=256), default)
+    p = ArgumentParser()
+    add_localizer_args(p, preset=None)
+    base = localizer_preset("light", index=IndexConfig(nprobe=12))
+    assert localizer_config(p.parse_args([]), base) is base
+    assert localizer_config(p.parse_args(["--nprobe", "3"]), base).index == IndexConfig(nprobe=3)
+    config = localizer_config(p.parse_args(["--index", "ivf-fp16", "--nlist", "256"]), base).index
     assert (config.kind, config.nprobe, config.nlist) == ("ivf-fp16", 32, 256)  # a preset replaces the default
+    assert localizer_config(p.parse_args(["--localizer", "heavy-city", "--variant", "light"])) == \
+        localizer_preset("light-city")
 
 
 def test_localization_labels_record_the_index():

@@ -371,7 +371,7 @@ def test_covisibility_vote_in_the_service_equals_in_process(fountain, service, c
     from fuseloc.pipeline.covisibility import CovisibilityFilterConfig
     from fuseloc.serving.app import deploy
 
-    with pytest.raises(ConfigError, match="covisibility"):
+    with pytest.raises(ConfigError, match="top_images"):
         service["config"].replace(localizer=service["config"].localizer.replace(covisibility=CovisibilityFilterConfig(0)))
     deploy(service["config"].replace(version="v000001", follow_latest=False,
                                      localizer=service["config"].localizer.replace(covisibility=CovisibilityFilterConfig(2))))

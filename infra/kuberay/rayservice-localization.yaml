@@ -24,12 +24,38 @@ spec:
           version: null
           follow_latest: true
           poll_interval_s: 5.0
-          variant: light
-          pose: default
-          index: auto
-          nprobe: null
-          ratio: null
-          covisibility: null
+          localizer:
+            variant: light
+            ratio: null
+            covisibility: null
+            index:
+              kind: auto
+              auto_flat_max: 10000
+              auto_approximate: ivf-fp16
+              nlist: null
+              nprobe: 32
+              hnsw_m: 32
+              ef_construction: 64
+              ef_search: 32
+              pq_m: 32
+              pq_nbits: 8
+              max_train: 200000
+              seed: 0
+              device: auto
+              gpu_id: 0
+              gpu_fp16: true
+              num_threads: null
+            pose:
+              max_reproj_error: 8.0
+              max_iterations: 100000
+              min_iterations: 1000
+              success_prob: 0.9999
+              min_inliers: 12
+              refine: true
+              refine_max_iterations: 100
+              loss_scale: null
+              seed: 0
+              bound_by_min_inliers: true
           extract: true
           max_body_bytes: 33554432
           max_keypoints: 16384
