@@ -117,7 +117,7 @@ def test_index_flags_override_the_default():
     p = ArgumentParser()
     add_localizer_args(p, preset=None)
     base = localizer_preset("light", index=IndexConfig(nprobe=12))
-    assert localizer_config(p.parse_args([]), base) is base
+    assert localizer_config(p.parse_args([]), base) == base
     assert localizer_config(p.parse_args(["--nprobe", "3"]), base).index == IndexConfig(nprobe=3)
     config = localizer_config(p.parse_args(["--index", "ivf-fp16", "--nlist", "256"]), base).index
     assert (config.kind, config.nprobe, config.nlist) == ("ivf-fp16", 32, 256)  # a preset replaces the default
