@@ -195,3 +195,17 @@ def test_demo_chain_on_the_tiny_city(tmp_path):
     assert (tmp_path / "matches-fuseloc-heavy.png").stat().st_size > 10_000
     summary = json.loads((tmp_path / "fuseloc-heavy" / "summary.json").read_text())
     assert summary["num_queries"] == 8 and len({q["name"].split("/")[1] for q in summary["queries"]}) == 2
+
+
+def test_codebook_build_reads_the_maps_features(runs, tmp_path):
+    """`codebook build --model M` takes the feature settings and store from the map.json beside M
+    (here SIFT, 512 keypoints at 640 px): no flag repeated, the same codebook as the run's."""
+    out, _ = runs
+    (model,) = out.glob("map-sift-k512-r640-mnn/model")
+    (db_globals,) = out.glob("global-*-db.npz")
+    assert main(["codebook", "build", "--model", str(model), "--global", str(db_globals), "--out", str(tmp_path)]) == 0
+    (built,) = tmp_path.glob("codebook-*.npz")
+    assert built.name == "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.5-random-0.npz"
+    ours, runs_own = load_codebook(built), load_codebook(out / built.name)
+    np.testing.assert_array_equal(ours.sums, runs_own.sums)
+    assert ours.meta["local_features"] == runs_own.meta["local_features"]
