@@ -3,6 +3,7 @@ docs/codebook-format.md)."""
 from .layout import (
     DEFAULT_CHUNK_POINTS,
     CodebookStoreError,
+    CorruptChunkError,
     CorruptVersionError,
     EmptyStoreError,
     IncompleteVersionError,
@@ -10,10 +11,11 @@ from .layout import (
     StagingNotFound,
     VersionNotFound,
 )
-from .reader import CodebookReader, PointRange
+from .reader import CodebookReader, PointRange, VerifiedArray
 from .store import CodebookStore, export_codebook, import_codebook
 from .writer import VersionWriter, finalise_means
 
-__all__ = ["CodebookStore", "import_codebook", "export_codebook", "CodebookReader", "VersionWriter", "PointRange", "finalise_means",
+__all__ = ["CodebookStore", "import_codebook", "export_codebook", "CodebookReader", "VersionWriter", "PointRange", "VerifiedArray",
+           "finalise_means",
            "DEFAULT_CHUNK_POINTS", "CodebookStoreError", "VersionNotFound", "EmptyStoreError", "StagingNotFound",
-           "MisalignedRangeError", "IncompleteVersionError", "CorruptVersionError"]
+           "MisalignedRangeError", "IncompleteVersionError", "CorruptVersionError", "CorruptChunkError"]

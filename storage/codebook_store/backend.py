@@ -43,6 +43,11 @@ class Root(ABC):
     def exists(self, rel: str) -> bool: ...
 
     @abstractmethod
+    def file_sizes(self, rel: str) -> dict[str, int]:
+        """{path relative to `rel`: size in bytes} of every file below folder `rel` (one
+        recursive listing; {} when it does not exist)."""
+
+    @abstractmethod
     def remove_file(self, rel: str) -> None:
         """Delete one file; a missing file is not an error."""
 
@@ -95,6 +100,18 @@ class LocalRoot(Root):
 
     def exists(self, rel):
         return self._p(rel).exists()
+
+    def file_sizes(self, rel):
+        top = self._p(rel)
+        out = {}
+        for folder, _, files in os.walk(top):
+            for f in files:
+                p = os.path.join(folder, f)
+                try:
+                    out[os.path.relpath(p, top).replace(os.sep, "/")] = os.stat(p).st_size
+                except FileNotFoundError:  # removed meanwhile
+                    continue
+        return out
 
     def remove_file(self, rel):
         self._p(rel).unlink(missing_ok=True)
@@ -175,6 +192,19 @@ class FsspecRoot(Root):
 
     def exists(self, rel):
         return self.fs.exists(self._fresh(self._p(rel)))
+
+    def file_sizes(self, rel):
+        top = self._p(rel).rstrip("/")
+        try:
+            found = self.fs.find(self._fresh(top), detail=True)
+        except FileNotFoundError:
+            return {}
+        out = {}
+        for path, info in found.items():
+            path = str(path).rstrip("/")
+            if info.get("type", "file") == "file" and path.startswith(top + "/"):
+                out[path[len(top) + 1:]] = int(info.get("size") or 0)
+        return out
 
     def remove_file(self, rel):
         try:

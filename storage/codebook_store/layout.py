@@ -70,6 +70,28 @@ class CorruptVersionError(FormatError):
     """A published version's data does not match its recorded checksums or attributes."""
 
 
+class CorruptChunkError(CorruptVersionError):
+    """One chunk of a published version is missing, empty, undecodable or does not match its
+    recorded CRC-32: the version must not be used. Raised by `CodebookStore.open` (missing or
+    empty chunk files), by every read of the version's arrays (checksums), and by
+    `VersionWriter.publish` for a staged chunk that does not read back as written (`staged`
+    True, `version` the staging id; the chunk's marker is removed, so a resumed job rewrites it).
+
+    Attributes: `version` (id), `array` (e.g. "descriptors", "db_global",
+    "transform/truncation/indices"), `chunk` (index along the first axis), `rows` ([start, stop)
+    of the first axis: points for per-point arrays), `file` (the chunk's key inside the version's
+    data folder, e.g. "descriptors/c/3/0"), `reason`; `path` (FormatError's) is the data folder."""
+
+    def __init__(self, where: str, *, version: str, array: str, chunk: int, rows: tuple[int, int], file: str,
+                 reason: str, staged: bool = False):
+        self.version, self.array, self.chunk, self.rows, self.file, self.reason, self.staged = \
+            version, array, chunk, (int(rows[0]), int(rows[1])), file, reason, staged
+        unit = "points" if array in POINT_ARRAYS else "rows"
+        what = f"staged codebook version {version}" if staged else f"codebook version {version}"
+        super().__init__(where, None, f"{what} is corrupt: array {array!r}, chunk {chunk} "
+                                      f"({unit} {rows[0]}-{rows[1]}), file {array}/{file}: {reason}")
+
+
 def version_name(n: int) -> str:
     """Published version ids sort in publication order: v000001, v000002, ..."""
     return f"v{n:06d}"
@@ -121,3 +143,31 @@ def chunk_checksum(point_ids, xyz, sums, counts, descriptors) -> str:
 def chunk_key(name: str, index: int) -> str:
     """Zarr v3 default chunk key (separator '/') of per-point array `name`'s chunk `index`."""
     return f"c/{index}" if POINT_ARRAYS[name][1] is None else f"c/{index}/0"
+
+
+def nd_chunk_key(index: int, ndim: int) -> str:
+    """Zarr v3 default chunk key of chunk `index` along the first axis of an array chunked along
+    that axis only (`c` for a 0-d array)."""
+    return "c" if ndim == 0 else "c/" + "/".join([str(index)] + ["0"] * (ndim - 1))
+
+
+def array_crc(arr: np.ndarray) -> str:
+    """CRC-32 (8 hex digits) of a numeric array's little-endian C-order bytes, or of a string
+    array's ASCII JSON list (`json.dumps(list, ensure_ascii=True, separators=(",", ":"))`)."""
+    arr = np.asarray(arr)
+    if arr.dtype.kind in "iufb":
+        data = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<")).data
+    else:  # variable- or fixed-width strings (db_names)
+        data = json.dumps([str(x) for x in arr.reshape(-1).tolist()], ensure_ascii=True, separators=(",", ":")).encode()
+    return f"{zlib.crc32(data) & 0xFFFFFFFF:08x}"
+
+
+def chunk_crcs(arr: np.ndarray, chunk_rows: int) -> list[str]:
+    """`array_crc` of each chunk of `chunk_rows` rows along the first axis (one for a 0-d array,
+    none for an empty one): the `array_checksums` entry of db_global, db_names and transforms."""
+    arr = np.asarray(arr)
+    if arr.ndim == 0:
+        return [array_crc(arr)]
+    if arr.size == 0:
+        return []
+    return [array_crc(arr[s:s + chunk_rows]) for s in range(0, arr.shape[0], max(1, chunk_rows))]

@@ -36,9 +36,11 @@ from .layout import (
     VERSION_FORMAT,
     VERSIONS,
     CodebookStoreError,
+    CorruptVersionError,
     EmptyStoreError,
     StagingNotFound,
     VersionNotFound,
+    chunk_crcs,
     chunk_key,
     from_json,
     new_staging_id,
@@ -104,7 +106,12 @@ class CodebookStore:
         return from_json(data, f"{self.url}/{VERSIONS}/{version}.json")
 
     def open(self, version: str | None = None) -> CodebookReader:
-        """A read-only view of `version` (None: the latest published one)."""
+        """A read-only view of `version` (None: the latest published one).
+
+        Refuses a version whose chunk files are missing or empty (CorruptChunkError, from one
+        listing of its data folder); every read through the reader then checks the chunks it
+        reads against their recorded CRC-32s (flipped or truncated bytes raise CorruptChunkError
+        naming the array and chunk). docs/codebook-format.md, "Integrity"."""
         self._check_store_file()
         if version is None:
             version = self.latest()
@@ -116,7 +123,9 @@ class CodebookStore:
             group = zarr.open_group(self.root.zarr_store(manifest["data"], read_only=True), mode="r")
         except (FileNotFoundError, zarr.errors.GroupNotFoundError) as e:
             raise FormatError(where, None, f"version {version} is published but its data is missing ({e})") from e
-        return CodebookReader(version, group, where)
+        except (ValueError, json.JSONDecodeError) as e:  # a damaged zarr.json
+            raise CorruptVersionError(where, None, f"version {version}: its metadata cannot be read ({e})") from e
+        return CodebookReader(version, group, where, files=self.root.file_sizes(manifest["data"]))
 
     def _version_of_data(self, data_path: str) -> str | None:
         for v in self.versions():
@@ -194,7 +203,10 @@ class CodebookStore:
         if m:
             group["db_global"][...] = db_global
             names_arr[...] = np.asarray(names, dtype=object)
-        _write_transform(group, transform_arrays or {})
+        rows = max(1, min(m, NAMES_CHUNK))
+        checksums = {"db_global": chunk_crcs(db_global, rows), "db_names": chunk_crcs(np.asarray(names, dtype=str), rows),
+                     **_write_transform(group, transform_arrays or {})}
+        group.attrs["array_checksums"] = checksums  # the per-point arrays' are recorded at publish
         self.root.write_atomic(f"{STAGING}/{staging_id}/writer.json", to_json(record))  # last: now resumable
         logger.info("staging %s: %d points x %d, chunks of %d, in %s", staging_id, num_points, dim,
                     chunk_points, self.url)
@@ -332,11 +344,13 @@ def _check_db(db_names, db_global) -> tuple[list[str], np.ndarray]:
     return names, g if g.dtype == np.float16 else g.astype(np.float32)
 
 
-def _write_transform(group: zarr.Group, parts: Mapping[str, Mapping[str, np.ndarray]]) -> None:
+def _write_transform(group: zarr.Group, parts: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, list[str]]:
     """transform/<part>/<key>: numeric arrays as zarr arrays (one chunk each: they are small);
-    string values (e.g. the truncation's name) in <part>'s `strings` attribute, as JSON."""
+    string values (e.g. the truncation's name) in <part>'s `strings` attribute, as JSON.
+    Returns {"transform/<part>/<key>": [CRC-32]} of the arrays written."""
+    checksums: dict[str, list[str]] = {}
     if not parts:
-        return
+        return checksums
     tgroup = group.create_group(TRANSFORM)
     for part_name, state in parts.items():
         part = tgroup.create_group(part_name)
@@ -349,10 +363,12 @@ def _write_transform(group: zarr.Group, parts: Mapping[str, Mapping[str, np.ndar
                 a = part.create_array(key, shape=arr.shape, chunks=tuple(max(1, s) for s in arr.shape),
                                       dtype=arr.dtype, compressors=COMPRESSOR, fill_value=0)
                 a[...] = arr
+                checksums[f"{TRANSFORM}/{part_name}/{key}"] = chunk_crcs(arr, max(1, arr.shape[0]) if arr.ndim else 1)
             else:
                 raise ShapeError(f"transform {part_name}/{key}: cannot store dtype {arr.dtype}")
         if strings:
             part.attrs["strings"] = strings
+    return checksums
 
 
 # ----------------------------------------------------------------------------- stages

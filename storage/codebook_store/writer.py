@@ -22,6 +22,7 @@ from .layout import (
     STAGING,
     VERSIONS,
     CodebookStoreError,
+    CorruptChunkError,
     IncompleteVersionError,
     MisalignedRangeError,
     chunk_checksum,
@@ -32,7 +33,7 @@ from .layout import (
     version_name,
     version_number,
 )
-from .reader import PointRange, read_point_range
+from .reader import PointRange
 
 if TYPE_CHECKING:
     from .store import CodebookStore
@@ -211,7 +212,7 @@ class VersionWriter:
         if not 0 <= start < stop:
             raise CodebookStoreError(f"range ({start}, {stop}) holds no point of parent {self.parent} "
                                      f"({parent.num_points} points)")
-        return read_point_range(parent.group, start, stop, arrays)
+        return parent.read_range(start, stop, arrays)
 
     # ------------------------------------------------------------------ publish / abort
 
@@ -236,6 +237,7 @@ class VersionWriter:
         if already is not None:  # published before a crash that left the staging record behind
             self._root.remove_tree(f"{STAGING}/{self.staging_id}")
             return already
+        self._check_written(chunks)
         num_obs = sum(int(c["num_observations"]) for c in chunks)
         group = self.group
         meta = dict(group.attrs["meta"])
@@ -257,6 +259,38 @@ class VersionWriter:
         logger.info("published codebook version %s (%d points, %d observations) in %s",
                     version, self.num_points, num_obs, self._root.url)
         return version
+
+    def _check_written(self, chunks: list[dict]) -> None:
+        """Read back every chunk this writer wrote (not those shared with the parent, which keep
+        the parent's checksums) and compare with the checksum its marker recorded when the values
+        were in memory: a version whose files were damaged between write and publish is never
+        published. A bad chunk loses its marker (so `missing_ranges()` lists it and a resumed job
+        rewrites it) and raises CorruptChunkError. Costs one read of the written chunks."""
+        from .reader import VerifiedArray  # noqa: PLC0415
+
+        try:
+            parts = [str(c["checksum"]).split("-") for c in chunks]
+        except KeyError as e:
+            raise CodebookStoreError(f"staging {self.staging_id}: a chunk marker lacks {e}") from None
+        bad: list[int] = []
+
+        def fail(array, chunk, rows, reason):
+            bad.append(chunk)
+            raise CorruptChunkError(f"{self._root.url}/{self.data_path}", version=self.staging_id, array=array,
+                                    chunk=chunk, rows=rows, file=chunk_key(array, chunk), reason=reason, staged=True)
+
+        group = zarr.open_group(self._root.zarr_store(self.data_path, read_only=True), mode="r")
+        views = {name: VerifiedArray(name, group[name], [p[i] for p in parts], fail)
+                 for i, name in enumerate(POINT_ARRAYS)}
+        try:
+            for k, (start, stop) in enumerate(self.chunk_ranges()):
+                if not chunks[k].get("shared"):
+                    for view in views.values():
+                        view.read_rows(start, stop)
+        except CorruptChunkError:
+            for k in bad:
+                self._root.remove_file(self._marker(k))
+            raise
 
     def abort(self) -> None:
         """Drop the staged version and its data (the parent's shared chunk files are untouched:
