@@ -3,8 +3,8 @@
 Renders the `tiny` city (or another scene preset) into `OUT/scene` unless it is there, builds
 the map (SIFT at full size, triangulated from the known database poses; `DEMO_FEATURES`), the
 fused codebooks (VLAD-64 global over the same SIFT descriptors), localizes every
-query (day and night) with FUSELOC light and heavy, the heavy variant with a unit-norm global
-part, and the local-only (vanilla) codebook, then prints the comparison table and writes
+query (day and night) with FUSELOC light and heavy (the default fusion), heavy with the paper's
+literal formula, and the local-only (vanilla) codebook, then prints the comparison table and writes
 `OUT/comparison.txt`, `OUT/error_cdf.png` and, for one night query, the paper's Figure 2 for
 each method (`OUT/matches-<preset>.png`: matched map points inside / outside the query's
 ground-truth frustum).
@@ -18,7 +18,7 @@ from typing import Sequence
 
 logger = logging.getLogger(__name__)
 
-DEMO_PRESETS = ("vanilla", "fuseloc-light", "fuseloc-heavy", "fuseloc-heavy-unit")
+DEMO_PRESETS = ("vanilla", "fuseloc-light", "fuseloc-heavy", "fuseloc-heavy-paper")
 SCENE_DIR = "scene"
 
 

@@ -7,7 +7,7 @@
     summary      = run_pipeline(manifest, "fuseloc-heavy", out)          # all of the above + evaluation
 
 Output names record provenance: `global-vlad64-aliked-n16-k1024-r1024-db.npz`,
-`codebook-aliked-n16-k1024-r1024+vlad64-aliked-n16-k1024-r1024+fuse-l0.5-random-0.npz`,
+`codebook-aliked-n16-k1024-r1024+vlad64-aliked-n16-k1024-r1024+fuse-l0.7-random-0-gunit.npz`,
 `results-heavy.txt` beside `records-heavy.parquet`. Every stage reuses an output that already
 exists (delete it, or pass `overwrite=True`, to recompute), so sweeping fusion configurations
 costs a codebook build and a localization each: features and global descriptors are computed once.
@@ -38,7 +38,7 @@ from ..core.configs import config_to_dict
 from ..core.errors import ConfigError, FuseLocError, UnknownNameError
 from ..core.features import FeatureConfig
 from ..pipeline.features.registry import DEFAULT_FEATURE
-from ..pipeline.fusion import FusionConfig, TruncationConfig
+from ..pipeline.fusion import DEFAULT_FUSION, FUSION_PRESETS, FusionConfig, TruncationConfig
 from ..pipeline.global_features.base import GlobalConfig
 from ..pipeline.global_features.registry import vlad_for
 from ..pipeline.hloc_baseline import HierarchicalConfig
@@ -77,7 +77,7 @@ class PipelineConfig:
 
     feature: FeatureConfig = field(default_factory=lambda: DEFAULT_FEATURE)
     global_descriptor: GlobalConfig = field(default_factory=lambda: vlad_for(DEFAULT_FEATURE))
-    fusion: FusionConfig = field(default_factory=FusionConfig)
+    fusion: FusionConfig = field(default_factory=lambda: DEFAULT_FUSION)
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
     method: str = "fuseloc"
     hloc: HierarchicalConfig = field(default_factory=HierarchicalConfig)
@@ -130,12 +130,13 @@ def _preset(localizer: str, fusion: FusionConfig, method: str = "fuseloc") -> Pi
 
 #: Named end-to-end configurations: (feature, global, fusion, localizer) in one table. Every
 #: localizer preset NAME (`pipeline.localize.LOCALIZER_PRESETS`) gives `fuseloc-NAME` with the
-#: paper's formula; `*-unit` rescales the truncated global to unit norm (docs/benchmark.md: the
-#: paper's formula gives the global part a weight of ~sqrt(D/G) only).
+#: default fusion (`pipeline.fusion.DEFAULT_FUSION`: unit-norm global at lambda 0.7, the best
+#: measured); `fuseloc-*-paper` keep the paper's literal formula (lambda 0.5, no rescaling),
+#: whose global part weighs only ~sqrt(D/G) here (docs/ablation.md).
 PIPELINE_PRESETS: dict[str, PipelineConfig] = {
-    **{f"fuseloc-{name}": _preset(name, FusionConfig(lambda_=0.5)) for name in LOCALIZER_PRESETS},
-    "fuseloc-light-unit": _preset("light", FusionConfig(lambda_=0.5, global_scale="unit")),
-    "fuseloc-heavy-unit": _preset("heavy", FusionConfig(lambda_=0.5, global_scale="unit")),
+    **{f"fuseloc-{name}": _preset(name, DEFAULT_FUSION) for name in LOCALIZER_PRESETS},
+    "fuseloc-light-paper": _preset("light", FUSION_PRESETS["paper"]),
+    "fuseloc-heavy-paper": _preset("heavy", FUSION_PRESETS["paper"]),
     "vanilla": _preset("light", FusionConfig(lambda_=1.0)),
     "hloc": _preset("light", FusionConfig(lambda_=1.0), method="hloc"),
 }

@@ -26,7 +26,7 @@ from ..core.configs import config_from_dict, config_to_dict
 from ..core.errors import FuseLocError, ShapeError
 from ..core.features import FeatureConfig, LocalFeatures
 from ..core.shapes import check_finite, check_shape
-from .fusion import Fuser, FusionConfig, Truncation, make_truncation
+from .fusion import Fuser, FusionConfig, Truncation, effective_global_weight, make_truncation
 from .global_features.base import GlobalConfig
 
 logger = logging.getLogger(__name__)
@@ -64,6 +64,8 @@ def codebook_meta(fusion: FusionConfig, truncation_state: Mapping[str, np.ndarra
         "version": CODEBOOK_VERSION,
         "fusion": fusion.to_dict(),
         "fusion_tag": fusion.tag,
+        # how much the global part counts against the local one (docs/ablation.md)
+        "effective_global_weight": effective_global_weight(fusion, int(tstate["in_dim"]), int(tstate["out_dim"])),
         "truncation": {"name": str(tstate["name"]), "in_dim": int(tstate["in_dim"]), "out_dim": int(tstate["out_dim"])},
         "local_features": local,
         "global_descriptor": global_meta,

@@ -132,11 +132,33 @@ class FusionConfig:
 
 #: Named configurations. `paper`: the paper's formula and default lambda; `vanilla`: local only.
 FUSION_PRESETS: dict[str, FusionConfig] = {
+    # the default: the truncated global rescaled to unit norm at lambda 0.7, the best measured
+    # for the offline VLAD (docs/ablation.md, city-small: heavy +7.3 points over local-only;
+    # strecha-hard: heavy 100 %). Its global term weighs 0.43 of the local one, close to what
+    # the paper's own truncation (8448 -> 512 at lambda 0.3) gives; the paper's literal formula
+    # with our 8192 -> 128 truncation weighs 0.125 and barely changes matching.
+    "default": FusionConfig(lambda_=0.7, global_scale="unit"),
     "paper": FusionConfig(lambda_=0.5),
     "vanilla": FusionConfig(lambda_=1.0),
     "unit-global": FusionConfig(lambda_=0.5, global_scale="unit"),
     "unit-global-normalized": FusionConfig(lambda_=0.5, global_scale="unit", normalize="after"),
 }
+
+
+DEFAULT_FUSION = FUSION_PRESETS["default"]
+
+
+def effective_global_weight(config: FusionConfig, global_dim: int, local_dim: int) -> float:
+    """Expected norm of the global term over the local term's, for unit-norm inputs:
+    `(1 - lambda) * |trunc(g)| / lambda`, where a subset truncation keeps `sqrt(D / G)` of an
+    L2-normalised global's norm and `global_scale="unit"` (or a norm-preserving projection)
+    keeps 1. 0 for the local-only codebook; inf for the global-only one."""
+    lam = float(config.lambda_)
+    if lam == 0.0:
+        return float("inf")
+    kept = 1.0 if config.global_scale == "unit" or config.truncation.kind in ("gaussian", "pca") \
+        else (min(local_dim, global_dim) / global_dim) ** 0.5
+    return (1.0 - lam) * kept / lam
 
 
 def fusion_preset(name: str) -> FusionConfig:

@@ -249,3 +249,29 @@ def test_fuser_truncates_then_fuses(data):
     nan[0] = np.nan
     with pytest.raises(ShapeError, match="NaN"):
         f(local, nan)
+
+
+def test_the_default_fusion_is_not_the_inert_formula():
+    """The paper's literal formula gives our 8192-D VLAD truncated to 128 a global term of ~0.125
+    of the local one (it barely changes matching, docs/ablation.md); every default preset must
+    give the global part real weight, and the codebook records it."""
+    from fuseloc.jobs.build.config import BuildConfig
+    from fuseloc.jobs.localize_set import PIPELINE_PRESETS
+    from fuseloc.pipeline.fusion import DEFAULT_FUSION, FUSION_PRESETS, effective_global_weight
+
+    floor = 0.3
+    assert effective_global_weight(FUSION_PRESETS["paper"], 8192, 128) == pytest.approx(0.125)
+    assert effective_global_weight(DEFAULT_FUSION, 8192, 128) == pytest.approx(0.3 / 0.7)
+    assert effective_global_weight(FUSION_PRESETS["vanilla"], 8192, 128) == 0.0
+    defaults = [BuildConfig().fusion] + [c.fusion for n, c in PIPELINE_PRESETS.items()
+                                          if n.startswith("fuseloc-") and not n.endswith("-paper")]
+    assert all(effective_global_weight(f, 8192, 128) >= floor for f in defaults)
+
+
+def test_codebook_meta_records_the_effective_global_weight():
+    from fuseloc.pipeline.codebook import codebook_meta
+    from fuseloc.pipeline.fusion import DEFAULT_FUSION
+
+    state = {"name": np.array("random-0"), "in_dim": np.array(8192), "out_dim": np.array(128)}
+    meta = codebook_meta(DEFAULT_FUSION, state, None, None)
+    assert meta["effective_global_weight"] == pytest.approx(0.3 / 0.7)

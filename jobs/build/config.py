@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field, replace
 from ...core.errors import ConfigError, UnknownNameError
 from ...core.features import FeatureConfig
 from ...pipeline.features.registry import DEFAULT_FEATURE
-from ...pipeline.fusion import FusionConfig
+from ...pipeline.fusion import DEFAULT_FUSION, FusionConfig
 from ...pipeline.global_features.base import GlobalConfig
 from ...pipeline.global_features.registry import vlad_for
 
@@ -45,7 +45,7 @@ class BuildConfig:
 
     feature: FeatureConfig = field(default_factory=lambda: DEFAULT_FEATURE)
     global_: GlobalConfig = field(default_factory=lambda: vlad_for(DEFAULT_FEATURE))
-    fusion: FusionConfig = field(default_factory=FusionConfig)
+    fusion: FusionConfig = field(default_factory=lambda: DEFAULT_FUSION)
     chunk_points: int = 65536
     shard_images: int = 16
     actors_min: int = 1
