@@ -231,13 +231,15 @@ HUBCONF = textwrap.dedent('''
 ''')
 
 
-def test_hub_adapter_loads_a_local_hub_directory(tmp_path, strecha_set):
-    """Tests the torch.hub loading path and the input handling, not accuracy: the entry point in
-    the local hub directory returns a random tiny model (no published weights can be fetched)."""
+def test_hub_adapter_loads_a_local_hub_directory(tmp_path, strecha_set, monkeypatch):
+    """Tests the torch.hub loading path and the input handling, not accuracy: the operator's
+    local copy of the published eigenplaces repo (FUSELOC_HUB_DIRS, as on an air-gapped cluster)
+    has an entry point returning a random tiny model (no published weights can be fetched)."""
     (tmp_path / "hubconf.py").write_text(HUBCONF)
-    config = global_config("eigenplaces", hub_repo=str(tmp_path), hub_source="local",
-                           hub_kwargs=(("backbone", "ResNet18"), ("fc_output_dim", 24)), resize=(98, 154),
-                           resize_multiple=14)
+    monkeypatch.setenv("FUSELOC_HUB_DIRS", f"eigenplaces={tmp_path}")
+    config = global_config("eigenplaces", hub_kwargs=(("backbone", "ResNet18"), ("fc_output_dim", 24)),
+                           resize=(98, 154), resize_multiple=14)
+    assert (config.hub_repo, config.hub_source) == ("gmberton/eigenplaces", "github")  # names the published model
     ex = get_global_extractor(config)
     assert ex.dim == 24
     image = strecha_set[0][0]
@@ -257,11 +259,14 @@ def test_hub_adapter_loads_a_local_hub_directory(tmp_path, strecha_set):
 
 
 def test_published_presets_carry_their_documented_inputs():
+    from fuseloc.pipeline.global_features.hub import PUBLISHED_HUB_MODELS, published_model
+
     for name, repo, entry in [("megaloc", "gmberton/MegaLoc", "get_trained_model"),
                               ("eigenplaces", "gmberton/eigenplaces", "get_trained_model"),
                               ("salad", "serizba/salad", "dinov2_salad")]:
         c = global_config(name)
         assert (c.name, c.hub_repo, c.hub_entry, c.hub_source) == ("hub", repo, entry, "github")
+        assert published_model(c) is PUBLISHED_HUB_MODELS[name]  # every preset is on the allow-list
         assert c.mean == (0.485, 0.456, 0.406) and c.std == (0.229, 0.224, 0.225)
     assert global_config("megaloc").resize == (322, 322) == global_config("salad").resize
     assert dict(global_config("eigenplaces").hub_kwargs) == {"backbone": "ResNet50", "fc_output_dim": 2048}

@@ -35,9 +35,11 @@ class GlobalConfig:
     GeM: `backbone` (shipped weights), `layer` of it, `gem_p`, `pyramid` levels of regional
         pooling (0: whole image only), `pca_dim` for PCA-whitening fitted on the database
         (None: no PCA).
-    hub: `hub_repo` (a GitHub `owner/name` or a local directory), `hub_entry`, `hub_source`
-        ("github" or "local"), `hub_kwargs` as (key, value) pairs, `mean`/`std` input
-        normalisation.
+    hub: `hub_repo` and `hub_entry` name a published model of `hub.PUBLISHED_HUB_MODELS`
+        (GitHub `owner/name` and entry point; anything else is refused, whoever wrote the
+        config), `hub_source` must stay "github" (a local copy is the operator's to give:
+        `FUSELOC_HUB_DIRS`), `hub_kwargs` as (key, value) pairs among those the entry point
+        documents, `mean`/`std` input normalisation.
     netvlad (checkpoint): `weights` is a state-dict file of the model in `checkpoint.py`;
         for gem it replaces the backbone's shipped weights file.
     Input size: `resize` as a fixed (height, width), else `resize_max` as the longest side,

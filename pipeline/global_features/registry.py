@@ -67,6 +67,18 @@ def global_config(preset: str, **overrides) -> GlobalConfig:
     return GLOBAL_PRESETS[preset].replace(**overrides)
 
 
+def check_global_config(config: GlobalConfig) -> GlobalConfig:
+    """Refuse, without loading anything, a configuration (e.g. a codebook's recorded one) that
+    names code the operator did not allow: a torch.hub model off the allow-list, a local folder,
+    another entry point (hub.UntrustedHubModelError). A consumer that loads a version calls it
+    to refuse the version up front rather than at its first query. Returns `config`."""
+    if config.name == "hub":
+        from .hub import published_model
+
+        published_model(config)
+    return config
+
+
 def get_global_extractor(config: GlobalConfig | str, state: dict | None = None) -> GlobalExtractor:
     """Build the extractor `config.name` names (a preset name is accepted too); with `state`
     (what `.state()` returned, e.g. read from the map's npz), restore its fitted model."""
