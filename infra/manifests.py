@@ -190,7 +190,7 @@ class UpdateJob:
     active_deadline_s: int = 86400
 
     def entrypoint(self, storage: StorageConfig) -> str:
-        return shlex.join(["fuseloc", "map", "update", self.map_dir, "--new-images", self.new_images,
+        return shlex.join(["fuseloc", "map", "update", self.map_dir, "--new-model", self.new_images,
                            "--images", self.images, "--store", storage.store_url, "--out", self.out,
                            "--spill-dir", self.spill_dir, "--actors", str(self.actors), *self.extra_args])
 

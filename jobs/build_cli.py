@@ -11,7 +11,14 @@ from __future__ import annotations
 
 import argparse
 
-from .cli_options import add_local_feature_args, map_feature_config
+from .cli_options import (
+    add_feature_dir_arg,
+    add_fusion_args,
+    add_local_feature_args,
+    add_ray_args,
+    fusion_from_args,
+    map_feature_config,
+)
 
 
 def register_build(map_subparsers) -> None:
@@ -21,31 +28,36 @@ def register_build(map_subparsers) -> None:
         description="Extract (or reuse) local and global features of the model's database images in a Ray "
                     "actor pool, fuse each observation, reduce per-point sums range by range into the Zarr "
                     "codebook store and publish a new version. Re-running with the same --spill-dir resumes.")
-    p.add_argument("model", help="COLMAP model whose points2D are the local features' keypoints")
-    p.add_argument("--images", required=True, help="folder the model's image names are relative to")
-    p.add_argument("--store", required=True, help="codebook store (folder or URL)")
-    p.add_argument("--preset", default="cpu", help="build preset: cpu-small, cpu, gpu (default: cpu)")
-    add_local_feature_args(p, feature=None, resize_max=None)
-    p.add_argument("--feature-dir", default=None,
-                   help="FeatureStore folder with precomputed features to reuse (default: the map's, from map.json)")
-    p.add_argument("--global", dest="global_preset", default=None,
-                   help="global descriptor preset (default: VLAD over the local features)")
-    p.add_argument("--vlad-clusters", type=int, default=64, help="VLAD vocabulary size for the default (default: 64)")
-    p.add_argument("--fusion", default="paper", help="fusion preset: paper, vanilla, unit-global, ... (default: paper)")
-    p.add_argument("--lambda", dest="lambda_", type=float, default=None, help="override the preset's lambda")
-    p.add_argument("--truncation", default=None, help="override the truncation (random-0, first, pca, ...)")
-    p.add_argument("--chunk-points", type=int, default=None, help="points per chunk / reduce range")
-    p.add_argument("--shard-images", type=int, default=None, help="images per shard")
-    p.add_argument("--actors", type=int, default=None, help="maximum actor-pool size")
-    p.add_argument("--gpus-per-actor", type=float, default=None, help="GPUs per actor (networks on cuda if > 0)")
-    p.add_argument("--fit-sample", type=int, default=None, help="images the global model is fitted on")
-    p.add_argument("--spill-dir", default=None, help="resumable work folder (default: <store>.spill)")
-    p.add_argument("--keep-spill", action="store_true", help="keep the spill folder after publishing")
+    p.add_argument("model", metavar="MODEL",
+                   help="COLMAP model of the map (its points2D are the local features' keypoints)")
+    p.add_argument("--images", required=True, metavar="DIR",
+                   help="images folder (the model's image names are relative to it)")
+    p.add_argument("--store", required=True, help="codebook store (folder or URL) the version is published to")
+    p.add_argument("--preset", default="cpu", metavar="NAME", help="build preset: cpu-small, cpu, gpu (default: cpu)")
+    add_local_feature_args(p, feature=None, resize_max=None, inherited="the map's, from map.json")
+    add_feature_dir_arg(p, "precomputed features to reuse; default: the map's, from map.json")
+    p.add_argument("--global", dest="global_preset", default=None, metavar="NAME",
+                   help="global descriptor preset: vlad-aliked-64, gem-aliked, megaloc, ... "
+                        "(default: VLAD over the local features)")
+    p.add_argument("--vlad-clusters", type=int, default=None, metavar="K",
+                   help="VLAD vocabulary size (default: 64 for the default global descriptor)")
+    add_fusion_args(p, preset="default")
+    p.add_argument("--chunk-points", type=int, default=None, metavar="N",
+                   help="points per store chunk (also the reduce's unit; default: the build preset's)")
+    p.add_argument("--shard-images", type=int, default=None, metavar="N",
+                   help="images per shard (default: the build preset's)")
+    p.add_argument("--actors", type=int, default=None, metavar="N",
+                   help="maximum actor-pool size (default: the build preset's)")
+    p.add_argument("--gpus-per-actor", type=float, default=None, metavar="N",
+                   help="GPUs reserved per actor (networks on cuda if > 0; default: the build preset's)")
+    p.add_argument("--fit-sample", type=int, default=None, metavar="N",
+                   help="images the global descriptor is fitted on (default: the build preset's)")
+    p.add_argument("--spill-dir", default=None, metavar="DIR",
+                   help="resumable work folder (default: STORE.spill)")
+    p.add_argument("--keep-spill", action="store_true", help="keep the work folder after publishing")
     p.add_argument("--skip-bad-images", action="store_true",
                    help="skip unreadable database images (logged and listed in the version's meta) instead of failing")
-    p.add_argument("--address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local one)")
-    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local cluster (default: all)")
-    p.add_argument("--ray-temp-dir", default=None, help="temp folder of a local cluster")
+    add_ray_args(p)
     p.set_defaults(func=_build)
 
 
@@ -53,7 +65,7 @@ def config_from_args(args: argparse.Namespace):
     """The BuildConfig the flags describe (the preset, then the flags that were given)."""
     from dataclasses import replace
 
-    from ..pipeline.fusion import TruncationConfig, fusion_preset
+    from ..pipeline.fusion import fusion_preset
     from ..pipeline.global_features.registry import global_config, vlad_for
     from .build.config import build_preset
 
@@ -61,12 +73,8 @@ def config_from_args(args: argparse.Namespace):
     if args.global_preset:
         global_ = global_config(args.global_preset)
     else:  # VLAD over the build's own local features: no second network to run
-        global_ = vlad_for(feature, args.vlad_clusters)
-    fusion = fusion_preset(args.fusion)
-    if args.lambda_ is not None:
-        fusion = replace(fusion, lambda_=args.lambda_)
-    if args.truncation is not None:
-        fusion = replace(fusion, truncation=TruncationConfig(args.truncation))
+        global_ = vlad_for(feature, args.vlad_clusters) if args.vlad_clusters is not None else vlad_for(feature)
+    fusion = fusion_from_args(fusion_preset(args.fusion), args)
     changes = {"feature": feature, "global_": global_, "fusion": fusion, "keep_spill": args.keep_spill,
                "skip_bad_images": args.skip_bad_images}
     for flag, field in (("chunk_points", "chunk_points"), ("shard_images", "shard_images"), ("actors", "actors_max"),

@@ -1,13 +1,34 @@
 """The `fuseloc` command line. Each subcommand lives in its own module, which exposes
 `register(subparsers)`; it adds its parser and sets `func(args) -> int` on it. Modules keep
-heavy imports inside their handlers so `fuseloc --help` stays fast."""
+heavy imports inside their handlers so `fuseloc --help` stays fast.
+
+One vocabulary of flags (jobs/cli_options.py holds the shared ones; tests/test_cli.py checks that
+no option name has two meanings and no meaning two names):
+
+- `--preset NAME` is the named configuration of the command itself (a pipeline for `run`, a
+  build for `map build`, a scene for `scene make`, a service for `serve`, a global descriptor
+  for `global extract`); its help says which kind. A component chosen inside another command is
+  named by the component: `--feature`, `--global`, `--fusion`, `--localizer`, `--index`, `--scene`.
+- `--config FILE` is the configuration file of the command itself (`run`: the config.json a run
+  wrote; `serve`: a Serve config YAML).
+- `--out` is where the command writes (a folder, or a file where the output is one file);
+  `--feature-dir` a local features folder; `--global-descriptors` a global descriptors .npz;
+  `--version` a codebook store version (`fuseloc --version` alone prints FuseLoc's).
+- `-v/--verbose` and `-q/--quiet` are accepted before or after any subcommand.
+
+Logging: FuseLoc's own messages at INFO; other libraries' (FAISS, Ray, pycolmap's glog, HTTP
+clients) at WARNING, all through one handler on stderr. `-v`: ours at DEBUG, theirs at INFO
+(`-vv`: DEBUG); `-q`: warnings only (theirs: errors).
+"""
 from __future__ import annotations
 
 import argparse
 import importlib
 import logging
+import os
 import sys
 
+from .. import __version__
 from ..core.errors import FuseLocError
 
 # Modules (relative to fuseloc) that contribute subcommands, in help order.
@@ -24,27 +45,134 @@ COMMAND_MODULES = [
     "jobs.infra_cli",
 ]
 
+#: Third-party loggers that install their own console handlers (and do not propagate): their
+#: console handlers are removed and their records go through ours (file handlers stay).
+ROUTED_LOGGERS = ("ray", "ray.data", "ray.serve", "ray.train", "ray.tune")
+#: pycolmap's glog threshold per verbosity (0 INFO, 1 WARNING, 2 ERROR); a GLOG_minloglevel set
+#: by the user before FuseLoc started wins.
+_USER_GLOG = "GLOG_minloglevel" in os.environ
+
+
+def add_verbosity_args(p: argparse.ArgumentParser) -> None:
+    """`-v/--verbose`, `-q/--quiet`; SUPPRESS defaults, so a subcommand's parser does not reset
+    what was given before the subcommand."""
+    p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                   help="more log output: FuseLoc's debug messages and other libraries' info (-vv: their debug)")
+    p.add_argument("-q", "--quiet", action="count", default=argparse.SUPPRESS,
+                   help="less log output: warnings and errors only")
+
+
+def iter_parsers(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
+    """(command path, parser) for `parser` and every subcommand below it, depth first."""
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from iter_parsers(sub, (*path, name))
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fuseloc",
         description="Visual localization by direct 2D-3D matching with fused local+global descriptors.",
+        epilog="`fuseloc COMMAND --help` for a command's options; -v/-q work before or after the command.",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--version", action="version", version=f"fuseloc {__version__}",
+                        help="print FuseLoc's version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(f"fuseloc.{name}").register(sub)
+    for _, p in iter_parsers(parser):
+        add_verbosity_args(p)
     return parser
+
+
+# ----------------------------------------------------------------------------- logging
+
+
+class _Stderr(logging.StreamHandler):
+    """A handler writing to whatever sys.stderr is at emit time (pytest swaps it per test)."""
+
+    def __init__(self):
+        super().__init__()
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):  # StreamHandler.__init__ assigns it
+        pass
+
+
+class _Thresholds(logging.Filter):
+    """FuseLoc's records from `ours` up, everyone else's from `theirs` up."""
+
+    def __init__(self, ours: int, theirs: int):
+        super().__init__()
+        self.ours, self.theirs = ours, theirs
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        own = record.name == "fuseloc" or record.name.startswith("fuseloc.")
+        return record.levelno >= (self.ours if own else self.theirs)
+
+
+_HANDLER: logging.Handler | None = None
+
+
+def log_levels(verbosity: int) -> tuple[int, int]:
+    """(FuseLoc's level, other libraries' level) for -v count minus -q count."""
+    ours = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
+    theirs = (logging.ERROR if verbosity < 0 else logging.WARNING if verbosity == 0
+              else logging.INFO if verbosity == 1 else logging.DEBUG)
+    return ours, theirs
+
+
+def configure_logging(verbosity: int = 0) -> None:
+    """One stderr handler for every logger at the levels `log_levels` gives; pycolmap's glog
+    threshold follows (in this process and, through GLOG_minloglevel, in the processes it
+    starts, Ray's local workers included). Idempotent: a second call replaces the first."""
+    global _HANDLER
+    ours, theirs = log_levels(verbosity)
+    root = logging.getLogger()
+    if _HANDLER is not None:
+        root.removeHandler(_HANDLER)
+    _HANDLER = _Stderr()
+    _HANDLER.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S"))
+    _HANDLER.addFilter(_Thresholds(ours, theirs))
+    root.addHandler(_HANDLER)
+    root.setLevel(theirs)
+    logging.getLogger("fuseloc").setLevel(ours)
+    route_third_party_logging()
+    if not _USER_GLOG:
+        glog = 0 if verbosity > 0 else 1 if verbosity == 0 else 2
+        os.environ["GLOG_minloglevel"] = str(glog)
+        if "pycolmap" in sys.modules:
+            sys.modules["pycolmap"].logging.minloglevel = glog
+
+
+def route_third_party_logging() -> None:
+    """Send the ROUTED_LOGGERS' records through our handler instead of their own console
+    handlers (for those already imported; `main` imports a Ray command's modules first)."""
+    for name in ROUTED_LOGGERS:
+        if name.split(".")[0] not in sys.modules:
+            continue
+        logger = logging.getLogger(name)
+        for h in list(logger.handlers):
+            if not isinstance(h, logging.FileHandler) and "File" not in type(h).__name__:
+                logger.removeHandler(h)
+        logger.propagate = True
+        if name == "ray":
+            logger.setLevel(logging.NOTSET)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        datefmt="%H:%M:%S",
-    )
+    verbosity = getattr(args, "verbose", 0) - getattr(args, "quiet", 0)
+    for module in getattr(args, "third_party", ()):  # e.g. ray: imported now, so its logging is routed
+        importlib.import_module(module)
+    configure_logging(verbosity)
     try:
         return int(args.func(args) or 0)
     except FuseLocError as e:

@@ -1,10 +1,18 @@
-"""Command-line options that several `fuseloc` subcommands share: the local-feature flags
-(`--feature`, `--max-keypoints`, `--resize-max`) and their validation, in one place.
+"""Command-line options that several `fuseloc` subcommands share, defined once so that one name
+has one meaning and one help text everywhere (tests/test_cli.py checks the whole tree; the rules
+are in jobs/cli.py's docstring):
 
-    add_local_feature_args(parser)                  # map triangulate / attach / build
+    add_manifest_arg(parser)                        # MANIFEST
+    add_local_feature_args(parser)                  # map triangulate / attach: the project default
     feature = local_feature_config(args)            # FeatureConfig (ConfigError on bad values)
     add_local_feature_args(parser, feature=None, resize_max=None)   # overrides of a preset only
     overrides = feature_overrides(args)             # {"name"?, "max_keypoints"?, "resize_max"?}
+    add_feature_dir_arg(parser, "default: ...")     # --feature-dir
+    add_version_arg(parser)                         # --version (a codebook store version)
+    add_ray_args(parser)                            # --address [--num-cpus --ray-temp-dir]
+    add_localizer_args(parser); localizer_config(args)
+    add_fusion_args(parser); fusion_from_args(base, args)
+    renamed(parser, "--old", "--new")               # the old name fails, naming the new one
 
 Heavy imports stay inside the functions (the CLI imports every command module at start-up).
 """
@@ -12,21 +20,81 @@ from __future__ import annotations
 
 import argparse
 
+#: `add_local_feature_args`' default: the project's DEFAULT_FEATURE (pipeline/features/registry.py),
+#: for commands with no preset or map to inherit the local features from.
+PROJECT_DEFAULT = "project-default"
+
 
 def _default_text(value) -> str:
     return "the preset's" if value is None else str(value)
 
 
-def add_local_feature_args(p: argparse.ArgumentParser, feature: str | None = "aliked-n16",
-                           max_keypoints: int | None = None, resize_max: int | None = 1024) -> None:
-    """Add `--feature`, `--max-keypoints`, `--resize-max` with these defaults (None: the flag
-    only overrides a preset when given)."""
-    p.add_argument("--feature", default=feature,
-                   help=f"local feature preset (default: {_default_text(feature)})")
-    p.add_argument("--max-keypoints", type=int, default=max_keypoints,
-                   help=f"keypoint budget (default: {_default_text(max_keypoints)})")
-    p.add_argument("--resize-max", type=int, default=resize_max,
-                   help=f"longest image side for detection; 0 = full size (default: {_default_text(resize_max)})")
+def add_manifest_arg(p: argparse.ArgumentParser, optional: bool = False, detail: str = "") -> None:
+    """The positional MANIFEST (a dataset.json or its folder)."""
+    p.add_argument("manifest", metavar="MANIFEST", nargs="?" if optional else None,
+                   help=f"dataset manifest (dataset.json, or its folder{detail})")
+
+
+def add_local_feature_args(p: argparse.ArgumentParser, feature: str | None = PROJECT_DEFAULT,
+                           max_keypoints: int | None = None, resize_max: int | None = PROJECT_DEFAULT,
+                           inherited: str = "the preset's") -> None:
+    """Add `--feature`, `--max-keypoints`, `--resize-max` with these defaults (PROJECT_DEFAULT:
+    DEFAULT_FEATURE's; None: the flag only overrides what the command inherits, described by
+    `inherited`, when given)."""
+    if PROJECT_DEFAULT in (feature, resize_max):
+        from ..pipeline.features.registry import DEFAULT_FEATURE
+
+        feature = DEFAULT_FEATURE.name if feature == PROJECT_DEFAULT else feature
+        resize_max = DEFAULT_FEATURE.resize_max if resize_max == PROJECT_DEFAULT else resize_max
+
+    def text(value):
+        return inherited if value is None else str(value)
+
+    p.add_argument("--feature", default=feature, metavar="NAME",
+                   help=f"local feature preset: sift, aliked-n16, disk, xfeat, ... (default: {text(feature)})")
+    p.add_argument("--max-keypoints", type=int, default=max_keypoints, metavar="N",
+                   help=f"keypoint budget per image (default: {text(max_keypoints)})")
+    p.add_argument("--resize-max", type=int, default=resize_max, metavar="PX",
+                   help=f"longest image side for detection (0: full size; default: {text(resize_max)})")
+
+
+def add_feature_dir_arg(p: argparse.ArgumentParser, detail: str) -> None:
+    """`--feature-dir`: a local features folder (FeatureStore), precomputed or shared."""
+    p.add_argument("--feature-dir", default=None, metavar="DIR", help=f"local features folder (FeatureStore; {detail})")
+
+
+def add_version_arg(p: argparse.ArgumentParser, detail: str = "default: the latest") -> None:
+    """`--version`: a codebook store version (v000001, ...; a .npz codebook's only one is its name)."""
+    p.add_argument("--version", default=None, metavar="VERSION", help=f"codebook store version ({detail})")
+
+
+def add_ray_args(p: argparse.ArgumentParser, local_cluster: bool = True, modules: tuple[str, ...] = ("ray",)) -> None:
+    """`--address` (and, for jobs that may start a local cluster, `--num-cpus`, `--ray-temp-dir`).
+    Marks the command as a Ray command: `fuseloc` imports `modules` before logging is set up, so
+    Ray's own console handlers are routed through FuseLoc's."""
+    p.add_argument("--address", default=None,
+                   help="Ray cluster to join (default: $RAY_ADDRESS, else a local cluster on this machine)")
+    if local_cluster:
+        p.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local Ray cluster (default: all)")
+        p.add_argument("--ray-temp-dir", default=None, metavar="DIR",
+                       help="temp folder of a local Ray cluster (default: Ray's)")
+    p.set_defaults(third_party=modules)
+
+
+class _Renamed(argparse.Action):
+    def __init__(self, option_strings, dest, message: str, **kwargs):
+        super().__init__(option_strings, dest=argparse.SUPPRESS, nargs="?", default=argparse.SUPPRESS,
+                         help=argparse.SUPPRESS)
+        self.message = message
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(self.message)
+
+
+def renamed(p: argparse.ArgumentParser, old: str, new: str, why: str = "", message: str | None = None) -> None:
+    """A removed option name: using it fails at once (exit 2) with the name that replaced it; it
+    is not in --help and never accepted."""
+    p.add_argument(old, action=_Renamed, message=message or f"{old} was renamed {new}{why}")
 
 
 def feature_overrides(args: argparse.Namespace) -> dict:
@@ -68,21 +136,25 @@ def add_localizer_args(p: argparse.ArgumentParser, preset: str | None = "light",
     """The LocalizerConfig flags: `--localizer PRESET` (pipeline.localize.LOCALIZER_PRESETS) and
     overrides of its parts. `preset` None: the flags override the command's own default (a
     pipeline or serve preset's localizer)."""
-    p.add_argument("--localizer", default=preset, metavar="PRESET",
+    p.add_argument("--localizer", default=preset, metavar="NAME",
                    help="localizer preset: light, heavy, light-covis, light-fast, light-city, ... "
                         f"(default: {_default_text(preset)})")
-    p.add_argument("--variant", default=None, choices=variants, help="override the preset's variant")
-    p.add_argument("--ratio", type=float, default=None, help="Lowe ratio test against the codebook (default: off)")
+    p.add_argument("--variant", default=None, choices=variants,
+                   help="localization variant (light: the query's own global descriptor is fused in; heavy: its "
+                        "nearest database image's" + ("; hloc: the hierarchical baseline" if "hloc" in variants else "")
+                        + "; default: the localizer preset's)")
+    p.add_argument("--ratio", type=float, default=None,
+                   help="Lowe ratio test (2D-3D matches against the codebook; 0: off; default: the preset's, off)")
     p.add_argument("--covisibility", type=int, default=None, metavar="N",
-                   help="keep only matches whose point one of the N database images with the most match votes "
-                        "observes, before RANSAC (0: off; default: the preset's)")
-    p.add_argument("--index", default=None, metavar="PRESET",
+                   help="covisibility vote (keep only matches whose point one of the N database images with the "
+                        "most match votes observes, before RANSAC; 0: off; default: the preset's)")
+    p.add_argument("--index", default=None, metavar="NAME",
                    help="FAISS index preset: auto, exact, ivf, ivf-fp16, hnsw, ivf-pq (default: the preset's; "
                         "auto: exact up to 10k points, IVF with fp16 codes above)")
     p.add_argument("--nprobe", type=int, default=None, help="IVF cells visited per descriptor (default: the preset's)")
     p.add_argument("--nlist", type=int, default=None, help="IVF cells (default: 4 sqrt(points))")
-    p.add_argument("--pose-threshold", type=float, default=None,
-                   help="RANSAC inlier threshold, original px (default: the preset's, 8)")
+    p.add_argument("--pose-threshold", type=float, default=None, metavar="PX",
+                   help="RANSAC inlier threshold (original px; default: the preset's, 8)")
 
 
 def localizer_config(args: argparse.Namespace, base=None):
@@ -100,7 +172,7 @@ def localizer_config(args: argparse.Namespace, base=None):
     if args.variant is not None and args.variant in ("light", "heavy"):
         changes["variant"] = args.variant
     if args.ratio is not None:
-        changes["ratio"] = args.ratio
+        changes["ratio"] = args.ratio or None  # 0: off, as for every --ratio
     if args.covisibility is not None:
         if args.covisibility < 0:
             raise ConfigError(f"--covisibility must be >= 0, got {args.covisibility}")
@@ -140,12 +212,24 @@ def map_feature_config(args: argparse.Namespace, model):
 # ----------------------------------------------------------------------------- fusion
 
 
-def add_fusion_args(p: argparse.ArgumentParser) -> None:
-    """`--lambda`, `--truncation`, `--normalize`, `--global-scale`: overrides of a fusion preset."""
-    p.add_argument("--lambda", dest="lambda_", type=float, default=None, help="weight of the local descriptor, [0, 1]")
-    p.add_argument("--truncation", default=None, help="random-K, first, center, last, gaussian-K, pca")
-    p.add_argument("--normalize", default=None, help="none, before, after, both")
-    p.add_argument("--global-scale", default=None, help="none (paper) or unit")
+def add_fusion_args(p: argparse.ArgumentParser, preset: str | None = None) -> None:
+    """`--lambda`, `--truncation`, `--normalize`, `--global-scale`: overrides of a fusion preset;
+    with `preset`, also `--fusion NAME` (the preset they override, default `preset`)."""
+    if preset is not None:
+        p.add_argument("--fusion", default=preset, metavar="NAME",
+                       help=f"fusion preset: default (unit-norm global, lambda 0.7), paper, vanilla, ... (default: {preset})")
+    p.add_argument("--lambda", dest="lambda_", type=float, default=None,
+                   help="weight of the local descriptor in the fused one ([0, 1]; 1: local only; default: the fusion "
+                        "preset's)")
+    p.add_argument("--truncation", default=None,
+                   help="truncation of the global descriptor: random-K, first, center, last, gaussian-K, pca "
+                        "(default: the fusion preset's)")
+    p.add_argument("--normalize", default=None,
+                   help="L2 normalisation of the fused descriptor: none, before, after, both (default: the fusion "
+                        "preset's)")
+    p.add_argument("--global-scale", default=None,
+                   help="scale of the truncated global descriptor: none (the paper's) or unit (default: the fusion "
+                        "preset's)")
 
 
 def fusion_from_args(base, args):

@@ -7,21 +7,26 @@ from __future__ import annotations
 
 import argparse
 
+from .cli_options import add_manifest_arg
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("dataset", help="import datasets, inspect dataset manifests")
     sub = parser.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
 
     imp = sub.add_parser("import-strecha", help="Strecha scenes -> COLMAP map + query list + ground truth + dataset.json")
-    imp.add_argument("scenes", nargs="+", type=str, metavar="SCENE", help="scene folders (with images/ and gt_dense_cameras/)")
+    imp.add_argument("scene_dirs", nargs="+", metavar="SCENE_DIR",
+                     help="Strecha scene folders (with images/ and gt_dense_cameras/)")
     imp.add_argument("--out", required=True, help="output folder")
-    imp.add_argument("--query-every", type=int, default=3, help="image i is a query when i %% EVERY == REMAINDER (default 3)")
-    imp.add_argument("--query-remainder", type=int, default=1, help="(default 1)")
-    imp.add_argument("--name", default=None, help="dataset name (default strecha-SCENE+SCENE...)")
+    imp.add_argument("--query-every", type=int, default=3, metavar="EVERY",
+                     help="query spacing (image i is a query when i %% EVERY == REMAINDER; default: 3)")
+    imp.add_argument("--query-remainder", type=int, default=1, metavar="REMAINDER",
+                     help="query offset (see --query-every; default: 1)")
+    imp.add_argument("--name", default=None, help="dataset name (default: strecha-SCENE+SCENE...)")
     imp.set_defaults(func=_import_strecha)
 
     info = sub.add_parser("info", help="print a dataset's paths and map statistics")
-    info.add_argument("manifest", help="dataset.json (or its folder)")
+    add_manifest_arg(info)
     info.set_defaults(func=_info)
     from .datasets_cli import register_subcommands; register_subcommands(sub)  # noqa: E702  check, prepare (jobs/datasets_cli.py)
 
@@ -31,7 +36,7 @@ def _import_strecha(args: argparse.Namespace) -> int:
 
     from ..storage.strecha import import_strecha
 
-    path = import_strecha([Path(s) for s in args.scenes], args.out, query_every=args.query_every,
+    path = import_strecha([Path(s) for s in args.scene_dirs], args.out, query_every=args.query_every,
                           query_remainder=args.query_remainder, name=args.name)
     print(path)
     return _info(argparse.Namespace(manifest=path))

@@ -20,43 +20,51 @@ def register_subcommands(dataset_subparsers) -> None:
     """Add `check` and `prepare` to the `fuseloc dataset` subparsers."""
     chk = dataset_subparsers.add_parser("check", help="inspect a benchmark download: what is missing or malformed",
                                         description="Exit 0 with a summary of counts, or 2 with every problem found.")
-    chk.add_argument("name", choices=DATASET_NAMES, metavar="NAME", help=f"one of {', '.join(DATASET_NAMES)}")
-    chk.add_argument("root", metavar="ROOT", help="the download's root folder")
+    _add_benchmark_arg(chk)
+    chk.add_argument("root", metavar="ROOT", help="root folder of the benchmark's download")
     _add_options(chk)
     chk.set_defaults(func=_check)
 
     prep = dataset_subparsers.add_parser("prepare", help="benchmark download -> FuseLoc dataset(s) (dataset.json)",
                                          description="Checks the download first; writes one dataset per Cambridge "
                                                      "scene or CMU slice (OUT/<scene>/, OUT/slice<N>/).")
-    prep.add_argument("name", choices=DATASET_NAMES, metavar="NAME", help=f"one of {', '.join(DATASET_NAMES)}")
-    prep.add_argument("root", metavar="ROOT", help="the download's root folder")
+    _add_benchmark_arg(prep)
+    prep.add_argument("root", metavar="ROOT", help="root folder of the benchmark's download")
     prep.add_argument("--out", required=True, help="output folder")
     _add_options(prep)
     prep.set_defaults(func=_prepare)
 
 
+def _add_benchmark_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("benchmark", choices=DATASET_NAMES, metavar="BENCHMARK",
+                   help=f"benchmark dataset: {', '.join(DATASET_NAMES)}")
+
+
 def _add_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenes", nargs="+", default=None, help="cambridge: scenes (default: every scene folder found)")
-    p.add_argument("--hloc-dir", default=None,
-                   help="cambridge: folder of hloc's models (default: ROOT/CambridgeLandmarks_Colmap_Retriangulated_1024px)")
-    p.add_argument("--slices", nargs="+", type=int, default=None, help="cmu: slice numbers (default: every slice folder)")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="SCENE",
+                   help="scene names (cambridge only; default: every scene folder found)")
+    p.add_argument("--hloc-dir", default=None, metavar="DIR",
+                   help="folder of hloc's models (cambridge only; default: "
+                        "ROOT/CambridgeLandmarks_Colmap_Retriangulated_1024px)")
+    p.add_argument("--slices", nargs="+", type=int, default=None, metavar="N",
+                   help="slice numbers (cmu only; default: every slice folder)")
 
 
 def _options(args: argparse.Namespace) -> dict:
     from ..core.errors import ConfigError
 
     given = {"scenes": args.scenes, "hloc_dir": args.hloc_dir, "slices": args.slices}
-    allowed = {"cambridge": {"scenes", "hloc_dir"}, "cmu": {"slices"}}.get(args.name, set())
+    allowed = {"cambridge": {"scenes", "hloc_dir"}, "cmu": {"slices"}}.get(args.benchmark, set())
     wrong = [k for k, v in given.items() if v is not None and k not in allowed]
     if wrong:
-        raise ConfigError(f"--{wrong[0].replace('_', '-')} does not apply to {args.name}")
+        raise ConfigError(f"--{wrong[0].replace('_', '-')} does not apply to {args.benchmark}")
     return {k: v for k, v in given.items() if v is not None}
 
 
 def _check(args: argparse.Namespace) -> int:
     from ..storage.datasets import check_dataset
 
-    report = check_dataset(args.name, args.root, **_options(args))
+    report = check_dataset(args.benchmark, args.root, **_options(args))
     report.raise_for_problems()  # DatasetCheckError -> exit 2 with the list
     print(report.summary())
     return 0
@@ -65,7 +73,7 @@ def _check(args: argparse.Namespace) -> int:
 def _prepare(args: argparse.Namespace) -> int:
     from ..storage.datasets import prepare_dataset
 
-    for path in prepare_dataset(args.name, args.root, args.out, **_options(args)):
+    for path in prepare_dataset(args.benchmark, args.root, args.out, **_options(args)):
         print(path)
     return 0
 
@@ -76,21 +84,24 @@ def register(subparsers) -> None:
     sub = parser.add_subparsers(dest="submission_command", metavar="ACTION", required=True)
 
     w = sub.add_parser("write", help="a result pose list -> the benchmark's file (names as it expects)")
-    w.add_argument("benchmark", choices=["aachen", "robotcar", "cmu", "cambridge"], metavar="BENCHMARK")
-    w.add_argument("results", metavar="RESULTS", help="pose list with the dataset's query names")
-    w.add_argument("--method", required=True, help="label in the file name, e.g. fuseloc-light")
+    _add_benchmark_arg(w)
+    w.add_argument("results", metavar="RESULTS",
+                   help="benchmark-format pose results (name qw qx qy qz tx ty tz; the dataset's query names)")
+    w.add_argument("--method", required=True, help="method name in the submission's file name, e.g. fuseloc-light")
     w.add_argument("--out", required=True, help="output folder")
     w.set_defaults(func=_write)
 
     m = sub.add_parser("merge-cmu", help="per-slice CMU result files -> one submission with basenames")
-    m.add_argument("results", nargs="+", metavar="RESULTS", help="pose lists, one per slice")
-    m.add_argument("--out", required=True, help="output file")
+    m.add_argument("results", nargs="+", metavar="RESULTS",
+                   help="benchmark-format pose results (one file per slice)")
+    m.add_argument("--out", required=True, help="output file (the merged submission)")
     m.set_defaults(func=_merge_cmu)
 
     c = sub.add_parser("cambridge", help="median errors per scene and their average, as in the paper's table")
     c.add_argument("datasets", metavar="DATASETS", help="folder of prepared scenes (DATASETS/<scene>/dataset.json)")
     c.add_argument("--results", nargs="+", required=True, metavar="METHOD=PATTERN",
-                   help="result pose lists per method; {scene} in PATTERN is replaced by each scene name")
+                   help="benchmark-format pose results (one file pattern per method; {scene} in PATTERN is "
+                        "replaced by each scene name)")
     c.set_defaults(func=_cambridge)
 
 

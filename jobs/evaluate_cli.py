@@ -1,8 +1,10 @@
 """`fuseloc evaluate RESULTS GROUND_TRUTH`: score benchmark-format pose results.
 
-Prints the table (medians in cm / deg, recall at each threshold), and writes into the output
-folder (default: the folder of RESULTS) `summary.json` (see `Evaluation.to_dict`, plus the
-inputs and the plot paths), `error_cdf.png` and `query_map.png`.
+Prints the table (precision, medians in cm / deg, recall at each threshold), and writes into
+the output folder (default: the folder of RESULTS) `summary.json` (see `Evaluation.to_dict`,
+plus the inputs and the plot paths), `error_cdf.png` and `query_map.png`. With records whose
+poses carry verification scores, also the precision-recall curve over the score threshold
+(`score_curve` in summary.json, `pr_curve.png`).
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ logger = logging.getLogger(__name__)
 SUMMARY_NAME = "summary.json"
 CDF_NAME = "error_cdf.png"
 QUERY_MAP_NAME = "query_map.png"
+PR_CURVE_NAME = "pr_curve.png"
 
 
 def merge_thresholds(extra: Sequence[Sequence[float]] | None,
@@ -46,10 +49,11 @@ def evaluate_files(
     """Score a benchmark-format results file (`name qw qx qy qz tx ty tz`) against a
     ground-truth pose file of the same format. Queries in the ground truth but not in the
     results are failures. `records_path`: per-query Parquet records (`storage.records`) for
-    matches, inliers and timings. `model_path`: COLMAP model drawn under the query map.
+    matches, inliers, timings and verification scores (the precision-recall curve when any
+    pose is scored). `model_path`: COLMAP model drawn under the query map.
     `thresholds`: (metres, degrees) pairs, default the benchmark's DEFAULT_THRESHOLDS.
     Returns the path of summary.json."""
-    from ..pipeline.evaluation import DEFAULT_THRESHOLDS, evaluate
+    from ..pipeline.evaluation import DEFAULT_THRESHOLDS, evaluate, score_curve
     from ..storage.colmap import read_model
     from ..storage.poses import read_poses
     from ..storage.records import read_records
@@ -61,6 +65,7 @@ def evaluate_files(
     records = read_records(records_path) if records_path is not None else None
     model = read_model(model_path) if plots and model_path is not None else None  # fail before any output
     evaluation = evaluate(estimates, ground_truth, thresholds or DEFAULT_THRESHOLDS, records=records)
+    curve = score_curve(records, ground_truth, evaluation.thresholds) if records is not None else None
     label = label or results_path.stem
     out.mkdir(parents=True, exist_ok=True)
     print(evaluation.format_table(label))
@@ -71,6 +76,8 @@ def evaluate_files(
 
         plot_paths["error_cdf"] = str(viz.plot_error_cdf({label: evaluation}, out / CDF_NAME))
         plot_paths["query_map"] = str(viz.plot_query_map(evaluation, ground_truth, out / QUERY_MAP_NAME, model=model))
+        if curve is not None:
+            plot_paths["pr_curve"] = str(viz.plot_precision_recall({label: curve}, out / PR_CURVE_NAME))
     summary = {
         "label": label,
         "results": str(results_path),
@@ -79,6 +86,7 @@ def evaluate_files(
         "model": None if model_path is None else str(model_path),
         "plots": plot_paths,
         **evaluation.to_dict(),
+        "score_curve": None if curve is None else curve.to_dict(),
     }
     path = _write_json(summary, out / SUMMARY_NAME)
     logger.info("wrote %s", path)
@@ -98,14 +106,17 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate", help="score pose results against ground truth (recall, medians, plots)",
         description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
-    p.add_argument("results", type=Path, metavar="RESULTS", help="results: name qw qx qy qz tx ty tz per line")
-    p.add_argument("ground_truth", type=Path, metavar="GROUND_TRUTH", help="ground-truth poses, same format")
-    p.add_argument("--records", type=Path, help="per-query records (Parquet) for matches, inliers and timings")
+    p.add_argument("results", type=Path, metavar="RESULTS",
+                   help="benchmark-format pose results (name qw qx qy qz tx ty tz per line)")
+    p.add_argument("ground_truth", type=Path, metavar="GROUND_TRUTH",
+                   help="ground-truth poses (the same format)")
+    p.add_argument("--records", type=Path, metavar="PARQUET",
+                   help="per-query records (Parquet: matches, inliers and timings in the table)")
     p.add_argument("--threshold", nargs=2, type=float, action="append", metavar=("T_M", "R_DEG"),
                    help="extra recall threshold in metres and degrees, added to the benchmark's "
                         "(0.25 m, 2°), (0.5 m, 5°), (5 m, 10°); repeatable")
-    p.add_argument("--model", type=Path, help="COLMAP model of the map, drawn under the query map")
-    p.add_argument("--label", help="method name in the table and plots (default: RESULTS file stem)")
+    p.add_argument("--model", type=Path, metavar="MODEL", help="COLMAP model of the map (drawn under the query map)")
+    p.add_argument("--label", help="results label (table and plots; default: the RESULTS file stem)")
     p.add_argument("--out", type=Path, help="output folder (default: the folder of RESULTS)")
-    p.add_argument("--no-plots", action="store_true", help="write summary.json only")
+    p.add_argument("--no-plots", action="store_true", help="write summary.json only (no plots)")
     p.set_defaults(func=_handler)

@@ -24,16 +24,23 @@ def register(subparsers) -> None:
     r = sub.add_parser("render", help="write the RayJob / RayService manifests")
     r.add_argument("--out", default="infra/kuberay", help="output folder (default: infra/kuberay)")
     r.add_argument("--serve-config", default=None, metavar="YAML",
-                   help="Serve config written by `fuseloc serve --write-config` (default: the default ServeConfig)")
-    r.add_argument("--serve-preset", default=None, help="service preset instead: default, autoscaling, features-only")
-    r.add_argument("--store", default=None, help="codebook store URL (default: s3://fuseloc-maps/city)")
-    r.add_argument("--secret", default=None, help="Secret with the object-store credentials (default: fuseloc-object-store)")
-    r.add_argument("--data-claim", default=None, help="ReadWriteMany PVC mounted at /data (default: fuseloc-data)")
-    r.add_argument("--image", default=None, help="CPU image with a fixed tag (infra/docker/Dockerfile.cpu)")
-    r.add_argument("--gpu-image", default=None, help="CUDA image with a fixed tag (infra/docker/Dockerfile.cuda)")
+                   help="Serve config YAML (`fuseloc serve --config`, as `fuseloc serve --write-config` writes it; "
+                        "default: the default ServeConfig)")
+    r.add_argument("--serve-preset", default=None, metavar="NAME",
+                   help="service preset (`fuseloc serve --preset`), instead of --serve-config: default, autoscaling, "
+                        "features-only, city")
+    r.add_argument("--store", default=None, help="codebook store (a URL every pod reaches; default: s3://fuseloc-maps/city)")
+    r.add_argument("--secret", default=None, metavar="NAME",
+                   help="Kubernetes Secret with the object-store credentials (default: fuseloc-object-store)")
+    r.add_argument("--data-claim", default=None, metavar="NAME",
+                   help="ReadWriteMany PVC mounted at /data (default: fuseloc-data)")
+    r.add_argument("--image", default=None, help="CPU container image with a fixed tag (infra/docker/Dockerfile.cpu)")
+    r.add_argument("--gpu-image", default=None, metavar="IMAGE",
+                   help="CUDA container image with a fixed tag (infra/docker/Dockerfile.cuda)")
     r.set_defaults(func=_render)
     c = sub.add_parser("check", help="validate manifests (KubeRay CRD subset + Ray Serve schema)")
-    c.add_argument("paths", nargs="*", default=["infra/kuberay"], help="files or folders (default: infra/kuberay)")
+    c.add_argument("paths", nargs="*", default=["infra/kuberay"], metavar="PATH",
+                   help="manifest files or folders (default: infra/kuberay)")
     c.set_defaults(func=_check)
 
 

@@ -13,17 +13,17 @@ import argparse
 import json
 import logging
 
-from .cli_options import add_local_feature_args, local_feature_config
+from .cli_options import add_feature_dir_arg, add_local_feature_args, add_manifest_arg, local_feature_config
 
 logger = logging.getLogger(__name__)
 
 
 def _add_feature_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("manifest", help="dataset manifest (dataset.json, or its folder)")
+    add_manifest_arg(p)
     add_local_feature_args(p)
-    p.add_argument("--out", required=True, help="output folder; the run goes to a provenance-named subfolder")
-    p.add_argument("--feature-dir", default=None,
-                   help="shared features folder to reuse (default: the run's features/ subfolder)")
+    p.add_argument("--out", required=True,
+                   help="output folder (the map goes to a subfolder named after its configuration)")
+    add_feature_dir_arg(p, "reused when it holds the images' features; default: the map's features/ subfolder")
 
 
 def _manifest(path):
@@ -82,20 +82,28 @@ def register(subparsers) -> None:
                                      "known poses and triangulate with COLMAP (poses fixed). Pixel thresholds "
                                      "are at the detection resolution (--resize-max).")
     _add_feature_args(tri)
-    tri.add_argument("--matcher", default="mnn", help="mnn or lightglue (default: mnn)")
-    tri.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio for mnn; 0 = off (default: 0.8)")
-    tri.add_argument("--pairs", default=None, help="hloc pair file (default: pairs from pose covisibility)")
-    tri.add_argument("--max-epipolar-error", type=float, default=4.0, help="Sampson inlier threshold, px (default: 4)")
-    tri.add_argument("--max-reproj-error", type=float, default=4.0, help="COLMAP filter threshold, px (default: 4)")
-    tri.add_argument("--min-tri-angle", type=float, default=1.5, help="degrees (default: 1.5)")
+    tri.add_argument("--matcher", default="mnn", help="2D-2D matcher (database pairs): mnn or lightglue (default: mnn)")
+    tri.add_argument("--ratio", type=float, default=0.8,
+                     help="Lowe ratio test (2D-2D matches, mnn only; 0: off; default: 0.8)")
+    tri.add_argument("--pairs", default=None, metavar="FILE",
+                     help="hloc pair file: name0 name1 per line (default: pairs from pose covisibility)")
+    tri.add_argument("--max-epipolar-error", type=float, default=4.0, metavar="PX",
+                     help="Sampson inlier threshold of the match verification (px; default: 4)")
+    tri.add_argument("--max-reproj-error", type=float, default=4.0, metavar="PX",
+                     help="reprojection error threshold of COLMAP's track filter (px; default: 4)")
+    tri.add_argument("--min-tri-angle", type=float, default=1.5, metavar="DEG",
+                     help="minimum triangulation angle (degrees; default: 1.5)")
     tri.add_argument("--two-view-tracks", action="store_true", help="also create points seen in two images only")
-    tri.add_argument("--final-max-reproj-error", type=float, default=None, help="extra final filter, px (default: off)")
+    tri.add_argument("--final-max-reproj-error", type=float, default=None, metavar="PX",
+                     help="reprojection error threshold of an extra final filter (px; default: off)")
     tri.set_defaults(func=_triangulate)
 
     att = sub.add_parser("attach", help="attach our features to the manifest's shipped SfM model",
                          description="Detect features on each registered image and move every SfM "
                                      "observation to the nearest keypoint within --radius (original pixels).")
     _add_feature_args(att)
-    att.add_argument("--radius", type=float, default=5.0, help="attach radius, original px (default: 5)")
-    att.add_argument("--min-track-length", type=int, default=2, help="drop points with fewer observations (default: 2)")
+    att.add_argument("--radius", type=float, default=5.0, metavar="PX",
+                     help="attach radius (original px; default: 5)")
+    att.add_argument("--min-track-length", type=int, default=2, metavar="N",
+                     help="minimum observations per point (fewer: dropped; default: 2)")
     att.set_defaults(func=_attach)

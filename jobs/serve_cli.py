@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from .cli_options import add_localizer_args, localizer_config
+from .cli_options import add_localizer_args, add_ray_args, add_version_arg, localizer_config
 
 logger = logging.getLogger(__name__)
 
@@ -23,26 +23,32 @@ logger = logging.getLogger(__name__)
 def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the localization service (Ray Serve, HTTP)",
                               formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__)
-    p.add_argument("map", nargs="?", default=None, help="codebook store folder or .npz codebook (or in --config)")
-    p.add_argument("--config", default=None, help="Serve config YAML (as written by --write-config)")
-    p.add_argument("--preset", default=None, help="service preset: default, autoscaling, features-only, city")
-    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1: loopback only)")
-    p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
-    p.add_argument("--replicas", type=int, default=None, help="number of replicas (turns autoscaling off)")
-    p.add_argument("--version", default=None, help="codebook version to serve (default: the latest, followed)")
+    p.add_argument("codebook", nargs="?", default=None, metavar="CODEBOOK",
+                   help="codebook: a .npz file, a store folder or a store URL (s3://...; or the map of --config)")
+    p.add_argument("--config", default=None, metavar="YAML",
+                   help="Serve config YAML to run as it is (as --write-config writes it)")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="service preset: default, autoscaling, features-only, city (default: default)")
+    p.add_argument("--host", default=None, help="bind address (default: 127.0.0.1, loopback only)")
+    p.add_argument("--port", type=int, default=None, help="HTTP port (default: 8000)")
+    p.add_argument("--replicas", type=int, default=None, metavar="N",
+                   help="number of replicas (turns autoscaling off; default: the preset's)")
+    add_version_arg(p, "default: the latest, followed as new ones are published")
     add_localizer_args(p, preset=None)
     p.add_argument("--write-config", default=None, metavar="YAML", help="write the Serve config and exit")
-    p.add_argument("--address", default=None, help="existing Ray cluster (default: $RAY_ADDRESS, else a local one)")
+    add_ray_args(p, local_cluster=False)
     p.set_defaults(func=_serve)
 
     q = subparsers.add_parser("localize-images", help="localize a folder of query images with a running service")
-    q.add_argument("url", help="service URL, e.g. http://127.0.0.1:8000")
-    q.add_argument("folder", help="folder the query names are relative to")
-    q.add_argument("--queries", required=True, help="hloc query list: name MODEL WIDTH HEIGHT params...")
-    q.add_argument("--out", required=True, help="results file (name qw qx qy qz tx ty tz)")
-    q.add_argument("--variant", default=None, choices=("light", "heavy"))
-    q.add_argument("--version", default=None, help="map version that must answer")
-    q.add_argument("--concurrency", type=int, default=2, help="requests in flight (default 2)")
+    q.add_argument("url", metavar="URL", help="service URL, e.g. http://127.0.0.1:8000")
+    q.add_argument("images", metavar="IMAGES", help="images folder (the query names are relative to it)")
+    q.add_argument("--queries", required=True, metavar="FILE",
+                   help="hloc query list (name MODEL WIDTH HEIGHT params... per line)")
+    q.add_argument("--out", required=True, help="output file (benchmark-format results: name qw qx qy qz tx ty tz)")
+    q.add_argument("--variant", default=None, choices=("light", "heavy"),
+                   help="localization variant (light or heavy; default: the service's)")
+    add_version_arg(p=q, detail="the one that must answer; default: the one the service serves")
+    q.add_argument("--concurrency", type=int, default=2, metavar="N", help="requests in flight (default: 2)")
     q.set_defaults(func=_localize_images)
 
 
@@ -54,14 +60,14 @@ def serve_config_from_args(args):
     config = read_serve_config(args.config) if args.config else serve_preset(args.preset or "default")
     if args.config and args.preset:
         raise ConfigError("give --config or --preset, not both")
-    changes = {k: v for k, v in (("map", args.map), ("host", args.host), ("port", args.port),
+    changes = {k: v for k, v in (("map", args.codebook), ("host", args.host), ("port", args.port),
                                  ("version", args.version)) if v is not None}
     changes["localizer"] = localizer_config(args, base=config.localizer)
     if args.replicas is not None:
         changes.update(num_replicas=args.replicas, autoscaling=False)
     config = config.replace(**changes)
     if not config.map:
-        raise ConfigError("which map? give MAP (a codebook store folder or .npz) or --config")
+        raise ConfigError("which map? give CODEBOOK (a codebook store folder, URL or .npz) or --config")
     return config
 
 
@@ -113,7 +119,7 @@ def _localize_images(args) -> int:
     if args.concurrency < 1:
         raise ConfigError(f"--concurrency must be >= 1, got {args.concurrency}")
     queries = read_query_list(args.queries)
-    folder = Path(args.folder)
+    folder = Path(args.images)
     for q in queries:
         if not (folder / q.name).is_file():
             raise ImageReadError(folder / q.name, "no such file (query list entry)")

@@ -2,7 +2,7 @@
 
     version = update_map("maps/v1/map-sift-k1024-r800-mnn", "data/new_images_model", "data/images",
                          "stores/city", "maps/v2")
-    fuseloc map update maps/v1/map-sift-k1024-r800-mnn --new-images data/new_model --images data/images \\
+    fuseloc map update maps/v1/map-sift-k1024-r800-mnn --new-model data/new_model --images data/images \\
         --store stores/city --out maps/v2
 
 Two stages, each usable on its own:
@@ -348,19 +348,22 @@ def register_update(map_subparsers) -> None:
         description="Extract the new images' features, match them with their covisible old and new images, "
                     "triangulate with the old points kept, add the new observations' fused descriptors to the "
                     "stored sums and publish a child version that shares untouched chunks with its parent.")
-    p.add_argument("map", help="map run folder the parent version was built from (model/, map.json)")
-    p.add_argument("--new-images", required=True, help="COLMAP model with the new images' poses and cameras")
-    p.add_argument("--images", required=True, help="folder the image names are relative to")
-    p.add_argument("--store", required=True, help="codebook store (folder or URL)")
-    p.add_argument("--out", required=True, help="folder of the updated map")
-    p.add_argument("--version", default=None, help="parent version (default: the latest)")
-    p.add_argument("--shard-images", type=int, default=None, help="images per shard")
-    p.add_argument("--actors", type=int, default=None, help="maximum actor-pool size")
-    p.add_argument("--spill-dir", default=None, help="work folder (default: <out>/spill)")
+    from .cli_options import add_ray_args, add_version_arg, renamed
+
+    p.add_argument("map", metavar="MAP", help="map folder the parent version was built from (model/, map.json)")
+    p.add_argument("--new-model", required=True, metavar="MODEL",
+                   help="COLMAP model of the new images (their poses and cameras; no points needed)")
+    renamed(p, "--new-images", "--new-model", " (it takes the new images' COLMAP model; the images are in --images)")
+    p.add_argument("--images", required=True, metavar="DIR",
+                   help="images folder (the model's image names are relative to it)")
+    p.add_argument("--store", required=True, help="codebook store (folder or URL) the child version is published to")
+    p.add_argument("--out", required=True, help="output folder (the updated map)")
+    add_version_arg(p, "the parent; default: the latest")
+    p.add_argument("--shard-images", type=int, default=None, metavar="N", help="images per shard (default: the cpu build preset's)")
+    p.add_argument("--actors", type=int, default=None, metavar="N", help="maximum actor-pool size (default: the cpu build preset's)")
+    p.add_argument("--spill-dir", default=None, metavar="DIR", help="resumable work folder (default: OUT/spill)")
     p.add_argument("--keep-spill", action="store_true", help="keep the work folder after publishing")
-    p.add_argument("--address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local one)")
-    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of a local cluster (default: all)")
-    p.add_argument("--ray-temp-dir", default=None, help="temp folder of a local cluster")
+    add_ray_args(p)
     p.set_defaults(func=_update)
 
 
@@ -375,6 +378,6 @@ def _update(args) -> int:
         changes.update(actors_max=args.actors, actors_min=min(1, args.actors))
     config = BuildConfig(**changes)
     init_ray(address=args.address, num_cpus=args.num_cpus, temp_dir=args.ray_temp_dir)
-    print(update_map(args.map, args.new_images, args.images, args.store, args.out, args.version, config,
+    print(update_map(args.map, args.new_model, args.images, args.store, args.out, args.version, config,
                      args.spill_dir))
     return 0

@@ -120,8 +120,8 @@ def test_batch_equals_single_process_and_resumes(fountain, ray_session, tmp_path
     # run 2, CLI: the full list from the Zarr store with precomputed features; resumes run 1
     code = main(["batch", "localize", str(fountain["full"]), "--codebook", str(fountain["store"]),
                  "--version", fountain["version"], "--variant", "heavy", "--out", str(out),
-                 "--features", str(fountain["features"]), "--global-descriptors", str(fountain["query_globals"]),
-                 "--batch-size", "2", "--actor-cpus", "0.5"])
+                 "--feature-dir", str(fountain["features"]), "--global-descriptors", str(fountain["query_globals"]),
+                 "--batch-size", "2", "--actor-cpus", "0.5", "--no-plots"])
     assert code == 0
     parts = _part_names(out)
     new = {p: names for p, names in parts.items() if p not in first}

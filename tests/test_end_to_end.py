@@ -20,7 +20,7 @@ from fuseloc.storage.poses import read_poses
 from fuseloc.storage.records import read_records
 from fuseloc.storage.strecha import import_strecha
 
-SMALL = ["--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--num-clusters", "16", "--no-plots"]
+SMALL = ["--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--vlad-clusters", "16", "--no-plots"]
 # Measured: 4/4 queries within (0.25 m, 2 deg) for heavy, light and vanilla (median ~1 cm);
 # the floor leaves room for one query lost to RANSAC/platform differences.
 MIN_RECALL = 0.75
@@ -158,7 +158,7 @@ def test_codebook_build_rejects_a_map_without_points(runs, manifest, tmp_path, c
     out, _ = runs
     shutil.copytree(out / "features", tmp_path / "features")
     (db_globals,) = out.glob("global-*-db.npz")
-    code = main(["codebook", "build", "--model", str(manifest.parent / "model"), "--global", str(db_globals),
+    code = main(["codebook", "build", "--model", str(manifest.parent / "model"), "--global-descriptors", str(db_globals),
                  "--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--out", str(tmp_path)])
     assert code == 2
     assert "has no 3D points" in capsys.readouterr().err
@@ -203,7 +203,7 @@ def test_codebook_build_reads_the_maps_features(runs, tmp_path):
     out, _ = runs
     (model,) = out.glob("map-sift-k512-r640-mnn/model")
     (db_globals,) = out.glob("global-*-db.npz")
-    assert main(["codebook", "build", "--model", str(model), "--global", str(db_globals), "--out", str(tmp_path)]) == 0
+    assert main(["codebook", "build", "--model", str(model), "--global-descriptors", str(db_globals), "--out", str(tmp_path)]) == 0
     (built,) = tmp_path.glob("codebook-*.npz")
     assert built.name == "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.7-random-0-gunit.npz"
     ours, runs_own = load_codebook(built), load_codebook(out / built.name)

@@ -210,7 +210,7 @@ def test_update_with_missing_pose_or_mismatched_camera_publishes_nothing(fountai
                            params=np.asarray(cam.params) / 2)
     add_posed_image(bad, image.name, half, image.cam_from_world())
     write_model(bad, tmp_path / "bad_model")
-    code = main(["map", "update", str(fountain["map0"]), "--new-images", str(tmp_path / "bad_model"), "--images",
+    code = main(["map", "update", str(fountain["map0"]), "--new-model", str(tmp_path / "bad_model"), "--images",
                  str(fountain["images"]), "--store", str(fountain["store"]), "--out", str(tmp_path / "badcam"), "--version", fountain["v1"]])
     err = capsys.readouterr().err
     assert code == 2 and "camera mismatched" in err and fountain["batch"][0] in err and f"{cam.width // 2} x" in err

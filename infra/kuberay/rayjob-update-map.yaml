@@ -9,7 +9,7 @@ metadata:
     app.kubernetes.io/component: update-map
     app.kubernetes.io/version: 0.1.0
 spec:
-  entrypoint: fuseloc map update /data/maps/city --new-images /data/maps/city-new/model --images /data/images/city --store s3://fuseloc-maps/city --out /data/maps/city-updated --spill-dir /data/spill/city-update --actors 32
+  entrypoint: fuseloc map update /data/maps/city --new-model /data/maps/city-new/model --images /data/images/city --store s3://fuseloc-maps/city --out /data/maps/city-updated --spill-dir /data/spill/city-update --actors 32
   submissionMode: K8sJobMode
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600
