@@ -9,7 +9,9 @@ Writes one synthetic version, then times (best of `--repeat`, page cache warm):
 - `load, unchecked`: the same `to_codebook()` with the checksum comparison switched off (what
   loading cost before: the same zarr reads, no CRC);
 - `plain zarr`: the arrays read with zarr alone (no Codebook made);
-- `crc only`: CRC-32 of the same bytes already in memory.
+- `crc only`: CRC-32 of the same bytes already in memory;
+- `publish`: `VersionWriter.publish()` of the version, which reads back what the writer wrote,
+  and of a second identical version with that read-back switched off.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from fuseloc.storage.codebook_store import CodebookStore, VerifiedArray
+from fuseloc.storage.codebook_store import CodebookStore, VerifiedArray, VersionWriter
 
 
 def best(fn, repeat: int) -> float:
@@ -54,10 +56,24 @@ def main():
     db_global = rng.normal(size=(M, G)).astype(np.float32)
     root = Path(args.dir or tempfile.mkdtemp(prefix="fuseloc-bench-integrity-"))
     store = CodebookStore(root)
-    writer = store.begin(P, D, meta={"bench": True}, chunk_points=args.chunk, db_names=names, db_global=db_global)
-    for s, e in writer.chunk_ranges():
-        writer.write_range(s, e, point_ids=ids[s:e], xyz=xyz[s:e], sums=sums[s:e], counts=counts[s:e])
+    def stage():
+        writer = store.begin(P, D, meta={"bench": True}, chunk_points=args.chunk, db_names=names,
+                             db_global=db_global)
+        for s, e in writer.chunk_ranges():
+            writer.write_range(s, e, point_ids=ids[s:e], xyz=xyz[s:e], sums=sums[s:e], counts=counts[s:e])
+        return writer
+
+    writer = stage()
+    t = time.perf_counter()
     version = writer.publish()
+    t_publish = time.perf_counter() - t
+    read_back = VersionWriter._check_written
+    VersionWriter._check_written = lambda self, chunks: None
+    writer = stage()
+    t = time.perf_counter()
+    store.remove(writer.publish(), force=True)
+    t_publish_plain = time.perf_counter() - t
+    VersionWriter._check_written = read_back
     data = root / store.manifest(version)["data"]
     group = zarr.open_group(data, mode="r")
     arrays = ("point_ids", "xyz", "sums", "counts", "descriptors", "db_global")
@@ -83,6 +99,7 @@ def main():
     print(f"load, unchecked (to_codebook):  {t_unchecked:8.3f} s   {raw_mb / t_unchecked:7.0f} MB/s")
     print(f"plain zarr reads:               {t_plain:8.3f} s   {raw_mb / t_plain:7.0f} MB/s")
     print(f"crc only (bytes in memory):     {t_crc:8.3f} s   {raw_mb / t_crc:7.0f} MB/s")
+    print(f"publish, reading back:          {t_publish:8.3f} s   (without: {t_publish_plain:.3f} s)")
     print(f"checking costs {t_checked - t_unchecked:+.3f} s, {100 * (t_checked - t_unchecked) / t_unchecked:+.0f}% "
           "of an unchecked load")
 

@@ -54,7 +54,7 @@ class Command:
     """A command in its own session with its own Ray temp folder; output collected by a thread."""
 
     def __init__(self, args: list[str], ray_tmp: str, cwd: str):
-        env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "FUSELOC_RAY_NODE_IP")}
+        env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "FUSELOC_RAY_NODE_IP", "RAY_AUTH_MODE")}
         env.update(RAY_TMPDIR=ray_tmp, OMP_NUM_THREADS="1")
         self.ray_tmp = ray_tmp
         self.lines: list[str] = []
@@ -163,9 +163,10 @@ def test_fuseloc_serve_listens_on_loopback_only_and_sigterm_stops_everything(tmp
 
 DRIVER = """
 import sys, time
-import ray
-from fuseloc.jobs.ray_runtime import init_ray
+from fuseloc.jobs.ray_runtime import init_ray, token_auth_enabled
 init_ray(num_cpus=1)
+import ray
+print("TOKEN AUTH", token_auth_enabled(), flush=True)
 
 @ray.remote
 class Holder:
@@ -185,6 +186,7 @@ def test_sigint_of_a_command_with_a_local_cluster_stops_everything(tmp_path, ray
     cmd = Command([sys.executable, "-c", DRIVER], ray_tmp, str(tmp_path))
     try:
         cmd.wait_for("READY", timeout=120)
+        assert "TOKEN AUTH True\n" in cmd.lines  # Ray's token authentication is on
         assert len(cmd.started()) >= 5
         cmd.proc.send_signal(signal.SIGINT)
         rc = cmd.proc.wait(60)
