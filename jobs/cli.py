@@ -84,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
         importlib.import_module(f"fuseloc.{name}").register(sub)
     for _, p in iter_parsers(parser):
         add_verbosity_args(p)
+        p.set_defaults(prog=p.prog)  # the innermost command's wins: "fuseloc map build"
     return parser
 
 
@@ -166,17 +167,30 @@ def route_third_party_logging() -> None:
             logger.setLevel(logging.NOTSET)
 
 
+#: Top-level modules of pyproject's optional extras: a command that needs a missing one says
+#: which extra installs it (`pip install 'fuseloc[cluster]'`), instead of a traceback.
+EXTRAS = {"ray": "cluster", "fastapi": "cluster", "starlette": "cluster", "multipart": "cluster",
+          "python_multipart": "cluster", "skimage": "scene", "s3fs": "s3", "gcsfs": "gcs"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    verbosity = getattr(args, "verbose", 0) - getattr(args, "quiet", 0)
-    for module in getattr(args, "third_party", ()):  # e.g. ray: imported now, so its logging is routed
-        importlib.import_module(module)
-    configure_logging(verbosity)
+    configure_logging(getattr(args, "verbose", 0) - getattr(args, "quiet", 0))
     try:
+        for module in getattr(args, "third_party", ()):  # e.g. ray: imported now, so its logging is routed
+            importlib.import_module(module)
+        route_third_party_logging()
         return int(args.func(args) or 0)
-    except FuseLocError as e:
+    except FuseLocError as e:  # MissingDependencyError included: it names the weights wheel to install
         print(f"fuseloc: error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        module = (e.name or "").split(".")[0]
+        if module not in EXTRAS:
+            raise
+        print(f"fuseloc: error: `{args.prog}` needs {module}, which is not installed; install FuseLoc's "
+              f"'{EXTRAS[module]}' extra: pip install 'fuseloc[{EXTRAS[module]}]'", file=sys.stderr)
         return 2
 
 

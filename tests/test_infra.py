@@ -222,9 +222,10 @@ def test_dockerfiles_install_the_project_as_pyproject_says(kind):
         assert re.search(rf"^COPY {folder}/ /tmp/fuseloc/{folder}/$", text, flags=re.M), folder
     assert "COPY pyproject.toml README.md /tmp/fuseloc/" in text
     extras = re.search(r'pip install "/tmp/fuseloc\[([\w,]+)\]"', text).group(1).split(",")
-    assert set(extras) <= set(PYPROJECT["project"]["optional-dependencies"]) and "s3" in extras
+    assert set(extras) <= set(PYPROJECT["project"]["optional-dependencies"]) and {"s3", "cluster"} <= set(extras)
     # torch from PyTorch's index for this kind, at a version pyproject accepts; Ray as KubeRay is told
-    deps = {Requirement(d).name: Requirement(d) for d in PYPROJECT["project"]["dependencies"]}
+    deps = {Requirement(d).name: Requirement(d) for d in PYPROJECT["project"]["dependencies"]
+            + PYPROJECT["project"]["optional-dependencies"]["cluster"]}  # the image installs [cluster]
     assert deps["torch"].specifier.contains(args["TORCH_VERSION"])
     assert args["TORCH_INDEX"].startswith("https://download.pytorch.org/whl/")
     assert '"torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX}"' in text
