@@ -23,7 +23,8 @@ A local cluster is closed to the network and to other users of the machine
   runtime-env agents running when its driver is killed): the signal becomes SystemExit(143) /
   KeyboardInterrupt in the main thread, so the command's own `finally` blocks run (e.g. Serve's
   shutdown), then at exit `stop_local_ray` shuts Ray down and terminates, then kills, whatever
-  of the cluster is left. A second signal, or 30 s without progress, kills them at once.
+  of the cluster is left. A signal while exiting, or 30 s after a SIGTERM without an exit,
+  kills them at once.
   Processes are recognised by a per-cluster token in their environment: every process of the
   cluster inherits it (the driver's environment at `ray.init`, then the raylet's), and keeps it
   however Ray renames the process (`ray::DashboardAgent`) or whoever it is reparented to.
@@ -146,7 +147,7 @@ def _start_local(ray, kwargs: dict) -> None:
         first = not _clusters
         _clusters.append(cluster)
     if first:
-        atexit.register(stop_local_ray)  # runs before Ray's own atexit shutdown (registered earlier)
+        atexit.register(_stop_at_exit)  # runs before Ray's own atexit shutdown (registered earlier)
     if threading.current_thread() is threading.main_thread():
         # after ray.init: its core worker installs a handler that aborts the driver on SIGTERM
         signal.signal(signal.SIGTERM, _on_signal)
@@ -230,18 +231,29 @@ def _kill_now() -> None:
             pass
 
 
-_signalled = threading.Event()
+#: set once this process is on its way out (SIGTERM, or the exit hook running): a signal then
+#: kills the cluster at once instead of unwinding again
+_exiting = threading.Event()
+
+
+def _stop_at_exit() -> None:
+    _exiting.set()
+    stop_local_ray()
 
 
 def _on_signal(signum, frame):
-    """First SIGTERM/SIGINT: unwind the main thread (SystemExit(128 + signum) for SIGTERM,
-    KeyboardInterrupt for SIGINT) so the command cleans up and exits, with a watchdog that kills
-    the cluster and exits if that takes more than SHUTDOWN_GRACE_S. Second one: kill now, exit."""
+    """SIGTERM: unwind the main thread with SystemExit(128 + signum), so the command cleans up
+    and exits, with a watchdog that kills the cluster and exits if that takes more than
+    SHUTDOWN_GRACE_S. SIGINT: KeyboardInterrupt, as Python's own handler (a command that catches
+    it, like `fuseloc serve`, then exits; an interactive session goes on). Any signal once the
+    process is exiting: kill the cluster now and exit."""
     code = 128 + signum
-    if _signalled.is_set():
+    if _exiting.is_set():
         _kill_now()
         os._exit(code)
-    _signalled.set()
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    _exiting.set()
 
     def watchdog():
         time.sleep(SHUTDOWN_GRACE_S)
@@ -251,6 +263,4 @@ def _on_signal(signum, frame):
 
     threading.Thread(target=watchdog, name="fuseloc-shutdown-watchdog", daemon=True).start()
     logger.info("%s: stopping", signal.Signals(signum).name)
-    if signum == signal.SIGINT:
-        raise KeyboardInterrupt
     raise SystemExit(code)
