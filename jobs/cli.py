@@ -53,6 +53,22 @@ ROUTED_LOGGERS = ("ray", "ray.data", "ray.serve", "ray.train", "ray.tune")
 _USER_GLOG = "GLOG_minloglevel" in os.environ
 
 
+VOCABULARY = """\
+`fuseloc COMMAND --help` lists a command's options. A flag means the same in every command:
+  --preset NAME          the command's own named configuration (run: a pipeline, map build: a
+                         build, scene make: a scene, serve: a service, global extract: a global
+                         descriptor); its help says which kind
+  --config FILE          the command's own configuration file (run: a run's config.json,
+                         serve: a Serve config YAML)
+  --feature --global --fusion --localizer --index --scene NAME
+                         a component's preset, chosen inside another command
+  --out                  where the command writes (a folder, or the file when it writes one)
+  --feature-dir          a local features folder; --global-descriptors a global descriptors .npz
+  --version              a codebook store version (alone, `fuseloc --version`: FuseLoc's)
+  -v/--verbose -q/--quiet  more or less log output, before or after the command
+"""
+
+
 def add_verbosity_args(p: argparse.ArgumentParser) -> None:
     """`-v/--verbose`, `-q/--quiet`; SUPPRESS defaults, so a subcommand's parser does not reset
     what was given before the subcommand."""
@@ -75,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fuseloc",
         description="Visual localization by direct 2D-3D matching with fused local+global descriptors.",
-        epilog="`fuseloc COMMAND --help` for a command's options; -v/-q work before or after the command.",
+        epilog=VOCABULARY, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"fuseloc {__version__}",
                         help="print FuseLoc's version and exit")

@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -152,6 +153,46 @@ def test_every_command_accepts_verbose_and_quiet():
     for command in {c for c, *_ in ARGUMENTS} | {"fuseloc"}:
         names = {name for c, name, *_ in ARGUMENTS if c == command}
         assert {"--verbose", "--quiet"} <= names, command
+
+
+def test_fuseloc_help_states_the_vocabulary_with_real_flags():
+    from fuseloc.jobs.cli import VOCABULARY
+
+    names = {name for _, name, *_ in ARGUMENTS} | {"--help"}
+    mentioned = set(re.findall(r"--[a-z][a-z-]+", VOCABULARY))
+    assert len(mentioned) > 10 and mentioned <= names, sorted(mentioned - names)
+
+
+def _examples(text: str):
+    """Example command lines: lines in ``` blocks or indented by 4+ spaces that start with
+    `fuseloc `, continuation lines joined, shell comments and a trailing ` ...` (more flags) cut."""
+    fenced = False
+    for line in text.replace("\\\n", " ").splitlines():
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+            continue
+        command = line.strip()
+        if (fenced or line.startswith("    ")) and command.startswith("fuseloc "):
+            command = re.split(r"\s#\s|\s{2,}#|;\s*done", command)[0].strip()
+            yield command.removesuffix(" ...")
+
+
+def test_every_documented_example_parses():
+    """The commands README.md, docs/ and the command modules' docstrings show are accepted by
+    the parser (renamed flags cannot linger in the documentation)."""
+    import ast
+
+    texts = {str(p.relative_to(ROOT)): p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]}
+    for path in sorted((ROOT / "jobs").glob("*.py")):
+        texts[str(path.relative_to(ROOT))] = ast.get_docstring(ast.parse(path.read_text()), clean=False) or ""
+    parser = build_parser()
+    examples = [(where, c) for where, text in texts.items() for c in _examples(text)]
+    assert len(examples) > 50 and any(w == "README.md" for w, _ in examples)
+    for where, command in examples:
+        try:
+            parser.parse_args(shlex.split(command)[1:])
+        except SystemExit:
+            pytest.fail(f"{where}: the parser rejects `{command}`")
 
 
 # ----------------------------------------------------------------------------- -v/-q, --version
