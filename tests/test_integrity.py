@@ -190,3 +190,16 @@ def test_damaged_metadata_is_a_corrupt_version(two_versions):
         store.open(v2)
     assert os.path.exists(root / store.manifest(v1)["data"])
     assert_codebooks_equal(load(store, v1), make_codebook(seed=0))
+
+
+def test_the_error_survives_pickling_with_its_fields(two_versions):
+    """Ray sends a worker's exception to the driver by pickling it."""
+    import pickle
+
+    store, root, v1, v2, data = two_versions
+    damage(data / "xyz/c/1/0", "empty")
+    with pytest.raises(CorruptChunkError) as info:
+        store.open()
+    back = pickle.loads(pickle.dumps(info.value))
+    assert type(back) is CorruptChunkError and str(back) == str(info.value)
+    assert (back.version, back.array, back.chunk, back.rows, back.file) == (v2, "xyz", 1, (64, 128), "c/1/0")

@@ -86,10 +86,22 @@ class CorruptChunkError(CorruptVersionError):
                  reason: str, staged: bool = False):
         self.version, self.array, self.chunk, self.rows, self.file, self.reason, self.staged = \
             version, array, chunk, (int(rows[0]), int(rows[1])), file, reason, staged
+        self.where = str(where)
         unit = "points" if array in POINT_ARRAYS else "rows"
         what = f"staged codebook version {version}" if staged else f"codebook version {version}"
-        super().__init__(where, None, f"{what} is corrupt: array {array!r}, chunk {chunk} "
-                                      f"({unit} {rows[0]}-{rows[1]}), file {array}/{file}: {reason}")
+        message = (f"{what} is corrupt: array {array!r}, chunk {chunk} ({unit} {rows[0]}-{rows[1]}), "
+                   f"file {array}/{file}: {reason}")
+        super().__init__(where, None, message)
+        self.args = (f"{self.where}: {message}",)  # a URL as given (Path would fold s3:// into s3:/)
+
+    def __reduce__(self):  # picklable (Ray sends errors between processes)
+        return _corrupt_chunk_error, (self.where, dict(version=self.version, array=self.array, chunk=self.chunk,
+                                                       rows=self.rows, file=self.file, reason=self.reason,
+                                                       staged=self.staged))
+
+
+def _corrupt_chunk_error(where: str, fields: dict) -> CorruptChunkError:
+    return CorruptChunkError(where, **fields)
 
 
 def version_name(n: int) -> str:
