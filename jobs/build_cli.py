@@ -63,7 +63,6 @@ def register_build(map_subparsers) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The BuildConfig the flags describe (the preset, then the flags that were given)."""
-    from dataclasses import replace
 
     from ..pipeline.fusion import fusion_preset
     from ..pipeline.global_features.registry import global_config, vlad_for

@@ -18,8 +18,15 @@ from __future__ import annotations
 
 import sys
 
-from .cli_options import add_feature_dir_arg, add_fusion_args, add_local_feature_args, add_version_arg, \
-    fusion_from_args, map_feature_config, renamed
+from .cli_options import (
+    add_feature_dir_arg,
+    add_fusion_args,
+    add_local_feature_args,
+    add_version_arg,
+    fusion_from_args,
+    map_feature_config,
+    renamed,
+)
 
 
 def _codebook_build(args) -> int:

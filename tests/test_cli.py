@@ -20,11 +20,11 @@ import shlex
 import shutil
 import subprocess
 import sys
-import tomllib
 from collections import defaultdict
 from pathlib import Path
 
 import pytest
+import tomllib
 
 import fuseloc
 from fuseloc.jobs.cli import build_parser, iter_parsers, main
@@ -227,10 +227,11 @@ def test_version_is_written_once(capsys):
 
 
 def test_python_m_fuseloc():
-    run = subprocess.run([sys.executable, "-m", "fuseloc", "--version"], capture_output=True, text=True, timeout=60)
+    run = subprocess.run([sys.executable, "-m", "fuseloc", "--version"], capture_output=True, text=True, timeout=60,
+                         check=False)
     assert run.returncode == 0 and run.stdout.strip() == f"fuseloc {fuseloc.__version__}"
     run = subprocess.run([sys.executable, "-m", "fuseloc", "codebook", "verify", "/nonexistent/store"],
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=60, check=False)
     assert run.returncode == 2 and "fuseloc: error:" in run.stderr and "no such codebook store folder" in run.stderr
 
 
@@ -300,7 +301,8 @@ def test_pycolmap_glog_follows_the_verbosity():
               "main(['-v', 'run', '--list-presets']); pycolmap.logging.info('glog-verbose')\n"
               "main(['run', '--list-presets']); pycolmap.logging.info('glog-again')\n")
     env = {k: v for k, v in os.environ.items() if k != "GLOG_minloglevel"}
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env,
+                         check=False)
     assert run.returncode == 0, run.stderr
     assert "glog-default" not in run.stderr and "glog-verbose" in run.stderr and "glog-again" not in run.stderr
 

@@ -65,27 +65,28 @@ def installed(tmp_path_factory):
 
 
 def _run(argv, timeout=120, cwd=None):
-    return subprocess.run([str(a) for a in argv], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    return subprocess.run([str(a) for a in argv], capture_output=True, text=True, timeout=timeout, cwd=cwd, check=False)
 
 
 def test_the_installed_cli_and_package(installed, tmp_path):
-    venv, python, script, site = installed
+    _, python, script, site = installed
     run = _run([script, "--version"], cwd=tmp_path)
     assert run.returncode == 0 and run.stdout.strip() == f"fuseloc {fuseloc.__version__}", run.stderr
-    run = _run([python, "-c", "import importlib.metadata as m, fuseloc, sys; print(m.version('fuseloc'), "
-                              "fuseloc.__file__, 'ray' in sys.modules)"], cwd=tmp_path)
+    code = "import importlib.metadata as m, fuseloc, sys; print(m.version('fuseloc'), fuseloc.__file__, 'ray' in sys.modules)"
+    run = _run([python, "-c", code], cwd=tmp_path)
     version, where, ray = run.stdout.split()
     assert version == fuseloc.__version__ and Path(where).is_relative_to(site) and ray == "False"
     assert _run([script, "--help"], cwd=tmp_path).returncode == 0
     # every module of the source tree is in the installed package (pyproject lists the subpackages)
-    source = {str(Path("fuseloc") / p.relative_to(ROOT / d)) if d == "fuseloc" else str(Path("fuseloc", d) / p.relative_to(ROOT / d))
+    source = {str(Path("fuseloc", *([] if d == "fuseloc" else [d])) / p.relative_to(ROOT / d))
               for d in PACKAGE_DIRS for p in (ROOT / d).rglob("*.py") if "__pycache__" not in p.parts}
     wheel = {str(p.relative_to(site)) for p in (site / "fuseloc").rglob("*.py")}
     assert source == wheel, f"missing from the wheel: {sorted(source - wheel)[:10]}"
     # localization, evaluation and the stores import without the extras
-    run = _run([python, "-c", "import sys, fuseloc.jobs.localize_set, fuseloc.jobs.pipeline_cli, fuseloc.pipeline.localize,"
-                              " fuseloc.storage.codebook_store, fuseloc.jobs.evaluate_cli; "
-                              "print(sorted(m for m in ('ray', 'skimage', 'fastapi') if m in sys.modules))"], cwd=tmp_path)
+    code = ("import sys, fuseloc.jobs.localize_set, fuseloc.jobs.pipeline_cli, fuseloc.pipeline.localize, "
+            "fuseloc.storage.codebook_store, fuseloc.jobs.evaluate_cli; "
+            "print(sorted(m for m in ('ray', 'skimage', 'fastapi') if m in sys.modules))")
+    run = _run([python, "-c", code], cwd=tmp_path)
     assert run.returncode == 0 and run.stdout.strip() == "[]", run.stderr
 
 
