@@ -25,6 +25,7 @@ from ..core.errors import ConfigError, FuseLocError
 from ..core.features import FeatureConfig, LocalFeatures
 from .codebook import recorded_feature_config, recorded_global_config
 from .global_features.base import GlobalConfig
+from .global_features.registry import check_global_config
 
 
 def global_reuses_local(feature: FeatureConfig, global_: GlobalConfig) -> bool:
@@ -75,6 +76,7 @@ class QueryEncoder:
             raise ConfigError("the codebook records no local feature / global descriptor configuration, so "
                               "queries cannot be extracted the way its database was: rebuild it with "
                               "`fuseloc codebook build` or `fuseloc map build`, or send precomputed features")
+        check_global_config(global_)  # a store may name a published model, never code to run
         local = None
         if local_cache is not None:
             if feature not in local_cache:
