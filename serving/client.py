@@ -6,7 +6,9 @@
     >>> result.cam_from_world, result.info["map"]["version"]                      # doctest: +SKIP
 
 Results are the pipeline's `LocalizationResult` (pose None when not localized, with the
-service's reason); refused requests raise `ServiceError` with the HTTP status and message.
+service's reason); refused requests raise `ServiceError` with the HTTP status, message and the
+request id the service logged. Features travel as safetensors (docs/wire-format.md; FLF1 with
+`wire="flf1"`).
 """
 from __future__ import annotations
 
@@ -21,9 +23,10 @@ from ..core.errors import FuseLocError
 from ..core.features import LocalFeatures
 from ..core.results import LocalizationResult
 from .codec import (
-    FEATURES_CONTENT_TYPE,
     camera_to_dict,
     encode_features,
+    encode_safetensors,
+    features_content_type,
     result_from_dict,
 )
 
@@ -31,8 +34,8 @@ from .codec import (
 class ServiceError(FuseLocError):
     """The service refused a request (4xx) or failed (5xx)."""
 
-    def __init__(self, status: int, detail: str, url: str = ""):
-        self.status, self.detail = status, detail
+    def __init__(self, status: int, detail: str, url: str = "", request_id: str | None = None):
+        self.status, self.detail, self.request_id = status, detail, request_id
         super().__init__(f"HTTP {status} from {url}: {detail}")
 
 
@@ -57,8 +60,9 @@ class LocalizationClient:
             try:
                 detail = response.json().get("detail", response.text)
             except (json.JSONDecodeError, AttributeError):
-                detail = response.text
-            raise ServiceError(response.status_code, str(detail), str(response.url))
+                detail = response.text  # the HTTP proxy's own 408 / 503 are plain text
+            raise ServiceError(response.status_code, str(detail), str(response.url),
+                               response.headers.get("x-request-id"))
         return response.json()
 
     def health(self) -> dict:
@@ -87,13 +91,19 @@ class LocalizationClient:
 
     def localize_features(self, local: LocalFeatures | tuple[np.ndarray, np.ndarray], global_desc: np.ndarray,
                           camera: pycolmap.Camera, name: str = "query", variant: str | None = None,
-                          version: str | None = None, descriptor_dtype: str = "float32") -> LocalizationResult:
-        """Precomputed keypoints `[N x 2]` + descriptors `[N x D]` and global `[G]` -> result."""
-        body = encode_features(local, global_desc, camera, name, descriptor_dtype)
+                          version: str | None = None, descriptor_dtype: str = "float32",
+                          wire: str = "safetensors") -> LocalizationResult:
+        """Precomputed keypoints `[N x 2]` + descriptors `[N x D]` and global `[G]` -> result.
+        wire: "safetensors" (the published format) or "flf1"."""
+        if wire not in ("safetensors", "flf1"):
+            raise ValueError(f"wire must be safetensors or flf1, got {wire!r}")
+        encode = encode_safetensors if wire == "safetensors" else encode_features
+        body = encode(local, global_desc, camera, name, descriptor_dtype)
         return self.localize_encoded(body, variant=variant, version=version)
 
     def localize_encoded(self, body: bytes, variant: str | None = None, version: str | None = None) -> LocalizationResult:
-        """A body from `codec.encode_features` (encode once, send many: load tests)."""
+        """A body from `codec.encode_safetensors` or `codec.encode_features` (encode once, send
+        many: load tests)."""
         response = self._http.post("/localize", params=self._params(variant, version), content=body,
-                                   headers={"content-type": FEATURES_CONTENT_TYPE})
+                                   headers={"content-type": features_content_type(body)})
         return result_from_dict(self._check(response))

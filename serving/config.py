@@ -38,8 +38,13 @@ class ServeConfig:
         covisibility vote needs the map model the codebook records (read once per replica).
     extract: load the map's local and global networks in each replica so clients may send
         images; without it only precomputed features are accepted.
-    Limits (checked before any heavy work): max_body_bytes (413), max_keypoints (413),
+    Limits (checked before any heavy work): max_body_bytes (413), max_keypoints (413; a features
+        request may also carry at most twice the keypoints the map was built with),
         max_image_side / max_image_pixels (413).
+    Time budgets: body_timeout_s (the whole body must arrive within it: 408), pnp_budget_s
+        (RANSAC-PnP iterations capped to fit it, its answer given within it), request_timeout_s (the
+        HTTP proxy's end-to-end limit: 408), keep_alive_timeout_s (idle connections), and
+        max_queued_requests (requests waiting for a replica beyond it get 503 + Retry-After).
     Batching: `@serve.batch` of the codebook search with max_batch_size and
         batch_wait_timeout_s; max_ongoing_requests must be >= max_batch_size.
     Replicas: num_replicas, or with `autoscaling` between min_replicas and max_replicas
@@ -60,6 +65,11 @@ class ServeConfig:
     max_batch_size: int = 8
     batch_wait_timeout_s: float = 0.005
     max_ongoing_requests: int = 32
+    max_queued_requests: int = 64
+    body_timeout_s: float = 30.0
+    pnp_budget_s: float = 2.0
+    request_timeout_s: float = 120.0
+    keep_alive_timeout_s: int = 5
     num_replicas: int = 1
     autoscaling: bool = False
     min_replicas: int = 1
@@ -77,7 +87,8 @@ class ServeConfig:
         if not isinstance(self.localizer, LocalizerConfig):
             raise ConfigError(f"ServeConfig.localizer must be a LocalizerConfig, got {type(self.localizer).__name__}")
         for name in ("max_body_bytes", "max_keypoints", "max_image_side", "max_image_pixels", "max_batch_size",
-                     "max_ongoing_requests", "num_replicas", "min_replicas", "max_replicas"):
+                     "max_ongoing_requests", "max_queued_requests", "num_replicas", "min_replicas", "max_replicas",
+                     "keep_alive_timeout_s"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"ServeConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.max_ongoing_requests < self.max_batch_size:
@@ -86,6 +97,8 @@ class ServeConfig:
                               f"max_batch_size ({self.max_batch_size})")
         if self.autoscaling and not self.min_replicas <= self.max_replicas:
             raise ConfigError(f"ServeConfig: min_replicas {self.min_replicas} > max_replicas {self.max_replicas}")
+        if not all(getattr(self, k) > 0 for k in ("body_timeout_s", "pnp_budget_s", "request_timeout_s")):
+            raise ConfigError("ServeConfig: body_timeout_s, pnp_budget_s and request_timeout_s must be > 0")
         if not self.poll_interval_s > 0 or self.batch_wait_timeout_s < 0 or not self.replica_cpus > 0:
             raise ConfigError("ServeConfig: poll_interval_s and replica_cpus must be > 0, batch_wait_timeout_s >= 0")
         if not 0 < self.port < 65536:
@@ -153,6 +166,9 @@ def deployment_options(config: ServeConfig) -> dict:
     """Ray Serve deployment options of the Localizer deployment (config file and code agree)."""
     options = {
         "max_ongoing_requests": config.max_ongoing_requests,
+        # beyond this many requests waiting for a replica, the proxy answers 503 with Retry-After
+        "max_queued_requests": config.max_queued_requests,
+        "backpressure_config": {"retry_after_s": 1.0},
         "user_config": config.user_config(),
         "health_check_period_s": config.health_check_period_s,
         "health_check_timeout_s": config.health_check_timeout_s,
@@ -174,6 +190,13 @@ def deployment_options(config: ServeConfig) -> dict:
     return options
 
 
+def http_options(config: ServeConfig) -> dict:
+    """Ray Serve's HTTP options: where the proxy listens and its timeouts (uvicorn, as Serve
+    runs it, has no header-read timeout: docs/wire-format.md)."""
+    return {"host": config.host, "port": config.port, "request_timeout_s": config.request_timeout_s,
+            "keep_alive_timeout_s": config.keep_alive_timeout_s}
+
+
 def to_serve_config(config: ServeConfig) -> dict:
     """The Ray Serve config (ServeDeploySchema: http_options + one application) for `config`:
     the application is built by `fuseloc.serving.app:build_app` from `args` (the whole
@@ -182,7 +205,7 @@ def to_serve_config(config: ServeConfig) -> dict:
         raise ConfigError("ServeConfig.map is empty: which codebook store or .npz should the service load?")
     return {
         "proxy_location": "HeadOnly",
-        "http_options": {"host": config.host, "port": config.port},
+        "http_options": http_options(config),
         "applications": [{
             "name": config.app_name,
             "route_prefix": config.route_prefix,
@@ -206,7 +229,7 @@ def from_serve_config(serve_config: dict, where: str = "<serve config>") -> Serv
         raise FormatError(where, None, "the application has no args.config mapping (a ServeConfig)")
     changes = dict(args)
     http = serve_config.get("http_options") or {}
-    changes.update({k: http[k] for k in ("host", "port") if k in http})
+    changes.update({k: http[k] for k in ("host", "port", "request_timeout_s", "keep_alive_timeout_s") if k in http})
     if "route_prefix" in app:
         changes["route_prefix"] = app["route_prefix"]
     if "name" in app:
@@ -215,7 +238,8 @@ def from_serve_config(serve_config: dict, where: str = "<serve config>") -> Serv
         if dep.get("name") != DEPLOYMENT_NAME:
             continue
         changes.update({k: v for k, v in (dep.get("user_config") or {}).items()})
-        for key in ("num_replicas", "max_ongoing_requests", "health_check_period_s", "health_check_timeout_s"):
+        for key in ("num_replicas", "max_ongoing_requests", "max_queued_requests", "health_check_period_s",
+                    "health_check_timeout_s"):
             if key in dep:
                 changes[key] = dep[key]
         cpus = (dep.get("ray_actor_options") or {}).get("num_cpus")
@@ -258,5 +282,5 @@ def read_serve_config(path: str | Path) -> ServeConfig:
     return from_serve_config(data, str(path))
 
 
-__all__ = ["ServeConfig", "SERVE_PRESETS", "serve_preset", "deployment_options", "to_serve_config",
+__all__ = ["ServeConfig", "SERVE_PRESETS", "serve_preset", "deployment_options", "http_options", "to_serve_config",
            "from_serve_config", "write_serve_config", "read_serve_config", "APP_IMPORT_PATH", "DEPLOYMENT_NAME"]

@@ -14,6 +14,8 @@ spec:
     http_options:
       host: 0.0.0.0
       port: 8000
+      request_timeout_s: 120.0
+      keep_alive_timeout_s: 5
     applications:
     - name: fuseloc
       route_prefix: /
@@ -64,6 +66,11 @@ spec:
           max_batch_size: 8
           batch_wait_timeout_s: 0.005
           max_ongoing_requests: 32
+          max_queued_requests: 64
+          body_timeout_s: 30.0
+          pnp_budget_s: 2.0
+          request_timeout_s: 120.0
+          keep_alive_timeout_s: 5
           num_replicas: 1
           autoscaling: false
           min_replicas: 1
@@ -79,6 +86,9 @@ spec:
       deployments:
       - name: Localizer
         max_ongoing_requests: 32
+        max_queued_requests: 64
+        backpressure_config:
+          retry_after_s: 1.0
         user_config:
           map: s3://fuseloc-maps/city
           version: null
