@@ -3,7 +3,7 @@
     .venv/bin/python bench/scene.py [--presets tiny small] [--workers 2] [--seed 0] [--out /tmp/fuseloc-scene-bench] [--keep]
 
 Prints, per preset: wall time of `make_scene`, CPU seconds of this process and its workers,
-image counts, seconds per rendered pose, and the aliasing summary from scene.json (designs,
+image counts, wall and CPU seconds per rendered pose, and the aliasing summary from scene.json (designs,
 landmarks, how often shared designs are reused). Measure when the machine is quiet: the
 figures scale with the cores you actually get.
 """
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         cam = js["camera"]
         print(f"{name:<6} {cam['width']}x{cam['height']}  wall {wall:7.1f} s  cpu {cpu:7.1f} s  "
               f"{n_db} db + {n_q} query images ({js['num_query_poses']} poses x {len(js['conditions'])} conditions)  "
-              f"{wall / poses:.2f} s/pose wall  {mb:.0f} MB")
+              f"{wall / poses:.2f} s/pose wall  {cpu / poses:.2f} s/pose cpu  {mb:.0f} MB")
         print(f"       {len(js['quads'])} quads, {len(js['buildings'])} buildings, {a['num_designs']} designs "
               f"({a['num_landmarks']} landmarks), {a['num_shared_designs']} shared designs on {a['facade_quads']} facades: "
               f"mean {a['mean_uses_of_shared']:.1f} uses, max {a['max_uses']}")

@@ -14,6 +14,7 @@ Deterministic: the same preset and seed give the same bytes, whatever the number
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -37,7 +38,6 @@ from .render import (
     Condition,
     Intrinsics,
     SceneAssets,
-    _visible_quads,
     build_texture,
     render_view,
 )
@@ -69,23 +69,40 @@ def read_depth(out_dir: str | Path, image_name: str) -> np.ndarray:
 _WORKER_ASSETS: dict[str, SceneAssets] = {}
 
 
+def _init_worker() -> None:
+    """Pool worker start-up: keep freed memory in the process (glibc; elsewhere a no-op). A view
+    allocates and frees dozens of image-sized temporaries; by default glibc maps each afresh and
+    the kernel faults in and zeroes its pages every time, about a sixth of the render time.
+    Allocation strategy only: the images are the same."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+        libc.mallopt(m_mmap_threshold, 32 << 20)  # glibc's maximum; a view's arrays are smaller
+        libc.mallopt(m_trim_threshold, 256 << 20)
+        libc.mallopt(m_top_pad, 64 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def _build_texture(args) -> MipTexture:
     layout, i = args
     return build_texture(layout, i)
 
 
-def _assets(cache: str, layout: CityLayout) -> SceneAssets:
+def _assets(cache: str) -> SceneAssets:
+    """The assets of the scene in `cache` (a pickle of the layout and its textures), loaded
+    once per process."""
     if cache not in _WORKER_ASSETS:
         with open(cache, "rb") as f:
-            textures = pickle.load(f)
+            layout, textures = pickle.load(f)
         _WORKER_ASSETS.clear()
         _WORKER_ASSETS[cache] = SceneAssets(layout, textures)
     return _WORKER_ASSETS[cache]
 
 
 def _render_task(args) -> str:
-    cache, layout, intr, pose, conditions, outputs, depth_file, noise_seed, far = args
-    assets = _assets(cache, layout)
+    cache, intr, pose, conditions, outputs, depth_file, noise_seed, far = args
+    assets = _assets(cache)
     depth, images = render_view(assets, intr, pose.R, pose.t, conditions, noise_seed, far)
     for c in conditions:
         path = Path(outputs[c.name])
@@ -97,15 +114,14 @@ def _render_task(args) -> str:
     return pose.name
 
 
-def _needed_textures(layout: CityLayout, intr: Intrinsics, poses, far: float) -> list[int]:
-    """Textures of the quads some pose can see (facing it, in its view, within far); roofs and
-    hidden walls are skipped. A texture missed here would still be built on demand."""
-    assets = SceneAssets(layout)
-    needed = set()
+def _needed_textures(layout: CityLayout, poses) -> list[int]:
+    """Textures of the quads that face some pose: roofs (every camera stands below them) and
+    walls that only ever turn their back are skipped. A cheap test (nearly every wall faces
+    some camera of a city-wide drive); a texture missed here would still be built on demand."""
+    faced = np.zeros(layout.num_quads, bool)
     for pose in poses:
-        for q, *_ in _visible_quads(assets, intr, pose.R, pose.t, pose.center, far):
-            needed.add(int(layout.texture[q]))
-    return sorted(needed)
+        faced |= layout.sign * (pose.center[layout.axis] - layout.coord) > 1e-9
+    return sorted(set(layout.texture[faced].tolist()))
 
 
 def _map(ex, fn, items, desc: str) -> list:
@@ -148,30 +164,32 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
 
     tmp = Path(tempfile.mkdtemp(prefix="fuseloc-scene-"))
     # spawn, not fork: safe when the caller already runs threads (torch, Ray)
-    ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn")) if workers > 1 else None
+    ex = None
+    if workers > 1:
+        ex = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker)
     try:
         if ex is None:  # in this process: textures are built lazily, as views need them
             key = "<in-process>"
             _WORKER_ASSETS.clear()
             _WORKER_ASSETS[key] = SceneAssets(layout)
         else:  # workers build the textures once, in parallel; every worker then loads them
-            needed = _needed_textures(layout, intr, db + queries, p.far)
+            needed = _needed_textures(layout, db + queries)
             built = _map(ex, _build_texture, [(layout, i) for i in needed], "textures")
             textures = [None] * (len(layout.designs) + len(layout.material_seeds))
             for i, tex in zip(needed, built):
                 textures[i] = tex
             key = str(tmp / "textures.pkl")
             with open(key, "wb") as f:
-                pickle.dump(textures, f, protocol=pickle.HIGHEST_PROTOCOL)
+                pickle.dump((layout, textures), f, protocol=pickle.HIGHEST_PROTOCOL)
             del textures
         tasks = []
         for i, pose in enumerate(db):
-            tasks.append((key, layout, intr, pose, [DATABASE_CONDITION],
+            tasks.append((key, intr, pose, [DATABASE_CONDITION],
                           {DATABASE_CONDITION.name: str(out / "images" / pose.name)},
                           str(depth_path(out, pose.name)), [seed, 3, i], p.far))
         for i, pose in enumerate(queries):
             outputs = {c.name: str(out / "images" / "query" / c.name / pose.name) for c in conditions}
-            tasks.append((key, layout, intr, pose, conditions, outputs,
+            tasks.append((key, intr, pose, conditions, outputs,
                           str(depth_path(out, f"query/{pose.name}")), [seed, 4, i], p.far))
         _map(ex, _render_task, tasks, f"render {p.name}")
     finally:

@@ -107,10 +107,13 @@ def photo_crop(rng: np.random.Generator, name: str, shape: tuple[int, int], zoom
 
 @dataclass
 class MipTexture:
-    """A texture pyramid; level 0 is `[H x W x C]` uint8. `wrap`: tiles (materials) or clamps
+    """A texture pyramid, every level stored in one flat array so a lookup gathers all pixels at
+    once, whatever level each needs. `texels`: `[T x C]` uint8, level 0 first (rows of `shapes[0]`),
+    then the smaller levels; `shapes`: (h, w) per level. `wrap`: tiles (materials) or clamps
     (facade designs, which cover one facade exactly)."""
 
-    levels: list
+    texels: np.ndarray
+    shapes: tuple
     wrap: bool
 
     @classmethod
@@ -124,39 +127,61 @@ class MipTexture:
                 cur = np.pad(cur, ((0, h % 2), (0, w % 2), (0, 0)), mode="wrap" if wrap else "edge")
             cur = 0.25 * (cur[0::2, 0::2] + cur[1::2, 0::2] + cur[0::2, 1::2] + cur[1::2, 1::2])
             levels.append(np.clip(cur * 255.0 + 0.5, 0, 255).astype(np.uint8))
-        return cls(levels, wrap)
+        texels = np.concatenate([lev.reshape(-1, lev.shape[2]) for lev in levels])
+        return cls(texels, tuple(lev.shape[:2] for lev in levels), wrap)
+
+    def __post_init__(self):
+        self.texels = np.ascontiguousarray(self.texels)
+        # per-level lookup tables, indexed by each pixel's level
+        self._h = np.array([s[0] for s in self.shapes], np.int64)
+        self._w = np.array([s[1] for s in self.shapes], np.int64)
+        self._offset = np.concatenate([[0], np.cumsum(self._h * self._w)[:-1]])
+        # RGBA texels as one uint32 each: a single 1-D gather fetches all four channels
+        self._packed = self.texels.view(np.uint32)[:, 0] if self.texels.shape[1] == 4 else None
+
+    def __getstate__(self):  # pickle the texels only; the lookup tables are rebuilt
+        return {"texels": self.texels, "shapes": self.shapes, "wrap": self.wrap}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self.__post_init__()
+
+    @property
+    def levels(self) -> list[np.ndarray]:
+        """The pyramid as `[h x w x C]` views."""
+        return [self.texels[o : o + h * w].reshape(h, w, -1) for o, (h, w) in zip(self._offset, self.shapes)]
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.levels[0].shape[:2]
+        return self.shapes[0]
 
     def sample(self, u: np.ndarray, v: np.ndarray, lod: np.ndarray) -> np.ndarray:
         """Trilinear lookup. u, v: `[N]` level-0 texel coordinates (texel centres at +0.5);
-        lod: `[N]` log2 of the pixel footprint in texels. Returns `[N x C]` float32 in [0, 1]."""
-        lod = np.clip(lod, 0.0, len(self.levels) - 1.0)
+        lod: `[N]` log2 of the pixel footprint in texels. Returns `[C x N]` float32 in [0, 1]
+        (channels first, so the arithmetic runs over contiguous rows)."""
+        top = len(self.shapes) - 1
+        lod = np.clip(lod, 0.0, float(top))
         l0 = np.floor(lod).astype(np.int64)
-        frac = (lod - l0).astype(np.float32)
-        out = np.zeros((len(u), self.levels[0].shape[2]), np.float32)
-        H0, W0 = self.shape
-        for lev in np.unique(l0):
-            m = l0 == lev
-            a = self._bilinear(int(lev), u[m], v[m], H0, W0)
-            if lev + 1 < len(self.levels):
-                b = self._bilinear(int(lev) + 1, u[m], v[m], H0, W0)
-                f = frac[m, None]
-                a = a * (1 - f) + b * f
-            out[m] = a
+        f = (lod - l0).astype(np.float32)
+        out = self._bilinear(l0, u, v)
+        # blend with the next level where the footprint lies between two levels; magnified
+        # pixels (lod clipped to 0) and the coarsest level need one level only
+        i = np.flatnonzero(f > 0)
+        if len(i):
+            fi = f[i]
+            out[:, i] = out[:, i] * (1 - fi) + self._bilinear(l0[i] + 1, u[i], v[i]) * fi
         return out * (1.0 / 255.0)
 
-    def _bilinear(self, lev: int, u, v, H0, W0) -> np.ndarray:
-        img = self.levels[lev]
-        h, w = img.shape[:2]
+    def _bilinear(self, lev: np.ndarray, u, v) -> np.ndarray:
+        """Bilinear lookup of `[N]` pixels, each in its own level `lev`: `[C x N]` float32 0-255."""
+        H0, W0 = self.shapes[0]
+        h, w = self._h[lev], self._w[lev]
         x = u * (w / W0) - 0.5
         y = v * (h / H0) - 0.5
         x0 = np.floor(x)
         y0 = np.floor(y)
-        fx = (x - x0).astype(np.float32)[:, None]
-        fy = (y - y0).astype(np.float32)[:, None]
+        fx = (x - x0).astype(np.float32)
+        fy = (y - y0).astype(np.float32)
         x0 = x0.astype(np.int64)
         y0 = y0.astype(np.int64)
         if self.wrap:
@@ -164,9 +189,20 @@ class MipTexture:
         else:
             xa, xb = np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)
             ya, yb = np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)
-        top = img[ya, xa] * (1 - fx) + img[ya, xb] * fx
-        bot = img[yb, xa] * (1 - fx) + img[yb, xb] * fx
-        return (top * (1 - fy) + bot * fy).astype(np.float32)
+        row_a = self._offset[lev] + ya * w
+        row_b = self._offset[lev] + yb * w
+        gx = 1 - fx
+        top = self._fetch(row_a + xa) * gx + self._fetch(row_a + xb) * fx
+        bot = self._fetch(row_b + xa) * gx + self._fetch(row_b + xb) * fx
+        return top * (1 - fy) + bot * fy
+
+    def _fetch(self, idx: np.ndarray) -> np.ndarray:
+        """Texels at flat indices `idx`, channels first: `[C x N]` float32 (0-255)."""
+        if self._packed is not None:  # one uint32 gather, then split into channel rows
+            texels = self._packed[idx].view(np.uint8).reshape(len(idx), 4)
+        else:
+            texels = self.texels[idx]
+        return np.ascontiguousarray(texels.T, dtype=np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -466,20 +502,21 @@ class ValueNoise:
         rng = np.random.default_rng(seed)
         self.perm = rng.permutation(256).astype(np.int64)
         self.values = rng.uniform(-1, 1, 256).astype(np.float32)
+        # the lattice value of cell (a, b), values[perm[(perm[a] + b) & 255]], as one table
+        # (flat, index a * 256 + b): one gather per corner instead of three
+        p = self.perm
+        self.lattice = self.values[p[(p[:, None] + np.arange(256)[None, :]) & 255]].ravel()
 
     def noise(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         xi, yi = np.floor(x), np.floor(y)
         fx, fy = (x - xi).astype(np.float32), (y - yi).astype(np.float32)
         xi, yi = xi.astype(np.int64) & 255, yi.astype(np.int64) & 255
-        p = self.perm
-
-        def h(a, b):
-            return self.values[p[(p[a] + b) & 255]]
-
+        row0, row1 = xi << 8, ((xi + 1) & 255) << 8
+        y1 = (yi + 1) & 255
+        h = self.lattice
         sx, sy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
-        x1, y1 = (xi + 1) & 255, (yi + 1) & 255
-        top = h(xi, yi) * (1 - sx) + h(x1, yi) * sx
-        bot = h(xi, y1) * (1 - sx) + h(x1, y1) * sx
+        top = h[row0 + yi] * (1 - sx) + h[row1 + yi] * sx
+        bot = h[row0 + y1] * (1 - sx) + h[row1 + y1] * sx
         return top * (1 - sy) + bot * sy
 
     def fbm(self, x, y, footprint, base_freq: float, octaves: int, gain: float = 0.6) -> np.ndarray:
@@ -487,12 +524,24 @@ class ValueNoise:
         zero as its period approaches two pixel footprints (`footprint` in metres, `[N]`)."""
         out = np.zeros(np.shape(x), np.float32)
         amp, freq = 1.0, base_freq
+        live = None  # indices of the points where this octave still shows (None: all)
         for k in range(octaves):
-            fade = np.clip(2.0 - 4.0 * footprint * freq, 0.0, 1.0).astype(np.float32)
-            if fade.any():
-                # rotate/offset each octave so lattices don't line up
-                c, s = np.cos(1.1 * k), np.sin(1.1 * k)
-                out += amp * fade * self.noise((c * x - s * y) * freq + 17.3 * k, (s * x + c * y) * freq - 9.1 * k)
+            fp = footprint if live is None else footprint[live]
+            fade = np.clip(2.0 - 4.0 * fp * freq, 0.0, 1.0).astype(np.float32)
+            keep = fade > 0
+            if not keep.all():  # finer octaves fade out first: evaluate only where they show
+                live = np.flatnonzero(keep) if live is None else live[keep]
+                fade = fade[keep]
+                if len(live) == 0:
+                    break
+            xl, yl = (x, y) if live is None else (x[live], y[live])
+            # rotate/offset each octave so lattices don't line up
+            c, s = np.cos(1.1 * k), np.sin(1.1 * k)
+            octave = amp * fade * self.noise((c * xl - s * yl) * freq + 17.3 * k, (s * xl + c * yl) * freq - 9.1 * k)
+            if live is None:
+                out += octave
+            else:
+                out[live] += octave
             amp *= gain
             freq *= 2.0
         return out
