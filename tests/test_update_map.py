@@ -241,3 +241,25 @@ def test_pairs_for_new_images_on_a_large_map_never_pair_two_old_images(fountain)
     # exhaustive for small maps: each new image with every other image
     small = pairs_for_new_images(union, fountain["batch"])
     assert len(small) == len(fountain["batch"]) * (len(fountain["names"]) - 1) - 1
+
+
+def test_an_updated_version_keeps_the_codebook_contract(fountain, updated):
+    """The child records the map it now belongs to (the updated model, with the new images) and
+    the same extractors as its parent, so every consumer (the vote needs the model, the query
+    encoder the configs) works on it as on a fresh build."""
+    from fuseloc.pipeline.covisibility import PointVisibility
+    from fuseloc.pipeline.localize import Localizer, localizer_preset
+    from fuseloc.pipeline.query_encoder import QueryEncoder
+    from fuseloc.storage.codebooks import open_codebook
+
+    _, parent = open_codebook(fountain["store"], fountain["v1"])
+    version, child = open_codebook(fountain["store"])
+    assert version == updated["v2"]
+    assert child.meta["local_features"]["model"] == str((updated["map1"] / "model").resolve())
+    assert child.meta["local_features"]["config"] == parent.meta["local_features"]["config"]
+    assert child.meta["global_descriptor"] == parent.meta["global_descriptor"]
+    assert child.meta["fusion"] == parent.meta["fusion"] and child.meta["update"]["parent"] == fountain["v1"]
+    visibility = PointVisibility.from_codebook(child)
+    assert visibility.num_points == child.num_points and visibility.num_images == len(child.db_image_names)
+    localizer = Localizer(child, localizer_preset("heavy-covis"))
+    assert localizer.encoder.feature == QueryEncoder.from_codebook(parent).feature == FEATURE

@@ -1,0 +1,185 @@
+"""One path from map to pose, with production defaults and nothing coupled by the test.
+
+The three Strecha scenes merged into one map (every third image a query) go through the
+commands a user runs, each with its own defaults:
+
+- `fuseloc run --preset fuseloc-light` (and `-city`): map, reference codebook (.npz), results;
+- `fuseloc map build MODEL` on Ray: a codebook store (its feature settings read from map.json);
+- `fuseloc localize`, `fuseloc batch localize` and the service (`fuseloc serve`'s configuration,
+  queried over HTTP with the query images) on both codebooks.
+
+Every consumer of one codebook must return the same poses (to 1e-6) for the same localizer
+preset. The Ray build and the reference builder fit the same vocabulary on the same features, so
+their codebooks agree to float16 rounding; poses through them are compared at that precision.
+"""
+from __future__ import annotations
+
+import json
+import socket
+
+import numpy as np
+import pytest
+
+from fuseloc.jobs.cli import build_parser, main
+from fuseloc.storage.codebook_file import load_codebook
+from fuseloc.storage.codebooks import open_codebook
+from fuseloc.storage.poses import read_poses
+from fuseloc.storage.queries import read_query_list
+from fuseloc.storage.strecha import import_strecha
+
+SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def merged(strecha_root, tmp_path_factory):
+    """`fuseloc run` with two presets on the merged map (shared caches), as a user runs it."""
+    out = tmp_path_factory.mktemp("one_path")
+    manifest = import_strecha([strecha_root / s for s in SCENES], out / "data")
+    runs = {}
+    for preset in ("fuseloc-light", "fuseloc-light-city"):
+        assert main(["run", str(manifest), "--preset", preset, "--out", str(out / "run"), "--no-plots"]) == 0
+        (config,) = [json.loads(p.read_text()) for p in (out / "run").glob("*/config.json")
+                     if json.loads(p.read_text())["config"]["localizer"] == _localizer_dict(preset)]
+        runs[preset] = config
+    (model,) = {c["model"] for c in runs.values()}
+    (npz,) = {c["codebook"] for c in runs.values()}
+    return {"out": out, "manifest": manifest, "model": model, "npz": npz, "runs": runs,
+            "queries": read_query_list(out / "data" / "queries.txt")}
+
+
+def _localizer_dict(preset: str) -> dict:
+    from fuseloc.core.configs import config_to_dict
+    from fuseloc.jobs.localize_set import pipeline_preset
+
+    return json.loads(json.dumps(config_to_dict(pipeline_preset(preset).localizer)))
+
+
+def _run_results(merged, preset: str) -> dict:
+    (path,) = (merged["out"] / "run").glob(f"*/results-{_label(preset)}.txt")
+    return read_poses(path)
+
+
+def _label(preset: str) -> str:
+    from fuseloc.jobs.localize_set import pipeline_preset
+
+    return pipeline_preset(preset).label
+
+
+@pytest.fixture(scope="module")
+def store(merged, ray_session):
+    """`fuseloc map build` (Ray) on the run's map, every option at its default."""
+    store = merged["out"] / "store"
+    images = json.loads((merged["out"] / "data" / "dataset.json").read_text())
+    images_root = (merged["out"] / "data" / images["images"]).resolve()
+    assert main(["map", "build", merged["model"], "--images", str(images_root), "--store", str(store)]) == 0
+    return store
+
+
+def _same_poses(got: dict, want: dict, atol: float, what: str) -> None:
+    """Same localized queries, same cam_from_world to `atol` (and as much relative to each entry:
+    torch's convolutions round differently with 1 and 2 threads, which moves keypoints by ~1e-5
+    px and a translation of several metres by ~1e-6)."""
+    assert set(got) == set(want), f"{what}: localized {sorted(set(got) ^ set(want))} differ"
+    for name in want:
+        np.testing.assert_allclose(got[name].matrix(), want[name].matrix(), atol=atol, rtol=atol,
+                                   err_msg=f"{what}: {name}")
+
+
+def _localize_cli(merged, codebook, preset: str, out) -> dict:
+    """`fuseloc localize` with the query features the run cached (computed by the same encoder)."""
+    localizer = preset.removeprefix("fuseloc-")
+    run = merged["out"] / "run"
+    assert main(["localize", str(merged["manifest"]), str(codebook), "--localizer", localizer, "--out", str(out),
+                 "--feature-dir", str(run / "features"), "--global-dir", str(run)]) == 0
+    (path,) = out.glob("results-*.txt")
+    return read_poses(path)
+
+
+def _batch_cli(merged, codebook, preset: str, out, *flags) -> dict:
+    localizer = preset.removeprefix("fuseloc-")
+    assert main(["batch", "localize", str(merged["manifest"]), "--codebook", str(codebook), "--localizer", localizer,
+                 "--out", str(out), *flags]) == 0
+    (path,) = out.glob("results-*.txt")
+    return read_poses(path)
+
+
+def _served(merged, codebook, serve_preset: str) -> dict:
+    """Every query image sent over HTTP to the service `fuseloc serve CODEBOOK --preset P` runs."""
+    from ray import serve
+
+    from fuseloc.jobs.serve_cli import serve_config_from_args
+    from fuseloc.serving.app import deploy
+    from fuseloc.serving.client import LocalizationClient
+
+    port = free_port()
+    args = build_parser().parse_args(["serve", str(codebook), "--preset", serve_preset, "--port", str(port)])
+    config = serve_config_from_args(args).replace(replica_cpus=1.0, health_check_period_s=2.0)
+    serve.start(http_options={"host": "127.0.0.1", "port": port})
+    try:
+        with LocalizationClient(deploy(config), timeout=300) as client:
+            images = merged["out"] / "data"
+            root = json.loads((images / "dataset.json").read_text())["images"]
+            results = [client.localize_image((images / root / q.name).resolve(), q.camera, name=q.name)
+                       for q in merged["queries"]]
+    finally:
+        serve.shutdown()
+    return {r.name: r.cam_from_world for r in results if r.localized}
+
+
+#: serve preset -> the pipeline preset whose localizer it runs (read from the presets, not chosen here)
+def _pipeline_preset_of(serve_preset: str) -> str:
+    from fuseloc.pipeline.localize import localizer_preset_name
+    from fuseloc.serving.config import serve_preset as get
+
+    return "fuseloc-" + localizer_preset_name(get(serve_preset).localizer)
+
+
+def test_the_run_localizes_the_merged_map(merged):
+    """The default light preset on the merged map: every query within (0.25 m, 2 deg) (measured:
+    15/15, median 4 mm; the bar is the issue's, so no query may be lost)."""
+    (summary,) = (merged["out"] / "run").glob(f"{_label('fuseloc-light')}-fuse-*/summary.json")
+    s = json.loads(summary.read_text())
+    assert s["num_queries"] == len(merged["queries"]) == 15 and s["recall"][0] == 1.0, s["recall"]
+
+
+@pytest.mark.parametrize("preset", ["fuseloc-light", "fuseloc-light-city"])
+def test_localize_on_the_reference_codebook_equals_the_run(merged, preset, tmp_path):
+    _same_poses(_localize_cli(merged, merged["npz"], preset, tmp_path), _run_results(merged, preset), 1e-6,
+                f"fuseloc localize {preset}")
+
+
+def test_batch_on_the_reference_codebook_equals_the_run(merged, ray_session, tmp_path):
+    """The batch job's actors encode the query images themselves (the map's QueryEncoder)."""
+    want = _run_results(merged, "fuseloc-light")
+    _same_poses(_batch_cli(merged, merged["npz"], "fuseloc-light", tmp_path / "batch"), want, 1e-6, "batch localize")
+
+
+def test_the_ray_build_records_the_contract(merged, store):
+    _, built = open_codebook(store)
+    reference = load_codebook(merged["npz"])
+    for key in ("fusion", "truncation", "local_features", "global_descriptor"):
+        assert built.meta[key] == reference.meta[key], key  # model, feature store and configs alike
+    np.testing.assert_array_equal(built.point_ids, reference.point_ids)
+    np.testing.assert_array_equal(built.db_image_names, reference.db_image_names)
+
+
+@pytest.mark.parametrize("serve_preset", ["default", "city"])
+def test_every_consumer_of_the_ray_store_gives_the_same_poses(merged, store, serve_preset, tmp_path):
+    preset = _pipeline_preset_of(serve_preset)
+    local = _localize_cli(merged, store, preset, tmp_path / "localize")
+    (query_globals,) = (merged["out"] / "run").glob("global-*-queries.npz")
+    (query_features,) = (merged["out"] / "run" / "features").glob("*")
+    _same_poses(_batch_cli(merged, store, preset, tmp_path / "batch", "--feature-dir", str(query_features),
+                           "--global-descriptors", str(query_globals)), local, 1e-6, f"batch {preset}")
+    _same_poses(_served(merged, store, serve_preset), local, 1e-6, f"serve --preset {serve_preset}")
+    # against the reference builder's codebook: the same map up to float16 rounding of the means
+    run = _run_results(merged, preset)
+    assert len(set(local) & set(run)) >= 0.9 * max(len(run), 1)
+    for name in set(local) & set(run):
+        np.testing.assert_allclose(local[name].matrix(), run[name].matrix(), atol=1e-2, rtol=0, err_msg=name)
