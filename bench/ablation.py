@@ -1,6 +1,6 @@
 """Lambda and truncation ablations of FUSELOC (the paper's Figures 5 and 6), on the benchmark's caches.
 
-    .venv/bin/python bench/ablation.py --datasets city-small strecha-hard --out outputs/bench \\
+    .venv/bin/python -m bench.ablation --datasets city-small strecha-hard --out outputs/bench \\
         --docs docs/ablation.md --figures docs/figures
 
 Reuses bench/fuseloc_benchmark.py's datasets, map, features, global descriptors (VLAD-64 over
@@ -97,8 +97,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fuseloc_benchmark import (  # noqa: E402
+from bench.fuseloc_benchmark import (  # noqa: E402
     INDEX,
     POSE,
     ROOT,
@@ -107,7 +106,6 @@ from fuseloc_benchmark import (  # noqa: E402
     prepare_dataset,
     write_with_notes,
 )
-
 from fuseloc.jobs.localize_set import (  # noqa: E402
     build_codebook_stage,
     localize_queries,

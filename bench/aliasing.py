@@ -1,7 +1,7 @@
 """The aliasing, shown: where do the query keypoints' nearest codebook neighbours lie?
 
-    .venv/bin/python bench/aliasing.py                                   # city-small and strecha
-    .venv/bin/python bench/aliasing.py --datasets city-small --out outputs/bench
+    .venv/bin/python -m bench.aliasing                                   # city-small and strecha
+    .venv/bin/python -m bench.aliasing --datasets city-small --out outputs/bench
 
 Reuses what bench/fuseloc_benchmark.py cached in `OUT/<dataset>/` (map, feature store with the
 query features, database and query global descriptors, codebooks); a codebook of the sweep
@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bench.common import ROOT, markdown_table
 from fuseloc.core.geometry import project, to_camera
 from fuseloc.jobs.localize_set import (
     FEATURES_DIR,
@@ -57,7 +58,6 @@ from fuseloc.pipeline.viz import in_frustum
 
 logger = logging.getLogger("aliasing")
 
-ROOT = Path(__file__).resolve().parents[1]
 FEATURE = dict(name="sift", max_keypoints=1024, resize_max=1024)  # as bench/fuseloc_benchmark.py
 DATASETS = ("city-small", "strecha")
 #: (label, fusion): vanilla, then the paper's scaling and unit scaling at lambda 0.5 / 0.7
@@ -209,10 +209,6 @@ def analyse(dataset: str, out_root: Path, scene: Path | None) -> dict[str, Tally
     return tallies
 
 
-def _table(head: list[str], rows: list[list[str]]) -> str:
-    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head), *["| " + " | ".join(r) + " |" for r in rows]])
-
-
 def format_dataset(dataset: str, tallies: dict[str, Tally]) -> str:
     first = next(iter(tallies.values()))
     conds = [c for c in first.counts if c != "all"] + ["all"]
@@ -224,18 +220,18 @@ def format_dataset(dataset: str, tallies: dict[str, Tally]) -> str:
             f"(chance: share of the map outside the frustum):", ""]
     rows = [[m, *[f"{t.share(c, 'outside', 'keypoints'):.1f}" for c in conds]] for m, t in tallies.items()]
     rows.append(["chance", *[f"{first.share(c, 'chance', 'keypoints'):.1f}" for c in conds]])
-    text += [_table(["method", *conds], rows), ""]
+    text += [markdown_table(["method", *conds], rows), ""]
     text += [f"For contrast, the neighbour is correct (projects within {CORRECT_PX:g} px of the keypoint under the "
              "true pose: a PnP inlier), %:", "",
-             _table(["method", *conds], [[m, *[f"{t.share(c, 'correct', 'keypoints'):.1f}" for c in conds]]
+             markdown_table(["method", *conds], [[m, *[f"{t.share(c, 'correct', 'keypoints'):.1f}" for c in conds]]
                                          for m, t in tallies.items()]), ""]
     if "other_site" in first.counts["all"]:
         text += ["Nearest neighbour on another site (the three sites share one map), %:", "",
-                 _table(["method", *conds], [[m, *[f"{t.share(c, 'other_site', 'keypoints'):.1f}" for c in conds]]
+                 markdown_table(["method", *conds], [[m, *[f"{t.share(c, 'other_site', 'keypoints'):.1f}" for c in conds]]
                                              for m, t in tallies.items()]), ""]
     if "facade" in first.counts["all"]:
         text += ["Outside the frustum or deeper than the farthest surface the query sees, %:", "",
-                 _table(["method", *conds], [[m, *[f"{t.share(c, 'deep', 'keypoints'):.1f}" for c in conds]]
+                 markdown_table(["method", *conds], [[m, *[f"{t.share(c, 'deep', 'keypoints'):.1f}" for c in conds]]
                                              for m, t in tallies.items()]), ""]
         nf = int(first.counts["all"]["facade"])
         text += [f"Where the neighbour lies, for the {nf} keypoints whose true surface is a street facade "
@@ -247,7 +243,7 @@ def format_dataset(dataset: str, tallies: dict[str, Tally]) -> str:
             same, copy, spot = (t.share("all", k, "facade") for k in ("same_quad", "copy", "spot"))
             rows.append([m, f"{same:.1f}", f"{copy:.1f}", f"{spot:.1f}", f"{100 - same - copy:.1f}",
                          *[f"{t.share(c, 'copy', 'facade'):.1f}" for c in conds if c != "all"]])
-        text += [_table(head, rows), ""]
+        text += [markdown_table(head, rows), ""]
     return "\n".join(text) + "\n"
 
 

@@ -2,9 +2,9 @@
 for comparison with the service's load test (bench/load_test.py; the issue's bar: batch
 throughput >= 80% of the service's best localizations/s).
 
-    .venv/bin/python bench/batch_throughput.py                        # scene picked as below
-    .venv/bin/python bench/batch_throughput.py --batch-sizes 8 32 --match-actors 1 2 --repeat 50
-    .venv/bin/python bench/batch_throughput.py --service-rate 21.3     # prints the ratio to the bar
+    .venv/bin/python -m bench.batch_throughput                        # scene picked as below
+    .venv/bin/python -m bench.batch_throughput --batch-sizes 8 32 --match-actors 1 2 --repeat 50
+    .venv/bin/python -m bench.batch_throughput --service-rate 21.3     # prints the ratio to the bar
 
 The map and query features are the load test's own (SIFT 1024 at 640 px, VLAD-16, lambda 0.5,
 built once into outputs/serve-bench/<scene>/ by the load test's `build_inputs`), so both
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FUSELOC_SHARED", ROOT.parent / "shared"))
+from bench.common import ROOT, SHARED
+
 BAR_FRACTION = 0.8
 
 
@@ -130,9 +130,7 @@ def main(argv=None) -> int:
     p.add_argument("--service-rate", type=float, default=None, help="the service's best loc/s from bench/load_test.py")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.path.insert(0, str(ROOT / "bench"))
-    from load_test import bench_cache, build_inputs, pick_scene
-
+    from bench.load_test import bench_cache, build_inputs, pick_scene
     from fuseloc.jobs.batch_localize import BatchConfig
     from fuseloc.jobs.ray_runtime import init_ray
     from fuseloc.pipeline.localize import localizer_preset, localizer_preset_name

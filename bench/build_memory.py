@@ -1,6 +1,6 @@
 """Peak memory and throughput of the distributed build at two map sizes (issue 5's bar).
 
-    .venv/bin/python bench/build_memory.py --observations 2000000 20000000 --work /tmp/build-bench
+    .venv/bin/python -m bench.build_memory --observations 2000000 20000000 --work /tmp/build-bench
 
 For each size, in a fresh process with a fresh local Ray cluster (so both sizes start from the
 same idle state): the idle cluster's summed RSS (driver + every process it started: GCS,

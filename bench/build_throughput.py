@@ -1,7 +1,7 @@
 """Throughput of the distributed build (issue 5's bars), two measurements:
 
-    .venv/bin/python bench/build_throughput.py reduce --observations 2000000 --work /tmp/tp-reduce
-    .venv/bin/python bench/build_throughput.py images --work /tmp/tp-images [--profile]
+    .venv/bin/python -m bench.build_throughput reduce --observations 2000000 --work /tmp/tp-reduce
+    .venv/bin/python -m bench.build_throughput images --work /tmp/tp-images [--profile]
 
 `reduce`: a synthetic build (`SyntheticObservations`, 128-D, 5 observations per point: a
 point's observations lie in 5 shards, so the shards' pre-aggregation merges nothing and the
@@ -29,11 +29,9 @@ import shutil
 import time
 from pathlib import Path
 
+from bench.common import load_average
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # the bare loop and the Ray workers get one thread each
-
-
-def load_average() -> str:
-    return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
 def bench_reduce(args) -> dict:

@@ -1,6 +1,6 @@
 """What checking a codebook version on every load costs (docs/codebook-format.md, "Integrity").
 
-    .venv/bin/python bench/codebook_integrity.py --points 1048576 --dim 128 --chunk 65536
+    .venv/bin/python -m bench.codebook_integrity --points 1048576 --dim 128 --chunk 65536
 
 Writes one synthetic version, then times (best of `--repeat`, page cache warm):
 - `open`: `CodebookStore.open` (attributes, one listing of the data folder for missing/empty

@@ -1,6 +1,6 @@
 """Codebook store throughput: write, publish, read, verify, and a one-chunk update.
 
-    .venv/bin/python bench/codebook_store.py --points 262144 --dim 128 --chunk 65536
+    .venv/bin/python -m bench.codebook_store --points 262144 --dim 128 --chunk 65536
 
 Synthetic sums/counts (storage speed does not depend on what the descriptors mean). Prints
 seconds and MB/s per step and the disk use of the version and of the update's new files.

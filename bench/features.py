@@ -1,7 +1,7 @@
 """Per-image CPU time of each local feature extractor (and LightGlue) on a real Strecha image.
 
-    .venv/bin/python bench/features.py                      # all extractors, 1024 px, 1 thread
-    .venv/bin/python bench/features.py --features sift xfeat --resize-max 640 --threads 2
+    .venv/bin/python -m bench.features                      # all extractors, 1024 px, 1 thread
+    .venv/bin/python -m bench.features --features sift xfeat --resize-max 640 --threads 2
 
 Prints wall and process-CPU seconds per image (median over --repeat runs after one warm-up).
 On a shared machine the wall time depends on the other jobs; the CPU time much less so.
@@ -9,28 +9,15 @@ On a shared machine the wall time depends on the other jobs; the CPU time much l
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-from pathlib import Path
 
 import torch
 
+from bench.common import ROOT, timed
 from fuseloc.pipeline.features import FEATURES, FeatureConfig, get_extractor
 from fuseloc.pipeline.matchers import LIGHTGLUE_WEIGHTS, MatcherConfig, get_matcher
 from fuseloc.storage.images import read_image
 
-ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_IMAGES = [ROOT.parent / "shared/data/strecha/fountain-P11/images" / f"000{i}.jpg" for i in (0, 1)]
-
-
-def timed(fn, repeat: int):
-    walls, cpus = [], []
-    for _ in range(repeat):
-        w, c = time.perf_counter(), time.process_time()
-        out = fn()
-        walls.append(time.perf_counter() - w)
-        cpus.append(time.process_time() - c)
-    return out, statistics.median(walls), statistics.median(cpus)
 
 
 def main() -> None:

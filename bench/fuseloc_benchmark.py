@@ -1,8 +1,8 @@
 """FUSELOC against local-only matching and hierarchical localization, on Strecha and the city.
 
-    .venv/bin/python bench/fuseloc_benchmark.py --datasets strecha strecha-hard --out outputs/bench
-    .venv/bin/python bench/fuseloc_benchmark.py --datasets city-small --out outputs/bench
-    .venv/bin/python bench/fuseloc_benchmark.py --datasets strecha strecha-hard city-small --out outputs/bench --docs docs/benchmark.md
+    .venv/bin/python -m bench.fuseloc_benchmark --datasets strecha strecha-hard --out outputs/bench
+    .venv/bin/python -m bench.fuseloc_benchmark --datasets city-small --out outputs/bench
+    .venv/bin/python -m bench.fuseloc_benchmark --datasets strecha strecha-hard city-small --out outputs/bench --docs docs/benchmark.md
 
 Datasets: `strecha` (the three Strecha scenes merged into one map, i % 3 == 1 queries),
 `strecha-hard` (same queries, only i % 3 == 0 in the database: the harder split),
@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.common import ROOT, STRECHA
 from fuseloc.jobs.localize_set import (
     FEATURES_DIR,
     PipelineConfig,
@@ -62,8 +63,6 @@ from fuseloc.pipeline.pose import PoseConfig
 
 logger = logging.getLogger("fuseloc_benchmark")
 
-ROOT = Path(__file__).resolve().parents[1]
-STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 STRECHA_SCENES = ("fountain-P11", "entry-P10", "Herz-Jesus-P25")
 DATASETS = ("strecha", "strecha-hard", "city-small", "city-small-s1")
 #: rendered city datasets -> scene seed (the scene is rendered into outputs/<name> on first use)

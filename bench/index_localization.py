@@ -1,8 +1,8 @@
 """Approximate codebook index vs exact (flat) search: search speed on a >= 1M-point codebook and
 localization recall on the real benchmark codebooks.
 
-    .venv/bin/python bench/index_localization.py speed --points 1000000 --queries 2000 --threads 1
-    .venv/bin/python bench/index_localization.py recall --datasets city-small strecha --threads 1
+    .venv/bin/python -m bench.index_localization speed --points 1000000 --queries 2000 --threads 1
+    .venv/bin/python -m bench.index_localization recall --datasets city-small strecha --threads 1
 
 `speed`: a synthetic codebook of `--points` 128-D descriptors stored as float16, built from real
 SIFT descriptors of the Strecha database images (`bench/index_recall.py`'s cache): each point is
@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -76,11 +75,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.common import ROOT, load_average, set_threads
 from fuseloc.pipeline.index import IndexConfig, build_index
 
 logger = logging.getLogger("index_localization")
 
-ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "outputs" / "bench"
 SIFT_CACHE = Path("/tmp/fuseloc-bench/strecha-sift-r1024-k4096.npz")
 
@@ -106,22 +105,6 @@ RECALL_RUNS = {
 }
 CODEBOOK = "codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+{tag}.npz"
 GLOBAL_QUERIES = "global-vlad64-sift-k1024-r1024-queries.npz"
-
-
-def load_average() -> str:
-    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-
-
-def set_threads(n: int) -> None:
-    """One thread count for FAISS, torch and numpy's BLAS (fairness between methods: hloc
-    matches with torch, FUSELOC's coarse quantizer and fusion run on numpy)."""
-    import faiss
-    import torch
-    from threadpoolctl import threadpool_limits
-
-    faiss.omp_set_num_threads(n)
-    torch.set_num_threads(n)
-    threadpool_limits(limits=n, user_api="blas")
 
 
 # ----------------------------------------------------------------------------- speed
@@ -235,6 +218,7 @@ def localize_all(localizer, qs: QuerySet):
 
 
 def run_recall(args) -> int:
+    from bench.fuseloc_benchmark import POSE
     from fuseloc.pipeline.evaluation import (
         estimates_from_records,
         evaluate,
@@ -242,9 +226,6 @@ def run_recall(args) -> int:
     )
     from fuseloc.pipeline.localize import Localizer, LocalizerConfig
     from fuseloc.storage.codebook_file import load_codebook
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from fuseloc_benchmark import POSE
 
     set_threads(args.threads)
     print(f"{args.threads} thread(s); {load_average()}", flush=True)

@@ -2,7 +2,7 @@
 descriptors: local features of every Strecha database image (i % 3 != 1, all three scenes) as
 the indexed set, and those of the query images (i % 3 == 1) as queries.
 
-    .venv/bin/python bench/index_recall.py --threads 2 [--feature sift] [--resize 1024]
+    .venv/bin/python -m bench.index_recall --threads 2 [--feature sift] [--resize 1024]
         [--max-keypoints 4096] [--queries 5000] [--cache /tmp/fuseloc-bench]
 
 recall@1: fraction of queries whose approximate nearest neighbour is the exact one (ties of
@@ -44,13 +44,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.common import STRECHA
 from fuseloc.core.features import FeatureConfig
 from fuseloc.pipeline.features.registry import get_extractor
 from fuseloc.pipeline.index import IndexConfig, build_index
 from fuseloc.storage.images import read_image
 
-ROOT = Path(__file__).resolve().parents[1]
-STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
 
 # One build per structure; the search parameters are swept on the built index.

@@ -1,9 +1,9 @@
 """Load test of the localization service: throughput and p50/p95/p99 latency against the number
 of replicas and of concurrent clients, from precomputed query descriptors, over loopback HTTP.
 
-    .venv/bin/python bench/load_test.py                       # city-small from the benchmark's caches
-    .venv/bin/python bench/load_test.py --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
-    .venv/bin/python bench/load_test.py --codebook X.npz --query-features FEATURES/ \
+    .venv/bin/python -m bench.load_test                       # city-small from the benchmark's caches
+    .venv/bin/python -m bench.load_test --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
+    .venv/bin/python -m bench.load_test --codebook X.npz --query-features FEATURES/ \
         --query-globals Q.npz --queries queries.txt [--ground-truth queries_gt.txt]
 
 The map: by default the benchmark's caches of the rendered `small` city under
@@ -24,7 +24,7 @@ comes first, and the whole run after the grid; Serve binds 127.0.0.1 only. The i
 Measured 2026-12-14 14:46 UTC on the quiet 2-core machine (load average 1.1-2.5), city-small,
 8 s or 300 requests per cell, city preset (covisibility vote on, per-request PnP):
 
-    .venv/bin/python bench/load_test.py --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
+    .venv/bin/python -m bench.load_test --replicas 1 2 --clients 1 4 8 --seconds 8 --requests 300
 
     scored 96 of 96 queries: localized 57, recall 0.25m/2deg 31.2% 0.5m/5deg 31.2% 5m/10deg 34.4%
     replicas clients requests errors   loc/s  p50 ms  p95 ms  p99 ms batch  queue search   pose pose99   http  load
@@ -56,9 +56,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.common import ROOT, SHARED
+
 logger = logging.getLogger("load_test")
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FUSELOC_SHARED", ROOT.parent / "shared"))
 BAR_RATE, BAR_P99_MS, BAR_CLIENTS = 15.0, 300.0, 4
 
 

@@ -1,7 +1,7 @@
 """Heavy FUSELOC with oracle retrieval on the rendered city: is the gap to issue 4's bar the
 offline global descriptor or the method?
 
-    .venv/bin/python bench/oracle_retrieval.py --dataset city-small --threads 1
+    .venv/bin/python -m bench.oracle_retrieval --dataset city-small --threads 1
 
 Oracle database image of a query: among the database images of the map model the codebook
 records (`codebook.meta["local_features"]["model"]`, GT poses), the one whose camera centre is
@@ -54,14 +54,12 @@ import argparse
 import logging
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).parent))
-from fuseloc_benchmark import POSE, condition_of, per_condition
-from index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads
+from bench.fuseloc_benchmark import POSE, condition_of, per_condition
+from bench.index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads
 
 LOCAL_ONLY = "fuse-l1-random-0"
 FUSIONS = ("fuse-l0.7-random-0-gunit", "fuse-l0.5-random-0-gunit", "fuse-l0.5-random-0")

@@ -1,7 +1,7 @@
 """Time per query of matching + PnP for light, heavy and hierarchical localization, in one run on
 the same queries (feature extraction excluded, as in the paper).
 
-    .venv/bin/python bench/query_speed.py --dataset city-small --threads 1 [--index auto|exact|ivf|hnsw]
+    .venv/bin/python -m bench.query_speed --dataset city-small --threads 1 [--index auto|exact|ivf|hnsw]
 
 Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset> (precomputed query
 local features and global descriptors, codebooks, the map). light and heavy use the codebook
@@ -75,15 +75,12 @@ import logging
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
+from bench.fuseloc_benchmark import POSE  # noqa: E402  (one pose setup for the whole benchmark)
+from bench.index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads  # noqa: E402
 from fuseloc.core.geometry import pose_error
-
-sys.path.insert(0, str(Path(__file__).parent))
-from fuseloc_benchmark import POSE  # noqa: E402  (one pose setup for the whole benchmark)
-from index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads  # noqa: E402
 
 METHODS = ("light", "heavy", "light-covis", "heavy-covis", "hloc")
 

@@ -11,9 +11,9 @@ Rendered city (or any dataset folder with dataset.json: a COLMAP model of the da
 ground-truth query poses): `--dataset DIR [--condition day]`; the whole city is one group, so
 correctness is by pose alone (same 3 nearest / 45 degree rule).
 
-    .venv/bin/python bench/retrieval.py --dataset /path/to/scene-small --condition day night
+    .venv/bin/python -m bench.retrieval --dataset /path/to/scene-small --condition day night
 
-    .venv/bin/python bench/retrieval.py --presets gem-aliked vlad-aliked-64 --image-max 1024
+    .venv/bin/python -m bench.retrieval --presets gem-aliked vlad-aliked-64 --image-max 1024
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from bench.common import STRECHA
 from fuseloc.pipeline.global_features.registry import (
     get_global_extractor,
     global_config,
@@ -38,8 +39,6 @@ from fuseloc.pipeline.global_features.retrieval import (
 )
 from fuseloc.storage.strecha import scene_cameras
 
-ROOT = Path(__file__).resolve().parents[1]
-STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
 
 

@@ -1,6 +1,6 @@
 """Render time of the embedded scene presets, and what they contain.
 
-    .venv/bin/python bench/scene.py [--presets tiny small] [--workers 2] [--seed 0] [--out /tmp/fuseloc-scene-bench] [--keep]
+    .venv/bin/python -m bench.scene [--presets tiny small] [--workers 2] [--seed 0] [--out /tmp/fuseloc-scene-bench] [--keep]
 
 Prints, per preset: wall time of `make_scene`, CPU seconds of this process and its workers,
 image counts, wall and CPU seconds per rendered pose, and the aliasing summary from scene.json (designs,

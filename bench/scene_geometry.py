@@ -1,7 +1,7 @@
 """Does the map the project triangulates on the rendered city agree with the renderer's geometry?
 
-    .venv/bin/python bench/scene_geometry.py                        # small city, cached map
-    .venv/bin/python bench/scene_geometry.py --scene outputs/city-small --out outputs/bench/city-small
+    .venv/bin/python -m bench.scene_geometry                        # small city, cached map
+    .venv/bin/python -m bench.scene_geometry --scene outputs/city-small --out outputs/bench/city-small
 
 The map is the project's: `map_model` (known database poses, `triangulate_map`, the settings of
 `jobs.localize_set.MAP_TRIANGULATION`, SIFT 1024 keypoints at full size, mutual-NN + ratio 0.8)
@@ -29,13 +29,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bench.common import ROOT
 from fuseloc.core.geometry import to_camera
 from fuseloc.jobs.localize_set import map_model, pipeline_preset
 from fuseloc.pipeline.scene import read_depth
 from fuseloc.pipeline.scene.layout import KIND_NAMES, load_layout
 from fuseloc.storage.colmap import model_stats, read_model
 
-ROOT = Path(__file__).resolve().parents[1]
 FEATURE = dict(name="sift", max_keypoints=1024, resize_max=1024)  # as bench/fuseloc_benchmark.py
 TOLERANCES_M = (0.05, 0.25, 1.0)
 

@@ -1,6 +1,6 @@
 """Harder real queries on the merged Strecha map: small keypoint budgets and night-like photos.
 
-    .venv/bin/python bench/strecha_hard_queries.py
+    .venv/bin/python -m bench.strecha_hard_queries
 
 Issue 4, item 6(c). The map is `bench/fuseloc_benchmark.py`'s `strecha` dataset as cached in
 outputs/bench/strecha (the three scenes in one world frame, database side unchanged: SIFT 1024
@@ -129,10 +129,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).parent))
-from fuseloc_benchmark import COVIS, INDEX, POSE, ROOT, STRECHA_SCENES  # noqa: E402
-from index_localization import CODEBOOK, load_average, set_threads  # noqa: E402
-
+from bench.fuseloc_benchmark import COVIS, INDEX, POSE, ROOT, STRECHA_SCENES  # noqa: E402
+from bench.index_localization import CODEBOOK, load_average, set_threads  # noqa: E402
 from fuseloc.pipeline.query_encoder import QueryEncoder
 
 logger = logging.getLogger("strecha_hard_queries")

@@ -5,7 +5,7 @@ and reports the merged figures; the method's bar is per scene (every query withi
 2 deg); median centre error at most 1 cm on fountain-P11 and Herz-Jesus-P25, 2 cm on entry-P10).
 This reads that run's result files and scores each scene separately with the one evaluation.
 
-    .venv/bin/python bench/strecha_per_scene.py [--run outputs/bench/strecha]
+    .venv/bin/python -m bench.strecha_per_scene [--run outputs/bench/strecha]
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Build a codebook version from synthetic observations (no images): the reduce path at any size.
 
-    .venv/bin/python bench/synthetic_observations.py --observations 2000000 --obs-per-point 10 \\
+    .venv/bin/python -m bench.synthetic_observations --observations 2000000 --obs-per-point 10 \\
         --dim 128 --store /tmp/synthetic-store --spill-dir /tmp/synthetic-spill
 
 The generator is `fuseloc.jobs.build.synthetic.SyntheticObservations` (importable by the Ray

@@ -7,7 +7,7 @@ row per (scene, feature): points, mean track length, mean reprojection error in 
 pixels and at the detector's resolution (full / resize factor), and the wall time of the run
 (features included).
 
-    .venv/bin/python bench/triangulate_strecha.py --resize-max 1024
+    .venv/bin/python -m bench.triangulate_strecha --resize-max 1024
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench.common import STRECHA
 from fuseloc.pipeline.features.registry import default_config
 from fuseloc.pipeline.matchers import MatcherConfig
 from fuseloc.pipeline.triangulation import (
@@ -29,8 +30,6 @@ from fuseloc.storage.colmap import model_stats, read_model
 from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.strecha import import_strecha
 
-ROOT = Path(__file__).resolve().parents[1]
-STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
 
 

@@ -20,8 +20,8 @@ feature extraction (reported separately, per image). Then:
 It prints the timings and how far the update agrees with the rebuild's geometry (points,
 identical tracks, shared observations) and how many chunks the update shared with its parent.
 
-    .venv/bin/python bench/update_map.py --scene Herz-Jesus-P25 --new 5
-    .venv/bin/python bench/update_map.py --dataset outputs/city-small --new-fraction 0.1
+    .venv/bin/python -m bench.update_map --scene Herz-Jesus-P25 --new 5
+    .venv/bin/python -m bench.update_map --dataset outputs/city-small --new-fraction 0.1
 
 Measured 2026-12-14 with the second command (30 new of 304 images; the issue's bar: update at
 most 25% of a rebuild). Quiet machine (load 0.3-2.7), three runs: 12.9% (15.3 vs 118.6 s),
@@ -43,6 +43,7 @@ from pathlib import Path
 
 import pycolmap
 
+from bench.common import ROOT, STRECHA
 from fuseloc.jobs.build import BuildConfig
 from fuseloc.jobs.build_map import build_map
 from fuseloc.jobs.ray_runtime import init_ray
@@ -62,9 +63,6 @@ from fuseloc.storage.codebook_store import CodebookStore
 from fuseloc.storage.colmap import add_posed_image, read_model
 from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.strecha import import_strecha
-
-ROOT = Path(__file__).resolve().parents[1]
-STRECHA = ROOT.parent / "shared" / "data" / "strecha"
 
 
 def _subset(reference, names):

@@ -35,7 +35,9 @@ from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.records import read_records
 
-CONFIG = pipeline_preset("fuseloc-heavy").with_feature(**{**DEMO_FEATURES, "max_keypoints": 256})
+# The paper's formula: on the tiny scene at 256 SIFT keypoints and VLAD-16 it localizes 6 of 8 queries,
+# the default fusion 2 of 8; this test compares two consumers of one map, so it wants many poses.
+CONFIG = pipeline_preset("fuseloc-heavy-paper").with_feature(**{**DEMO_FEATURES, "max_keypoints": 256})
 CONFIG = replace(CONFIG, global_descriptor=replace(CONFIG.global_descriptor, num_clusters=16))
 # Two 0.5-CPU actors fit the test session's 2 CPUs beside the Serve replica (0.5 CPU).
 BATCH = replace(BATCH_PRESETS["heavy"], batch_size=4, extract_cpus=0.5, match_cpus=0.5)
