@@ -37,11 +37,15 @@ COMMAND_MODULES = [
     "jobs.evaluate_cli",
     "jobs.dataset_cli",
     "jobs.scene_cli",
-    "jobs.pipeline_cli",
+    "jobs.global_cli",
+    "jobs.localize_cli",
+    "jobs.run_cli",
+    "jobs.demo_cli",
     "jobs.codebook_cli",
     "jobs.batch_cli",
-    "jobs.datasets_cli",
+    "jobs.submission_cli",
     "jobs.serve_cli",
+    "jobs.localize_images_cli",
     "jobs.infra_cli",
 ]
 

@@ -155,6 +155,9 @@ def add_localizer_args(p: argparse.ArgumentParser, preset: str | None = "light",
     p.add_argument("--nlist", type=int, default=None, help="IVF cells (default: 4 sqrt(points))")
     p.add_argument("--pose-threshold", type=float, default=None, metavar="PX",
                    help="RANSAC inlier threshold (original px; default: the preset's, 8)")
+    p.add_argument("--verification-threshold", type=float, default=None, metavar="S",
+                   help="least verification score of a returned pose ([0, 1]; 0: every pose returned, scored; "
+                        "default: the preset's operating point, docs/verification.md)")
 
 
 def localizer_config(args: argparse.Namespace, base=None):
@@ -189,6 +192,11 @@ def localizer_config(args: argparse.Namespace, base=None):
         if not args.pose_threshold > 0:
             raise ConfigError(f"--pose-threshold must be > 0 px, got {args.pose_threshold}")
         changes["pose"] = replace(config.pose, max_reproj_error=args.pose_threshold)
+    if args.verification_threshold is not None:
+        from ..pipeline.verification import DEFAULT_VERIFICATION
+
+        changes["verification"] = replace(config.verification or DEFAULT_VERIFICATION,
+                                          threshold=args.verification_threshold)
     return replace(config, **changes)
 
 
@@ -237,3 +245,11 @@ def fusion_from_args(base, args):
     from .localize_set import fusion_config
 
     return fusion_config(base, args.lambda_, args.truncation, args.normalize, args.global_scale)
+
+
+def add_benchmark_arg(p: argparse.ArgumentParser) -> None:
+    """The BENCHMARK positional of `dataset check|prepare` and `submission write`."""
+    from ..storage.datasets import DATASET_NAMES
+
+    p.add_argument("benchmark", choices=DATASET_NAMES, metavar="BENCHMARK",
+                   help=f"benchmark dataset: {', '.join(DATASET_NAMES)}")

@@ -1,13 +1,17 @@
-"""`fuseloc dataset ...`: import datasets and inspect dataset manifests.
+"""`fuseloc dataset ...`: import datasets, check and prepare benchmark downloads, inspect manifests.
 
     fuseloc dataset import-strecha ../shared/data/strecha/fountain-P11 --out data/fountain
     fuseloc dataset info data/fountain/dataset.json
+    fuseloc dataset check aachen datasets/aachen_v1.1           # what is missing or malformed
+    fuseloc dataset prepare aachen datasets/aachen_v1.1 --out data/aachen
+
+`dataset check` exits 2 with the list of problems, 0 with a summary of counts.
 """
 from __future__ import annotations
 
 import argparse
 
-from .cli_options import add_manifest_arg
+from .cli_options import add_benchmark_arg, add_manifest_arg
 
 
 def register(subparsers) -> None:
@@ -28,7 +32,7 @@ def register(subparsers) -> None:
     info = sub.add_parser("info", help="print a dataset's paths and map statistics")
     add_manifest_arg(info)
     info.set_defaults(func=_info)
-    from .datasets_cli import register_subcommands; register_subcommands(sub)  # noqa: E702  check, prepare (jobs/datasets_cli.py)
+    _register_benchmarks(sub)
 
 
 def _import_strecha(args: argparse.Namespace) -> int:
@@ -62,4 +66,64 @@ def _info(args: argparse.Namespace) -> int:
         print(f"ground truth  {m.ground_truth}  ({len(gt)} poses, {missing} queries without one)")
     for scene, offset in m.world_offsets.items():
         print(f"world offset  {scene}: {list(offset)} m")
+    return 0
+
+
+# ----------------------------------------------------------------------------- benchmarks
+
+
+def _register_benchmarks(dataset_subparsers) -> None:
+    """`check` and `prepare`: the public benchmarks' downloads."""
+    chk = dataset_subparsers.add_parser("check", help="inspect a benchmark download: what is missing or malformed",
+                                        description="Exit 0 with a summary of counts, or 2 with every problem found.")
+    add_benchmark_arg(chk)
+    chk.add_argument("root", metavar="ROOT", help="root folder of the benchmark's download")
+    _add_options(chk)
+    chk.set_defaults(func=_check)
+
+    prep = dataset_subparsers.add_parser("prepare", help="benchmark download -> FuseLoc dataset(s) (dataset.json)",
+                                         description="Checks the download first; writes one dataset per Cambridge "
+                                                     "scene or CMU slice (OUT/<scene>/, OUT/slice<N>/).")
+    add_benchmark_arg(prep)
+    prep.add_argument("root", metavar="ROOT", help="root folder of the benchmark's download")
+    prep.add_argument("--out", required=True, help="output folder")
+    _add_options(prep)
+    prep.set_defaults(func=_prepare)
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenes", nargs="+", default=None, metavar="SCENE",
+                   help="scene names (cambridge only; default: every scene folder found)")
+    p.add_argument("--hloc-dir", default=None, metavar="DIR",
+                   help="folder of hloc's models (cambridge only; default: "
+                        "ROOT/CambridgeLandmarks_Colmap_Retriangulated_1024px)")
+    p.add_argument("--slices", nargs="+", type=int, default=None, metavar="N",
+                   help="slice numbers (cmu only; default: every slice folder)")
+
+
+def _options(args: argparse.Namespace) -> dict:
+    from ..core.errors import ConfigError
+
+    given = {"scenes": args.scenes, "hloc_dir": args.hloc_dir, "slices": args.slices}
+    allowed = {"cambridge": {"scenes", "hloc_dir"}, "cmu": {"slices"}}.get(args.benchmark, set())
+    wrong = [k for k, v in given.items() if v is not None and k not in allowed]
+    if wrong:
+        raise ConfigError(f"--{wrong[0].replace('_', '-')} does not apply to {args.benchmark}")
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def _check(args: argparse.Namespace) -> int:
+    from ..storage.datasets import check_dataset
+
+    report = check_dataset(args.benchmark, args.root, **_options(args))
+    report.raise_for_problems()  # DatasetCheckError -> exit 2 with the list
+    print(report.summary())
+    return 0
+
+
+def _prepare(args: argparse.Namespace) -> int:
+    from ..storage.datasets import prepare_dataset
+
+    for path in prepare_dataset(args.benchmark, args.root, args.out, **_options(args)):
+        print(path)
     return 0

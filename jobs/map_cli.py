@@ -1,4 +1,4 @@
-"""`fuseloc map triangulate|attach MANIFEST ...`: the geometry of a map.
+"""`fuseloc map triangulate|attach|build|update ...`: a map's geometry and its codebook store.
 
     fuseloc map triangulate data/fountain/dataset.json --feature aliked-n16 --matcher mnn --out maps/
     fuseloc map attach data/cambridge/KingsCollege/dataset.json --feature sift --radius 5 --out maps/
@@ -6,6 +6,15 @@
 `triangulate` builds 3D points for the manifest's model of known poses; `attach` re-expresses
 the manifest's shipped SfM model with our features. Both print the model's statistics and the
 path of the model folder they wrote (its points2D index the stored keypoints).
+
+    fuseloc map build maps/map-aliked-n16-k1024-r1024-mnn/model --images data/fountain/images --store stores/fountain
+    fuseloc map update maps/map-aliked-n16-k1024-r1024-mnn --new-model new/model --images data/fountain/images \\
+        --store stores/fountain --out maps/update-1
+
+`build` (jobs/build_map.py) publishes a codebook version from the map on Ray, reading the
+feature settings and store from the map's map.json; `update` (jobs/update_map.py) adds posed
+images to the map and publishes a child version. Both run on a local Ray cluster, or on the
+cluster `--address` / `$RAY_ADDRESS` names, and print the version id.
 """
 from __future__ import annotations
 
@@ -13,7 +22,18 @@ import argparse
 import json
 import logging
 
-from .cli_options import add_feature_dir_arg, add_local_feature_args, add_manifest_arg, local_feature_config
+from .cli_options import (
+    add_feature_dir_arg,
+    add_fusion_args,
+    add_local_feature_args,
+    add_manifest_arg,
+    add_ray_args,
+    add_version_arg,
+    fusion_from_args,
+    local_feature_config,
+    map_feature_config,
+    renamed,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -74,8 +94,8 @@ def _attach(args) -> int:
 def register(subparsers) -> None:
     parser = subparsers.add_parser("map", help="map geometry: triangulate known poses, attach features to SfM")
     sub = parser.add_subparsers(dest="map_command", metavar="ACTION", required=True)
-    from .build_cli import register_build; register_build(sub)  # noqa: E702  `map build` (jobs/build_cli.py)
-    from .update_map import register_update; register_update(sub)  # noqa: E702  `map update` (jobs/update_map.py)
+    _register_build(sub)
+    _register_update(sub)
 
     tri = sub.add_parser("triangulate", help="triangulate 3D points for a model of known poses",
                          description="Extract features, match covisible pairs, verify matches against the "
@@ -107,3 +127,124 @@ def register(subparsers) -> None:
     att.add_argument("--min-track-length", type=int, default=2, metavar="N",
                      help="minimum observations per point (fewer: dropped; default: 2)")
     att.set_defaults(func=_attach)
+
+
+# ----------------------------------------------------------------------------- build, update
+
+
+def _register_build(map_subparsers) -> None:
+    p = map_subparsers.add_parser(
+        "build", help="build and publish a codebook version on Ray (fused descriptors, streamed reduce)",
+        description="Extract (or reuse) local and global features of the model's database images in a Ray "
+                    "actor pool, fuse each observation, reduce per-point sums range by range into the Zarr "
+                    "codebook store and publish a new version. Re-running with the same --spill-dir resumes.")
+    p.add_argument("model", metavar="MODEL",
+                   help="COLMAP model of the map (its points2D are the local features' keypoints)")
+    p.add_argument("--images", required=True, metavar="DIR",
+                   help="images folder (the model's image names are relative to it)")
+    p.add_argument("--store", required=True, help="codebook store (folder or URL) the version is published to")
+    p.add_argument("--preset", default="cpu", metavar="NAME", help="build preset: cpu-small, cpu, gpu (default: cpu)")
+    add_local_feature_args(p, feature=None, resize_max=None, inherited="the map's, from map.json")
+    add_feature_dir_arg(p, "precomputed features to reuse; default: the map's, from map.json")
+    p.add_argument("--global", dest="global_preset", default=None, metavar="NAME",
+                   help="global descriptor preset: vlad-aliked-64, gem-aliked, megaloc, ... "
+                        "(default: VLAD over the local features)")
+    p.add_argument("--vlad-clusters", type=int, default=None, metavar="K",
+                   help="VLAD vocabulary size (default: 64 for the default global descriptor)")
+    add_fusion_args(p, preset="default")
+    p.add_argument("--chunk-points", type=int, default=None, metavar="N",
+                   help="points per store chunk (also the reduce's unit; default: the build preset's)")
+    p.add_argument("--shard-images", type=int, default=None, metavar="N",
+                   help="images per shard (default: the build preset's)")
+    p.add_argument("--actors", type=int, default=None, metavar="N",
+                   help="maximum actor-pool size (default: the build preset's)")
+    p.add_argument("--gpus-per-actor", type=float, default=None, metavar="N",
+                   help="GPUs reserved per actor (networks on cuda if > 0; default: the build preset's)")
+    p.add_argument("--fit-sample", type=int, default=None, metavar="N",
+                   help="images the global descriptor is fitted on (default: the build preset's)")
+    p.add_argument("--spill-dir", default=None, metavar="DIR",
+                   help="resumable work folder (default: STORE.spill)")
+    p.add_argument("--keep-spill", action="store_true", help="keep the work folder after publishing")
+    p.add_argument("--skip-bad-images", action="store_true",
+                   help="skip unreadable database images (logged and listed in the version's meta) instead of failing")
+    add_ray_args(p)
+    p.set_defaults(func=_build)
+
+
+def config_from_args(args: argparse.Namespace):
+    """The BuildConfig the flags describe (the preset, then the flags that were given)."""
+
+    from ..pipeline.fusion import fusion_preset
+    from ..pipeline.global_features.registry import global_config, vlad_for
+    from .build.config import build_preset
+
+    feature, _ = map_feature_config(args, args.model)
+    if args.global_preset:
+        global_ = global_config(args.global_preset)
+    else:  # VLAD over the build's own local features: no second network to run
+        global_ = vlad_for(feature, args.vlad_clusters) if args.vlad_clusters is not None else vlad_for(feature)
+    fusion = fusion_from_args(fusion_preset(args.fusion), args)
+    changes = {"feature": feature, "global_": global_, "fusion": fusion, "keep_spill": args.keep_spill,
+               "skip_bad_images": args.skip_bad_images}
+    for flag, field in (("chunk_points", "chunk_points"), ("shard_images", "shard_images"), ("actors", "actors_max"),
+                        ("gpus_per_actor", "gpus_per_actor"), ("fit_sample", "fit_sample_images")):
+        if getattr(args, flag) is not None:
+            changes[field] = getattr(args, flag)
+    if args.actors is not None:
+        changes["actors_min"] = min(args.actors, build_preset(args.preset).actors_min)
+    return build_preset(args.preset, **changes)
+
+
+def _build(args) -> int:
+    from .build_map import build_map
+    from .ray_runtime import init_ray
+
+    config = config_from_args(args)
+    _, map_store = map_feature_config(args, args.model)
+    feature_dir = args.feature_dir if args.feature_dir is not None else map_store
+    init_ray(address=args.address, num_cpus=args.num_cpus, temp_dir=args.ray_temp_dir)
+    version = build_map(args.model, args.images, args.store, config, feature_dir=feature_dir,
+                        spill_dir=args.spill_dir)
+    print(version)
+    return 0
+
+
+def _register_update(map_subparsers) -> None:
+    p = map_subparsers.add_parser(
+        "update", help="add posed database images to a map and publish the codebook's child version",
+        description="Extract the new images' features, match them with their covisible old and new images, "
+                    "triangulate with the old points kept, add the new observations' fused descriptors to the "
+                    "stored sums and publish a child version that shares untouched chunks with its parent.")
+    p.add_argument("map", metavar="MAP", help="map folder the parent version was built from (model/, map.json)")
+    p.add_argument("--new-model", required=True, metavar="MODEL",
+                   help="COLMAP model of the new images (their poses and cameras; no points needed)")
+    renamed(p, "--new-images", "--new-model", " (it takes the new images' COLMAP model; the images are in --images)")
+    p.add_argument("--images", required=True, metavar="DIR",
+                   help="images folder (the model's image names are relative to it)")
+    p.add_argument("--store", required=True, help="codebook store (folder or URL) the child version is published to")
+    p.add_argument("--out", required=True, help="output folder (the updated map)")
+    add_version_arg(p, "the parent; default: the latest")
+    p.add_argument("--shard-images", type=int, default=None, metavar="N", help="images per shard (default: the cpu build preset's)")
+    p.add_argument("--actors", type=int, default=None, metavar="N", help="maximum actor-pool size (default: the cpu build preset's)")
+    p.add_argument("--spill-dir", default=None, metavar="DIR", help="resumable work folder (default: OUT/spill)")
+    p.add_argument("--keep-spill", action="store_true", help="keep the work folder after publishing")
+    add_ray_args(p)
+    p.set_defaults(func=_update)
+
+
+def _update(args) -> int:
+    from .build.config import BuildConfig
+    from .ray_runtime import init_ray
+
+    changes = {"keep_spill": args.keep_spill}
+    if args.shard_images is not None:
+        changes["shard_images"] = args.shard_images
+    if args.actors is not None:
+        changes.update(actors_max=args.actors, actors_min=min(1, args.actors))
+    config = BuildConfig(**changes)
+    init_ray(address=args.address, num_cpus=args.num_cpus, temp_dir=args.ray_temp_dir)
+    from .update_map import update_map
+
+    print(update_map(args.map, args.new_model, args.images, args.store, args.out, args.version, config,
+                     args.spill_dir))
+    return 0

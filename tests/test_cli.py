@@ -337,7 +337,7 @@ def test_run_config_reproduces_the_run(fountain, tmp_path, capsys):
     assert (run_dir / "results-light.txt").read_text() == first
 
     # flags apply on top of the recorded configuration, as on top of a preset
-    from fuseloc.jobs.pipeline_cli import run_config_from_args
+    from fuseloc.jobs.run_cli import run_config_from_args
 
     args = build_parser().parse_args(["run", "--config", str(tmp_path), "--localizer", "heavy", "--lambda", "0.3"])
     manifest, config = run_config_from_args(args)

@@ -83,7 +83,7 @@ def test_the_installed_cli_and_package(installed, tmp_path):
     wheel = {str(p.relative_to(site)) for p in (site / "fuseloc").rglob("*.py")}
     assert source == wheel, f"missing from the wheel: {sorted(source - wheel)[:10]}"
     # localization, evaluation and the stores import without the extras
-    code = ("import sys, fuseloc.jobs.localize_set, fuseloc.jobs.pipeline_cli, fuseloc.pipeline.localize, "
+    code = ("import sys, fuseloc.jobs.localize_set, fuseloc.jobs.run_cli, fuseloc.pipeline.localize, "
             "fuseloc.storage.codebook_store, fuseloc.jobs.evaluate_cli; "
             "print(sorted(m for m in ('ray', 'skimage', 'fastapi') if m in sys.modules))")
     run = _run([python, "-c", code], cwd=tmp_path)
