@@ -109,8 +109,9 @@ def _batch_cli(merged, codebook, preset: str, out, *flags) -> dict:
     return read_poses(path)
 
 
-def _served(merged, codebook, serve_preset: str) -> dict:
-    """Every query image sent over HTTP to the service `fuseloc serve CODEBOOK --preset P` runs."""
+def _served(merged, codebook, serve_preset: str, images: bool = True) -> dict:
+    """Every query sent over HTTP to the service `fuseloc serve CODEBOOK --preset P` runs: the
+    images (the replica encodes them), or the features the run cached for them."""
     from ray import serve
 
     from fuseloc.jobs.serve_cli import serve_config_from_args
@@ -123,13 +124,28 @@ def _served(merged, codebook, serve_preset: str) -> dict:
     serve.start(http_options={"host": "127.0.0.1", "port": port})
     try:
         with LocalizationClient(deploy(config), timeout=300) as client:
-            images = merged["out"] / "data"
-            root = json.loads((images / "dataset.json").read_text())["images"]
-            results = [client.localize_image((images / root / q.name).resolve(), q.camera, name=q.name)
-                       for q in merged["queries"]]
+            if images:
+                data = merged["out"] / "data"
+                root = json.loads((data / "dataset.json").read_text())["images"]
+                results = [client.localize_image((data / root / q.name).resolve(), q.camera, name=q.name)
+                           for q in merged["queries"]]
+            else:
+                local, global_ = _cached_query_features(merged)
+                results = [client.localize_features(local[q.name], global_[q.name], q.camera, q.name)
+                           for q in merged["queries"]]
     finally:
         serve.shutdown()
     return {r.name: r.cam_from_world for r in results if r.localized}
+
+
+def _cached_query_features(merged):
+    from fuseloc.storage.codebook_file import read_global_descriptors
+    from fuseloc.storage.feature_store import FeatureStore
+
+    (query_globals,) = (merged["out"] / "run").glob("global-*-queries.npz")
+    (store,) = (merged["out"] / "run" / "features").glob("*")
+    names = [q.name for q in merged["queries"]]
+    return {n: FeatureStore(store).get(n) for n in names}, read_global_descriptors(query_globals).as_dict()
 
 
 #: serve preset -> the pipeline preset whose localizer it runs (read from the presets, not chosen here)
@@ -177,7 +193,9 @@ def test_every_consumer_of_the_ray_store_gives_the_same_poses(merged, store, ser
     (query_features,) = (merged["out"] / "run" / "features").glob("*")
     _same_poses(_batch_cli(merged, store, preset, tmp_path / "batch", "--feature-dir", str(query_features),
                            "--global-descriptors", str(query_globals)), local, 1e-6, f"batch {preset}")
-    _same_poses(_served(merged, store, serve_preset), local, 1e-6, f"serve --preset {serve_preset}")
+    # images through the default service (its replicas encode them), the run's features through the city one
+    _same_poses(_served(merged, store, serve_preset, images=serve_preset == "default"), local, 1e-6,
+                f"serve --preset {serve_preset}")
     # against the reference builder's codebook: the same map up to float16 rounding of the means
     run = _run_results(merged, preset)
     assert len(set(local) & set(run)) >= 0.9 * max(len(run), 1)
