@@ -1,6 +1,7 @@
 """`fuseloc dataset ...`: import datasets, check and prepare benchmark downloads, inspect manifests.
 
     fuseloc dataset import-strecha ../shared/data/strecha/fountain-P11 --out data/fountain
+    fuseloc dataset create --model sfm/sparse/0 --images sfm/images --queries queries.txt --out data/mine
     fuseloc dataset info data/fountain/dataset.json
     fuseloc dataset check aachen datasets/aachen_v1.1           # what is missing or malformed
     fuseloc dataset prepare aachen datasets/aachen_v1.1 --out data/aachen
@@ -29,6 +30,19 @@ def register(subparsers) -> None:
     imp.add_argument("--name", default=None, help="dataset name (default: strecha-SCENE+SCENE...)")
     imp.set_defaults(func=_import_strecha)
 
+    cr = sub.add_parser("create", help="your COLMAP model + images + hloc query list (+ ground truth) -> dataset.json",
+                        description="Bring your own data: every path is checked, the manifest stores them relative "
+                                    "to itself. `fuseloc run OUT/dataset.json` then maps and localizes; a model whose "
+                                    "points2D are another feature's keypoints gets the run's features attached.")
+    cr.add_argument("--model", required=True, metavar="MODEL", help="COLMAP model folder (binary or text)")
+    cr.add_argument("--images", required=True, metavar="DIR", help="images folder (the model's names are relative to it)")
+    cr.add_argument("--queries", default=None, metavar="FILE", help="hloc query list (name MODEL WIDTH HEIGHT params...)")
+    cr.add_argument("--ground-truth", default=None, metavar="FILE",
+                    help="query poses, name qw qx qy qz tx ty tz (cam_from_world; default: none)")
+    cr.add_argument("--name", default=None, help="dataset name (default: the model's parent folder)")
+    cr.add_argument("--out", required=True, help="output folder (gets dataset.json)")
+    cr.set_defaults(func=_create)
+
     info = sub.add_parser("info", help="print a dataset's paths and map statistics")
     add_manifest_arg(info)
     info.set_defaults(func=_info)
@@ -42,6 +56,14 @@ def _import_strecha(args: argparse.Namespace) -> int:
 
     path = import_strecha([Path(s) for s in args.scene_dirs], args.out, query_every=args.query_every,
                           query_remainder=args.query_remainder, name=args.name)
+    print(path)
+    return _info(argparse.Namespace(manifest=path))
+
+
+def _create(args: argparse.Namespace) -> int:
+    from ..storage.manifest import create_manifest
+
+    path = create_manifest(args.out, args.model, args.images, args.queries, args.ground_truth, args.name)
     print(path)
     return _info(argparse.Namespace(manifest=path))
 

@@ -435,17 +435,34 @@ def records_path(results_path: str | Path) -> Path:
 
 
 def map_model(manifest, config: PipelineConfig, out_dir: str | Path, triangulate: bool = True) -> Path:
-    """The map's COLMAP model with points2D = the stored keypoints of `config.feature`: the
-    manifest's model when it already has 3D points (its tracks must index our features; the
-    codebook builder checks the keypoint positions), else triangulated from the known poses
-    into `out_dir/map-{feature}-{matcher}/model` (reused when present). With
-    `triangulate=False` a model without points is an error (CodebookError)."""
+    """The map's COLMAP model with points2D = the stored keypoints of `config.feature`:
+
+    - a model with 3D points whose map.json records exactly `config.feature`: itself;
+    - any other model with 3D points (an SfM model of your own, another feature's map): our
+      features attached to its observations (`pipeline.sfm_attach`) into
+      `out_dir/attach-{feature}-r5/model` (reused when present);
+    - a model of known poses without points: triangulated into
+      `out_dir/map-{feature}-{matcher}/model` (reused when present); with `triangulate=False`
+      that is an error (CodebookError)."""
+    from ..pipeline.sfm_attach import attach_features_to_model
     from ..pipeline.triangulation import MapPaths, run_name, triangulate_map
     from ..storage.colmap import read_model
+    from ..storage.map_info import read_map_info
 
     m = _manifest(manifest)
     if read_model(m.model).num_points3D() > 0:
-        return m.model
+        info = read_map_info(m.model)
+        if info is not None and info.feature == config.feature:
+            return m.model
+        attached = Path(out_dir) / f"attach-{config.feature.tag}-r5"
+        recorded = read_map_info(attached / "model")
+        if recorded is not None and recorded.feature == config.feature and (attached / "model").is_dir():
+            logger.info("map: reusing %s", attached / "model")
+            return attached / "model"
+        logger.info("map: the model's points2D are not %s keypoints: attaching them to its observations",
+                    config.feature.tag)
+        return attach_features_to_model(m.images, m.model, config.feature, out_dir,
+                                        feature_dir=Path(out_dir) / FEATURES_DIR)
     if not triangulate:
         raise CodebookError(f"the map model {m.model} has no 3D points and triangulation is disabled: "
                             "nothing to build a codebook from")

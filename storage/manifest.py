@@ -145,3 +145,32 @@ def load_manifest(path: str | Path) -> DatasetManifest:
         world_offsets={k: tuple(float(x) for x in v) for k, v in offsets.items()},
         source=path.resolve(),
     )
+
+
+def create_manifest(out: str | Path, model: str | Path, images: str | Path, queries: str | Path | None = None,
+                    ground_truth: str | Path | None = None, name: str | None = None) -> Path:
+    """Bring your own data: a COLMAP model (binary or text), its images folder, an hloc query
+    list and optional ground truth (`name qw qx qy qz tx ty tz`) -> `out/dataset.json`, every
+    path checked first (FormatError names each missing or malformed one) and stored relative to
+    the manifest. Returns the manifest path."""
+    from .poses import read_poses  # noqa: PLC0415
+    from .queries import read_query_list  # noqa: PLC0415
+
+    out = Path(out)
+    manifest_path = out / MANIFEST_NAME if out.suffix != ".json" else out
+    m = DatasetManifest(name=name or Path(model).resolve().parent.name, images=Path(images).resolve(),
+                        model=Path(model).resolve(), queries=None if queries is None else Path(queries).resolve(),
+                        ground_truth=None if ground_truth is None else Path(ground_truth).resolve())
+    m.check()
+    if m.queries is not None:
+        names = {q.name for q in read_query_list(m.queries)}
+        missing = sorted(n for n in names if not (m.images / n).is_file())
+        if missing:
+            raise FormatError(m.queries, None, f"{len(missing)} query image(s) not under {m.images}: {missing[:5]}")
+        if m.ground_truth is not None:
+            unknown = sorted(set(read_poses(m.ground_truth)) ^ names)
+            if unknown:
+                raise FormatError(m.ground_truth, None, f"ground truth and query list name different images: "
+                                                        f"{unknown[:5]}")
+    return save_manifest(m, manifest_path)
+
