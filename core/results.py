@@ -12,7 +12,10 @@ class LocalizationResult:
     then a failure (infinite error) in every evaluation, never some other image's pose.
 
     timings: seconds per stage, e.g. {"extract": .., "match": .., "pose": ..}.
-    info: free-form diagnostics (e.g. retrieved database image for the heavy variant).
+    info: free-form diagnostics (e.g. retrieved database image for the heavy variant;
+        "verification": the score, its cues and, for a refused pose, the pose itself).
+    score: the pose's verification score in [0, 1] (`pipeline.verification`), also for a pose
+        that verification refused; None when no pose was estimated or verification is off.
     """
 
     name: str
@@ -23,6 +26,7 @@ class LocalizationResult:
     variant: str = ""
     reason: str = ""  # why it failed, when it did
     info: dict = field(default_factory=dict)
+    score: float | None = None
 
     @property
     def localized(self) -> bool:

@@ -26,6 +26,7 @@ from ..core.shapes import check_finite, check_shape
 from .global_features.retrieval import RetrievalIndex
 from .localize import failure, localize_image, pose_result
 from .pose import PoseConfig, estimate_pose
+from .verification import DEFAULT_VERIFICATION, VerificationConfig, verify_pose
 
 logger = logging.getLogger(__name__)
 
@@ -34,10 +35,13 @@ VARIANT = "hloc"
 
 @dataclass(frozen=True)
 class HierarchicalConfig:
-    """num_retrieved: database images matched per query (hloc uses 10-50)."""
+    """num_retrieved: database images matched per query (hloc uses 10-50). verification: the
+    same pose verification as the direct localizer's (`LocalizerConfig.verification`), so the
+    two are compared at one operating point; None: off."""
 
     num_retrieved: int = 10
     pose: PoseConfig = field(default_factory=PoseConfig)
+    verification: VerificationConfig | None = DEFAULT_VERIFICATION
 
     def __post_init__(self):
         if self.num_retrieved < 1:
@@ -134,4 +138,8 @@ class HierarchicalLocalizer:
         t = time.perf_counter()
         estimate = estimate_pose(local.keypoints[rows], xyz, camera, self.config.pose)
         timings["pose"] = time.perf_counter() - t
-        return pose_result(name, VARIANT, estimate, len(rows), self.config.pose, timings, info)
+        t = time.perf_counter()
+        verdict = verify_pose(estimate, local.keypoints[rows], xyz, camera, self.config.pose.max_reproj_error,
+                              self.config.verification)
+        timings["verify"] = time.perf_counter() - t
+        return pose_result(name, VARIANT, estimate, len(rows), self.config.pose, timings, info, verdict)

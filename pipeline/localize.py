@@ -24,6 +24,7 @@ import pycolmap
 from ..core.codebook import Codebook
 from ..core.errors import ConfigError, ShapeError, UnknownNameError
 from ..core.features import LocalFeatures
+from ..core.geometry import quat_wxyz
 from ..core.results import LocalizationResult
 from ..core.shapes import check_finite
 from .codebook import codebook_fuser
@@ -32,6 +33,7 @@ from .global_features.retrieval import RetrievalIndex
 from .index import DescriptorIndex, IndexConfig, build_index
 from .pose import PoseConfig, PoseEstimate, estimate_pose
 from .query_encoder import QueryEncoder
+from .verification import DEFAULT_VERIFICATION, Verdict, VerificationConfig, verify_pose
 
 logger = logging.getLogger(__name__)
 
@@ -53,6 +55,8 @@ class LocalizerConfig:
     covisibility: vote the matches down to those the best-supported database views observe
     before RANSAC (`pipeline.covisibility`; None: every match goes to RANSAC, as in the paper).
     index: the FAISS index; pose: RANSAC-PnP.
+    verification: the score every pose gets and the threshold it must reach to be returned
+    (`pipeline.verification`; None: every RANSAC pose is returned, unscored).
     """
 
     variant: str = "light"
@@ -60,6 +64,7 @@ class LocalizerConfig:
     covisibility: CovisibilityFilterConfig | None = None
     index: IndexConfig = field(default_factory=IndexConfig)
     pose: PoseConfig = field(default_factory=lambda: LOCALIZER_POSE)
+    verification: VerificationConfig | None = DEFAULT_VERIFICATION
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -133,8 +138,12 @@ def failure(name: str, variant: str, reason: str, **kw) -> LocalizationResult:
 
 
 def pose_result(name: str, variant: str, estimate: PoseEstimate | None, num_matches: int,
-                pose_config: PoseConfig, timings: dict, info: dict) -> LocalizationResult:
-    """The LocalizationResult for an `estimate_pose` outcome (None -> failure with its reason)."""
+                pose_config: PoseConfig, timings: dict, info: dict,
+                verdict: Verdict | None = None) -> LocalizationResult:
+    """The LocalizationResult for an `estimate_pose` outcome (None -> failure with its reason)
+    and its verification `verdict` (`verify_pose`; a refused pose -> failure with the verdict's
+    reason, the score, and the pose kept in info["verification"]["pose"] for precision-recall
+    curves; None: no verification)."""
     if estimate is None:
         if num_matches < pose_config.min_inliers:
             reason = f"too few 2D-3D matches: {num_matches} < min_inliers={pose_config.min_inliers}"
@@ -142,8 +151,22 @@ def pose_result(name: str, variant: str, estimate: PoseEstimate | None, num_matc
             reason = f"RANSAC-PnP kept fewer than min_inliers={pose_config.min_inliers} inliers of {num_matches}"
         return failure(name, variant, reason, num_matches=num_matches, timings=timings, info=info)
     info = {**info, "pose": estimate.info}
+    score = None
+    if verdict is not None:
+        score, info["verification"] = verdict.score, verdict.to_info()
+        if not verdict.passed:
+            info["verification"]["pose"] = pose_to_info(estimate.cam_from_world)
+            return failure(name, variant, verdict.reason, num_matches=num_matches, num_inliers=estimate.num_inliers,
+                           timings=timings, info=info, score=score)
     return LocalizationResult(name=name, cam_from_world=estimate.cam_from_world, num_matches=num_matches,
-                              num_inliers=estimate.num_inliers, timings=timings, variant=variant, info=info)
+                              num_inliers=estimate.num_inliers, timings=timings, variant=variant, info=info,
+                              score=score)
+
+
+def pose_to_info(cam_from_world: pycolmap.Rigid3d) -> dict:
+    """A pose as JSON: {"qvec": [qw, qx, qy, qz], "tvec": [tx, ty, tz]} (world-to-camera)."""
+    return {"qvec": [float(v) for v in quat_wxyz(cam_from_world.rotation)],
+            "tvec": [float(v) for v in cam_from_world.translation]}
 
 
 def localize_image(localizer, image: np.ndarray, camera: pycolmap.Camera, name: str) -> LocalizationResult:
@@ -287,7 +310,8 @@ class Localizer:
         return out
 
     def estimate_fused(self, query: "FusedQuery", matches: "FusedMatches | None") -> LocalizationResult:
-        """One query's matches from `search_fused` -> covisibility vote -> RANSAC-PnP -> result."""
+        """One query's matches from `search_fused` -> covisibility vote -> RANSAC-PnP ->
+        verification -> result."""
         variant, timings, info = self.config.variant, dict(query.timings), dict(query.info)
         if matches is None:
             return failure(query.name, variant, "no keypoints in the query image", timings=timings, info=info)
@@ -301,9 +325,14 @@ class Localizer:
             rows, points = self.filter_matches(rows, points, info)
             timings["covisibility"] = time.perf_counter() - t
         t = time.perf_counter()
-        estimate = estimate_pose(query.keypoints[rows], self.codebook.xyz[points], query.camera, self.config.pose)
+        points2D, points3D = query.keypoints[rows], self.codebook.xyz[points]
+        estimate = estimate_pose(points2D, points3D, query.camera, self.config.pose)
         timings["pose"] = time.perf_counter() - t
-        return pose_result(query.name, variant, estimate, num_matches, self.config.pose, timings, info)
+        t = time.perf_counter()
+        verdict = verify_pose(estimate, points2D, points3D, query.camera, self.config.pose.max_reproj_error,
+                              self.config.verification)
+        timings["verify"] = time.perf_counter() - t
+        return pose_result(query.name, variant, estimate, num_matches, self.config.pose, timings, info, verdict)
 
 
 @dataclass

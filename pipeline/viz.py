@@ -23,7 +23,7 @@ from ..core.errors import FuseLocError, ShapeError
 from ..core.geometry import camera_center, project, to_camera
 from ..core.shapes import check_shape
 from ..storage.images import read_image
-from .evaluation import Evaluation, threshold_label
+from .evaluation import PRECISION_THRESHOLD, Evaluation, ScoreCurve, threshold_label
 
 logger = logging.getLogger(__name__)
 
@@ -118,6 +118,39 @@ def plot_error_cdf(evaluations: Mapping[str, Evaluation], path: str | Path, titl
     labels = ", ".join(threshold_label(t, r) for t, r in first.thresholds)
     fig.suptitle(title or f"Cumulative pose error over {first.num_queries} queries "
                           f"(recall at {labels}; failures never reach the curve)", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_precision_recall(curves: Mapping[str, ScoreCurve], path: str | Path, title: str | None = None) -> Path:
+    """Precision (returned poses within PRECISION_THRESHOLD) against recall, as the threshold on
+    the verification score moves (`pipeline.evaluation.ScoreCurve`): one curve per method and
+    recall threshold (solid: the finest, dashed: the coarsest), each run's operating threshold
+    marked with a dot."""
+    if not curves:
+        raise FuseLocError("plot_precision_recall: no curves to plot")
+    fig = Figure(figsize=(7.5, 5.5), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    for k, (label, c) in enumerate(curves.items()):
+        color = f"C{k}"
+        points = [c.at(float(s)) for s in c.score_thresholds]
+        precision = 100.0 * np.array([p for p, _, _ in points])
+        for j, style in ((0, "-"), (len(c.thresholds) - 1, "--")):
+            recall = 100.0 * np.array([r[j] for _, r, _ in points])
+            ax.plot(recall, precision, style, color=color, drawstyle="steps-post",
+                    label=f"{label}, recall at {threshold_label(*c.thresholds[j])}")
+            if c.operating_threshold is not None:
+                p, r, n = c.at(c.operating_threshold)
+                ax.plot([100 * r[j]], [100 * p], "o", color=color, ms=6)
+            if len(c.thresholds) == 1:
+                break
+    ax.set_xlabel("recall [% of all queries]")
+    ax.set_ylabel(f"precision [% of returned poses within {threshold_label(*PRECISION_THRESHOLD)}]")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 101)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(title or "Precision-recall over the verification score threshold (dots: operating point)",
+                 fontsize=10)
     return _save(fig, path)
 
 

@@ -2,8 +2,10 @@
 
 Columns: name, localized, qvec (qw qx qy qz, world-to-camera, COLMAP order; null when not
 localized), tvec (tx ty tz, or null), num_matches, num_inliers, one `time_<stage>` column of
-seconds per timed stage (null where a query did not time that stage), variant, reason, and
-info_json (the free-form `info` dict as JSON; NumPy values come back as lists/numbers).
+seconds per timed stage (null where a query did not time that stage), variant, reason,
+score (the verification score, `pipeline.verification`; null where no pose was scored; tables
+written before it existed read back with None), and info_json (the free-form `info` dict as
+JSON; NumPy values come back as lists/numbers).
 Files are written atomically: readers never see a half-written table.
 """
 from __future__ import annotations
@@ -58,6 +60,7 @@ def records_table(results: list[LocalizationResult]) -> pa.Table:
         columns[TIME_PREFIX + s] = pa.array([r.timings.get(s) for r in results], pa.float64())
     columns["variant"] = pa.array([r.variant for r in results], pa.string())
     columns["reason"] = pa.array([r.reason for r in results], pa.string())
+    columns["score"] = pa.array([None if r.score is None else float(r.score) for r in results], pa.float64())
     columns["info_json"] = pa.array([json.dumps(r.info, default=_json_default, sort_keys=True) for r in results],
                                     pa.string())
     table = pa.table(columns)
@@ -106,6 +109,6 @@ def read_records(path: str | Path) -> list[LocalizationResult]:
         out.append(LocalizationResult(
             name=row["name"], cam_from_world=pose, num_matches=int(row["num_matches"]),
             num_inliers=int(row["num_inliers"]), timings=timings, variant=row["variant"] or "",
-            reason=row["reason"] or "", info=info,
+            reason=row["reason"] or "", info=info, score=row.get("score"),
         ))
     return out

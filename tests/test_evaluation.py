@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pycolmap
@@ -264,3 +265,109 @@ def test_cli_evaluate_end_to_end(tmp_path, strecha_root, capsys):
     assert main(["evaluate", str(tmp_path / "results.txt"), str(tmp_path / "gt.txt"), "--model",
                  str(tmp_path / "nomodel"), "--out", str(tmp_path / "never")]) == 2
     assert "nomodel" in capsys.readouterr().err and not (tmp_path / "never").exists()
+
+
+# ----------------------------------------------------------------------------- precision and scores
+
+
+def _precision_set():
+    """Hand-made estimates with known errors: two right poses (within 5 m, 10 deg), two wrong
+    ones (30 m off; 15 deg off), one refused by verification (its pose kept in info), one not
+    localized."""
+    gt = {f"p{i}.jpg": _gt(30 + i) for i in range(6)}
+    est = {
+        "p0.jpg": gt["p0.jpg"],                                   # exact: right at every threshold
+        "p1.jpg": _perturbed(gt["p1.jpg"], 8.0, [0, 3.0, 0]),     # right (coarse only)
+        "p2.jpg": _perturbed(gt["p2.jpg"], 1.0, [30.0, 0, 0]),    # wrong: 30 m
+        "p3.jpg": _perturbed(gt["p3.jpg"], 15.0, [0.1, 0, 0]),    # wrong: 15 deg
+        "p4.jpg": None,                                           # refused (below)
+        "p5.jpg": None,                                           # no pose at all
+    }
+    refused = _perturbed(gt["p4.jpg"], 0.5, [0.05, 0, 0])        # a right pose that was refused
+    from fuseloc.pipeline.localize import pose_to_info
+
+    scores = {"p0.jpg": 0.9, "p1.jpg": 0.6, "p2.jpg": 0.3, "p3.jpg": 0.7, "p4.jpg": 0.2}
+    records = [LocalizationResult(n, est[n], num_matches=100, num_inliers=50, variant="light",
+                                  score=scores.get(n),
+                                  info={} if n == "p5.jpg" else {"verification": {
+                                      "score": scores[n], "threshold": 0.25, "passed": n != "p4.jpg",
+                                      **({"pose": pose_to_info(refused)} if n == "p4.jpg" else {})}})
+               for n in sorted(gt)]
+    return est, gt, records
+
+
+def test_precision_on_hand_made_estimates():
+    est, gt, records = _precision_set()
+    ev = evaluate(est, gt, records=records)
+    assert ev.num_localized == 4 and ev.num_wrong == 2
+    assert ev.precision == pytest.approx(2 / 4)
+    assert ev.precision_per_threshold == pytest.approx((1 / 4, 1 / 4, 2 / 4))
+    assert ev.recall == pytest.approx((1 / 6, 1 / 6, 2 / 6))
+    assert math.isnan(evaluate({}, gt).precision)  # nothing returned: precision undefined, not 0 or 1
+    assert evaluate({"p0.jpg": gt["p0.jpg"]}, gt).precision == 1.0
+    np.testing.assert_array_equal(ev.scores[:5], [0.9, 0.6, 0.3, 0.7, 0.2])
+    assert math.isnan(ev.scores[5]) and evaluate(est, gt).scores is None
+
+    table = ev.format_table("m")
+    assert "precision" in table.splitlines()[0] and "  50.0  " in table
+    d = json.loads(json.dumps(ev.to_dict(), allow_nan=False))
+    assert d["precision"] == pytest.approx(0.5) and d["num_wrong"] == 2
+    assert d["precision_threshold"]["label"] == "5m/10°"
+    assert [q["score"] for q in d["queries"]] == [0.9, 0.6, 0.3, 0.7, 0.2, None]
+    back = Evaluation.from_dict(d)
+    assert back.precision == ev.precision
+    np.testing.assert_array_equal(back.scores, ev.scores)
+    assert json.loads(json.dumps(evaluate({}, gt).to_dict()))["precision"] is None
+
+
+def test_score_curve_counts_refused_poses():
+    from fuseloc.pipeline.evaluation import score_curve
+
+    _, gt, records = _precision_set()
+    curve = score_curve(records, gt)
+    assert curve.operating_threshold == 0.25 and curve.num_queries == 6
+    assert curve.score_thresholds.tolist() == [0.0, 0.2, 0.3, 0.6, 0.7, 0.9]
+    p, r, n = curve.at(0.0)  # every scored pose, the refused right one included
+    assert (p, n) == (pytest.approx(3 / 5), 5) and r == pytest.approx((2 / 6, 2 / 6, 3 / 6))
+    assert curve.at(0.25)[:3:2] == (pytest.approx(2 / 4), 4)  # the run's own operating point
+    assert curve.at(0.6)[0] == pytest.approx(2 / 3)  # p0, p1 right; p3 wrong
+    assert curve.at(0.8) == (1.0, pytest.approx((1 / 6, 1 / 6, 1 / 6)), 1)
+    assert math.isnan(curve.at(0.95)[0]) and curve.at(0.95)[2] == 0
+    assert curve.threshold_for_precision(0.95) == 0.9
+    assert curve.threshold_for_precision(0.6) == 0.0
+    d = json.loads(json.dumps(curve.to_dict(), allow_nan=False))
+    assert d["num_returned"] == [5, 5, 4, 3, 2, 1] and d["precision"][-1] == 1.0
+    assert score_curve([LocalizationResult("p0.jpg", gt["p0.jpg"])], gt) is None  # no scores, no curve
+
+
+def test_score_reaches_records_and_summary(tmp_path, capsys):
+    est, gt, records = _precision_set()
+    path = write_records(records, tmp_path / "records.parquet")
+    back = read_records(path)
+    assert [r.score for r in back] == [0.9, 0.6, 0.3, 0.7, 0.2, None]
+    assert back[4].info["verification"]["pose"] == records[4].info["verification"]["pose"]
+
+    # A table written before the score column existed reads back with score None.
+    import pyarrow.parquet as pq
+
+    pq.write_table(pq.read_table(path).drop_columns(["score"]), tmp_path / "old.parquet")
+    assert all(r.score is None for r in read_records(tmp_path / "old.parquet"))
+
+    write_poses(gt, tmp_path / "gt.txt")
+    write_poses(est, tmp_path / "results.txt")
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(tmp_path / "results.txt"), str(tmp_path / "gt.txt"), "--records", str(path),
+                 "--out", str(out)]) == 0
+    assert "precision" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["precision"] == pytest.approx(0.5)
+    assert summary["precision_per_threshold"] == pytest.approx([0.25, 0.25, 0.5])
+    assert [q["score"] for q in summary["queries"]] == [0.9, 0.6, 0.3, 0.7, 0.2, None]
+    assert summary["score_curve"]["operating_threshold"] == 0.25
+    assert summary["score_curve"]["num_returned"][0] == 5
+    assert summary["plots"]["pr_curve"] == str(out / "pr_curve.png") and _is_png(out / "pr_curve.png")
+    # Without scores in the records there is no curve, and no plot of one.
+    write_records([replace(r, score=None) for r in records], tmp_path / "noscore.parquet")
+    assert main(["evaluate", str(tmp_path / "results.txt"), str(tmp_path / "gt.txt"), "--records",
+                 str(tmp_path / "noscore.parquet"), "--out", str(tmp_path / "e2"), "--no-plots"]) == 0
+    assert json.loads((tmp_path / "e2" / "summary.json").read_text())["score_curve"] is None

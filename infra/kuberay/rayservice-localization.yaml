@@ -58,6 +58,15 @@ spec:
               loss_scale: null
               seed: 0
               bound_by_min_inliers: true
+            verification:
+              threshold: 0.5
+              grid: 8
+              weights:
+              - -6.0
+              - 1.5
+              - 4.0
+              - 6.0
+              - -3.0
           extract: true
           max_body_bytes: 33554432
           max_keypoints: 16384
