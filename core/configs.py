@@ -19,10 +19,19 @@ from .errors import FuseLocError
 
 
 def config_to_dict(config) -> dict:
-    """A config dataclass -> a JSON-able dict (nested configs become nested dicts)."""
+    """A config dataclass -> plain JSON data: nested configs become nested dicts and tuples
+    lists, exactly what a reader of the JSON (or YAML) file gets back."""
     if not dataclasses.is_dataclass(config) or isinstance(config, type):
         raise FuseLocError(f"not a config dataclass: {type(config).__name__}")
-    return dataclasses.asdict(config)
+    return _plain(dataclasses.asdict(config))
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
 
 
 def config_from_dict(cls, d: dict):
