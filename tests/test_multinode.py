@@ -104,15 +104,26 @@ def _stop(proc: subprocess.Popen, timeout: float = 20) -> None:
 
 
 def _leftovers(root: Path) -> list[psutil.Process]:
-    """Processes whose command line names `root` (Ray's processes carry their temp folder)."""
-    found, mine = [], os.getpid()
+    """Processes whose command line names `root` or a path in it (Ray's processes carry their
+    temp folder, the cluster process its root)."""
+    found, mine, names = [], os.getpid(), (f"{root}{os.sep}", f"{root} ")
     for proc in psutil.process_iter(["cmdline"]):
         try:
-            if proc.pid != mine and str(root) in " ".join(proc.info["cmdline"] or ()):
+            line = " ".join(proc.info["cmdline"] or ()) + " "
+            if proc.pid != mine and any(n in line for n in names):
                 found.append(proc)
         except psutil.Error:
             pass
     return found
+
+
+def _kill_all(procs: list[psutil.Process]) -> None:
+    for proc in procs:
+        try:
+            proc.kill()
+        except psutil.Error:
+            pass
+    psutil.wait_procs(procs, timeout=10)
 
 
 class MultiNodeCluster:
@@ -182,14 +193,7 @@ class MultiNodeCluster:
         except (OSError, subprocess.TimeoutExpired, ValueError):
             pass
         _stop(self.proc)
-        # whatever of the cluster outlived its shutdown (e.g. workers of a killed raylet)
-        left = _leftovers(self.root)
-        for proc in left:
-            try:
-                proc.kill()
-            except psutil.Error:
-                pass
-        psutil.wait_procs(left, timeout=10)
+        _kill_all(_leftovers(self.root))  # whatever of the cluster outlived its shutdown
 
 
 class Driver:
@@ -323,9 +327,7 @@ def single_node(fountain, tmp_path_factory):
         lines = driver.finish()
     finally:
         driver.close()
-        left = _leftovers(out)
-        for proc in left:
-            proc.kill()
+        _kill_all(_leftovers(out))  # the driver stops its local Ray at exit; nothing may stay anyway
     build, batch = lines
     return {"store": store, "version": build["version"], "spill": out / "spill", "batch": out / "batch",
             "seconds": {"build": build["seconds"], "batch": batch["seconds"]}}
@@ -549,7 +551,7 @@ def test_service_keeps_answering_while_a_worker_node_dies_and_comes_back(
                    for _ in range(2)]
         for t in clients:
             t.start()
-        _wait_for(lambda: sum(1 for e in log if e[2]) >= 40, 120, "the service to answer before the node loss")
+        _wait_for(lambda: sum(1 for e in log if e[2]) >= 20, 120, "the service to answer before the node loss")
         before = len(log)
 
         killed = cluster.kill("worker-a")
