@@ -395,9 +395,9 @@ def test_build_finishes_after_losing_a_worker_node_and_equals_the_single_node_bu
     finally:
         driver.close()
     assert seen["done_after_kill"] < num_shards  # the node died in the middle of the map stage
-    # the map actor of the lost node was restarted on the survivor; every shard is done once
-    actors = [a for a in cluster.actors(MAP_ACTORS)]
-    assert any(a["restarts"] >= 1 for a in actors), actors
+    # the map actor of the lost node was restarted, on the survivor; every shard has its marker
+    restarted = [a for a in cluster.actors(MAP_ACTORS) if a["restarts"] >= 1]
+    assert restarted and all(a["node"] == "worker-b" for a in restarted), cluster.actors(MAP_ACTORS)
     assert _markers(spill) == num_shards
     attempts = sorted(p.name for p in (spill / "attempts").iterdir()) if (spill / "attempts").is_dir() else []
     _assert_same_codebook(store, result["version"], single_node["store"], single_node["version"])
@@ -425,8 +425,8 @@ def test_batch_finishes_after_losing_a_worker_node_and_equals_the_single_node_ba
     finally:
         driver.close()
     assert seen["done_after_kill"] < total
-    actors = cluster.actors("MapWorker(MapBatches(Query")
-    assert any(a["restarts"] >= 1 for a in actors), actors
+    restarted = [a for a in cluster.actors("MapWorker(MapBatches(Query") if a["restarts"] >= 1]
+    assert restarted and all(a["node"] == "worker-b" for a in restarted), cluster.actors("MapWorker")
 
     got = read_records(out / "records-heavy.parquet")
     want = read_records(single_node["batch"] / "records-heavy.parquet")
@@ -435,6 +435,7 @@ def test_batch_finishes_after_losing_a_worker_node_and_equals_the_single_node_ba
         assert (g.localized, g.num_matches, g.num_inliers, g.reason, g.variant) == (
             w.localized, w.num_matches, w.num_inliers, w.reason, w.variant), g.name
         assert g.info.get("retrieved") == w.info.get("retrieved"), g.name
+        assert getattr(g, "score", None) == getattr(w, "score", None), g.name  # the pose verification's
         if w.localized:
             np.testing.assert_array_equal(g.cam_from_world.matrix(), w.cam_from_world.matrix(), err_msg=g.name)
     assert sum(r.localized for r in got) >= 10 and not got[[r.name for r in got].index(OTHER_SCENE)].localized
