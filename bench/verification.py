@@ -1,20 +1,26 @@
 """Pose verification: fit the score's weights and choose the operating point, on real data.
 
-    .venv/bin/python -m bench.verification --datasets strecha city-small --fit strecha city-small --out outputs/bench
-    .venv/bin/python -m bench.verification --datasets strecha city-small city-small-s1 --fit strecha city-small
+    .venv/bin/python -m bench.verification --datasets strecha city-small city-small-s1 --fit strecha city-small \
+        --figure city-small-s1 docs/figures/verification-pr.png
 
-Every method of the benchmark (vanilla = local only, light and heavy with the default fusion,
-each also with the covisibility vote, and hloc top-10 mutual NN; bench/fuseloc_benchmark.py's
-setup: SIFT, exact search, RANSAC-PnP at 8 px, at most 10^4 iterations) localizes the queries
-with verification at threshold 0, so every pose is returned and scored and its cues recorded
-(`pipeline.verification`). A pose is labelled right when it is within (5 m, 10 deg) of the
-ground truth. The logistic model over the cues is fitted (IRLS, a small L2 penalty) on the
-`--fit` datasets' poses of every method, pooled; then, with those weights, precision and recall
-of each method are printed unverified (threshold 0) and at each candidate threshold, and the
-lowest threshold at which every method of the fit datasets reaches 95 % precision. Datasets
-not in `--fit` are held out: their rows measure the chosen point, they do not choose it.
+(docs/verification.md has its output.) Every method of the benchmark (vanilla = local only,
+light and heavy with the default fusion, each also with the covisibility vote, and hloc top-10
+mutual NN; bench/fuseloc_benchmark.py's setup: SIFT, exact search, RANSAC-PnP at 8 px, at most
+10^4 iterations) localizes the queries once with verification at threshold 0, so every pose is
+returned and scored and its cues recorded (`pipeline.verification`); a pose is right when it
+is within (5 m, 10 deg) of the ground truth. Then:
 
-Datasets and caches as in bench/fuseloc_benchmark.py (`OUT/<dataset>/`; the runs of this
+- the logistic model over the cues is fitted (IRLS, a small L2 penalty, sign constraints) on
+  the `--fit` datasets' poses of every method, pooled (without `--fit`: the shipped weights);
+- the operating point is the highest threshold at which no method of the fit datasets loses
+  more than 2 points of recall at (0.25 m, 2 deg) (`--threshold` reports another);
+- printed: median cues of right and wrong poses, precision and recall of every method
+  unverified and verified, what the wrong poses left are, and the lowest threshold that would
+  give every method 95 % precision. Datasets not in `--fit` are held out: their rows measure
+  the chosen point, they do not choose it.
+
+Datasets and caches as in bench/fuseloc_benchmark.py (`OUT/<dataset>/`, rendered and extracted
+on first use: city-small takes ~30 min of SIFT on the shared 2-core machine; the runs of this
 script go to `OUT/<dataset>/verify/`).
 """
 from __future__ import annotations
@@ -53,6 +59,7 @@ METHODS = [
 FINE = (0.25, 2.0)
 CANDIDATES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 TARGET_PRECISION = 0.95
+MAX_RECALL_DROP = 0.02  # of the recall at (0.25 m, 2 deg), against the unverified run
 
 
 @dataclass
@@ -115,23 +122,38 @@ def features(cues: dict) -> np.ndarray:
                      cues["reprojection"]])
 
 
-def fit_logistic(samples: list[Sample], l2: float = 1e-2, iterations: int = 50) -> np.ndarray:
+#: the sign each weight must have (bias free): more inliers, a higher inlier ratio and a wider
+#: coverage never lower the score, a larger reprojection error never raises it
+SIGNS = (0, 1, 1, 1, -1)
+
+
+def fit_logistic(samples: list[Sample], l2: float = 1e-2, iterations: int = 100) -> np.ndarray:
     """Weights w minimising the logistic loss of right/wrong over the scored samples plus
-    l2 * |w[1:]|^2 (Newton's method / IRLS)."""
+    l2 * |w[1:]|^2 (Newton's method / IRLS), with the signs of SIGNS: a weight fitted with the
+    wrong sign (cues are correlated: coverage grows with the inlier count) is fixed at 0 and
+    the rest refitted."""
     scored = [s for s in samples if s.cues is not None]
     X = np.stack([features(s.cues) for s in scored])
     y = np.array([s.right for s in scored], dtype=np.float64)
-    w = np.zeros(X.shape[1])
-    penalty = l2 * np.diag([0.0] + [1.0] * (X.shape[1] - 1))
-    for _ in range(iterations):
-        p = 1 / (1 + np.exp(-X @ w))
-        grad = X.T @ (p - y) + 2 * penalty @ w
-        hess = X.T @ (X * (p * (1 - p))[:, None]) + 2 * penalty
-        step = np.linalg.solve(hess, grad)
-        w -= step
-        if np.abs(step).max() < 1e-8:
-            break
-    return w
+    free = np.ones(X.shape[1], dtype=bool)
+    while True:
+        w = np.zeros(X.shape[1])
+        A = X[:, free]
+        penalty = l2 * np.diag([0.0 if j == 0 else 1.0 for j in np.flatnonzero(free)])
+        v = np.zeros(A.shape[1])
+        for _ in range(iterations):
+            p = 1 / (1 + np.exp(-A @ v))
+            grad = A.T @ (p - y) + 2 * penalty @ v
+            hess = A.T @ (A * (p * (1 - p))[:, None]) + 2 * penalty
+            step = np.linalg.solve(hess, grad)
+            v -= step
+            if np.abs(step).max() < 1e-9:
+                break
+        w[free] = v
+        wrong = [j for j, sign in enumerate(SIGNS) if sign and free[j] and np.sign(w[j]) == -sign]
+        if not wrong:
+            return w
+        free[wrong[0]] = False
 
 
 def rates(samples: list[Sample], weights, threshold: float) -> tuple[int, int, float, float, float]:
@@ -150,7 +172,21 @@ def groups(samples: list[Sample]) -> dict[tuple[str, str], list[Sample]]:
     return out
 
 
-def operating_point(samples: list[Sample], weights) -> float | None:
+def operating_point(samples: list[Sample], weights, max_recall_drop: float = MAX_RECALL_DROP) -> float:
+    """The highest score threshold (to 0.01) at which no method of any dataset loses more than
+    `max_recall_drop` of its recall at (0.25 m, 2 deg) against the unverified run: the most
+    precision the recall bar allows."""
+    best = 0.0
+    for t in np.round(np.arange(0.0, 1.0, 0.01), 2):
+        if all(rates(g, weights, 0.0)[3] - rates(g, weights, t)[3] <= max_recall_drop + 1e-9
+               for g in groups(samples).values()):
+            best = float(t)
+        else:
+            break
+    return best
+
+
+def precision_point(samples: list[Sample], weights) -> float | None:
     """The lowest score threshold (to 0.01) at which every method of every dataset reaches
     TARGET_PRECISION (None: none does)."""
     for t in np.round(np.arange(0.0, 1.0, 0.01), 2):
@@ -171,6 +207,41 @@ def table(samples: list[Sample], weights, thresholds) -> str:
             cells += [f"{k}/{n}", "n/a" if math.isnan(p) else f"{100 * p:.1f}", f"{100 * rf:.1f}", f"{100 * rc:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def wrong_kinds(samples: list[Sample], weights, threshold: float) -> str:
+    """What the wrong poses returned at `threshold` are, per dataset: a camera turned by a
+    multiple of 90 deg (within 5 deg) and metres away is one placed in front of a copy of the
+    facade design it sees, on the same street (0 deg) or another (90, 180 deg)."""
+    lines = []
+    for dataset in dict.fromkeys(s.dataset for s in samples):
+        wrong = [s for s in samples if s.dataset == dataset and s.cues is not None and not s.right
+                 and score_cues(s.cues, weights) >= threshold]
+        turned = [s for s in wrong if min(abs(s.r_err - a) for a in (0, 90, 180)) <= 5]
+        far = [s.t_err for s in turned]
+        lines.append(f"{dataset}: {len(wrong)} wrong poses returned at {threshold:g} over all methods, {len(turned)} "
+                     f"of them turned by 0, 90 or 180 deg (+-5)"
+                     + (f" at {min(far):.0f}-{max(far):.0f} m" if far else "")
+                     + f"; {sum(s.t_err > 200 for s in wrong)} more than 200 m off")
+    return "\n".join(lines)
+
+
+def plot_curves(samples: list[Sample], weights, threshold: float, dataset: str, path: Path,
+                methods=("vanilla", "heavy", "hloc")) -> Path:
+    """Precision-recall over the score threshold of `methods` on `dataset` (pipeline.viz)."""
+    from fuseloc.pipeline.evaluation import DEFAULT_THRESHOLDS, ScoreCurve
+    from fuseloc.pipeline.viz import plot_precision_recall
+
+    curves = {}
+    for (d, method), g in groups(samples).items():
+        if d != dataset or method not in methods:
+            continue
+        scored = [s for s in g if s.cues is not None]
+        curves[method] = ScoreCurve(np.array([score_cues(s.cues, weights) for s in scored]),
+                                    np.array([s.t_err for s in scored]), np.array([s.r_err for s in scored]),
+                                    len(g), (DEFAULT_THRESHOLDS[0], DEFAULT_THRESHOLDS[-1]), threshold)
+    return plot_precision_recall(curves, path, title=f"{dataset}: precision-recall over the verification score "
+                                                     f"(dots: the operating point {threshold:g})")
 
 
 def cue_table(samples: list[Sample]) -> str:
@@ -196,6 +267,10 @@ def main(argv=None) -> int:
                     help="datasets the weights are fitted and the threshold chosen on (default: no fit, "
                          "the shipped SCORE_WEIGHTS)")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
+    ap.add_argument("--figure", nargs=2, metavar=("DATASET", "PNG"), default=None,
+                    help="draw the precision-recall curves of vanilla, heavy and hloc on DATASET into PNG")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="report this operating point (default: choose it, see operating_point)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     samples = [s for name in args.datasets for s in run_methods(name, args.out)]
@@ -206,13 +281,23 @@ def main(argv=None) -> int:
         weights = fit_logistic(fit)
         print("fitted weights (bias, log inliers, inlier_ratio, coverage, reprojection):",
               "(" + ", ".join(f"{w:.2f}" for w in weights) + ")")
-        print("operating point on the fit datasets (every method >= 95 % precision):", operating_point(fit, weights))
     else:
         print("shipped weights:", SCORE_WEIGHTS)
-    print("operating point over all datasets given:", operating_point(samples, weights), "\n")
-    print(table(samples, weights, CANDIDATES[:4]))
+    chosen = args.threshold
+    if chosen is None:
+        chosen = operating_point(fit or samples, weights)
+        print(f"operating point ({'fit datasets' if fit else 'all datasets'}: the highest threshold losing at most "
+              f"{100 * MAX_RECALL_DROP:g} points of recall at 0.25m/2° for every method): {chosen:.2f}")
+    print("lowest threshold giving every method >= 95 % precision: fit datasets", precision_point(fit, weights)
+          if fit else "-", "/ all datasets", precision_point(samples, weights), "\n")
+    print(table(samples, weights, [chosen]))
     print()
-    print(table(samples, weights, CANDIDATES[4:]))
+    print(wrong_kinds(samples, weights, 0.0))
+    print(wrong_kinds(samples, weights, chosen))
+    print()
+    print(table(samples, weights, CANDIDATES))
+    if args.figure:
+        print("wrote", plot_curves(samples, weights, chosen, args.figure[0], Path(args.figure[1])))
     return 0
 
 

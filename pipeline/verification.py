@@ -34,11 +34,11 @@ from ..core.geometry import project
 
 #: (bias, log(inliers), inlier_ratio, coverage, reprojection): the logistic model's weights,
 #: fitted by `bench/verification.py` (docs/verification.md).
-SCORE_WEIGHTS: tuple[float, float, float, float, float] = (-6.0, 1.5, 4.0, 6.0, -3.0)
+SCORE_WEIGHTS: tuple[float, float, float, float, float] = (-2.87, 0.0, 0.0, 12.97, -5.49)
 CUES = ("inliers", "inlier_ratio", "coverage", "reprojection")
 
 #: The operating point: the threshold on the score (docs/verification.md).
-DEFAULT_THRESHOLD = 0.5
+DEFAULT_THRESHOLD = 0.27
 
 
 @dataclass(frozen=True)

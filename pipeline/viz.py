@@ -130,25 +130,27 @@ def plot_precision_recall(curves: Mapping[str, ScoreCurve], path: str | Path, ti
         raise FuseLocError("plot_precision_recall: no curves to plot")
     fig = Figure(figsize=(7.5, 5.5), dpi=100, layout="constrained")
     ax = fig.add_subplot()
+    top = 0.0
     for k, (label, c) in enumerate(curves.items()):
         color = f"C{k}"
         points = [c.at(float(s)) for s in c.score_thresholds]
         precision = 100.0 * np.array([p for p, _, _ in points])
         for j, style in ((0, "-"), (len(c.thresholds) - 1, "--")):
             recall = 100.0 * np.array([r[j] for _, r, _ in points])
-            ax.plot(recall, precision, style, color=color, drawstyle="steps-post",
+            ax.plot(recall, precision, style, color=color, lw=1.2,
                     label=f"{label}, recall at {threshold_label(*c.thresholds[j])}")
+            top = max(top, float(np.nanmax(recall, initial=0.0)))
             if c.operating_threshold is not None:
-                p, r, n = c.at(c.operating_threshold)
+                p, r, _ = c.at(c.operating_threshold)
                 ax.plot([100 * r[j]], [100 * p], "o", color=color, ms=6)
             if len(c.thresholds) == 1:
                 break
     ax.set_xlabel("recall [% of all queries]")
     ax.set_ylabel(f"precision [% of returned poses within {threshold_label(*PRECISION_THRESHOLD)}]")
-    ax.set_xlim(0, 100)
+    ax.set_xlim(0, min(100.0, 1.15 * top + 5))  # the curves, not the recall nobody reaches
     ax.set_ylim(0, 101)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="best")
     ax.set_title(title or "Precision-recall over the verification score threshold (dots: operating point)",
                  fontsize=10)
     return _save(fig, path)

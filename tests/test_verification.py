@@ -33,7 +33,7 @@ from fuseloc.storage.records import read_records, write_records
 from fuseloc.storage.strecha import scene_cameras
 
 OTHER_SITE, OTHER_QUERY = "Herz-Jesus-P25", "0004.jpg"
-LOOSE = replace(POSE, min_inliers=5)  # RANSAC returns its best wrong pose
+LOOSE = replace(POSE, min_inliers=5, max_iterations=10_000)  # RANSAC returns its best wrong pose
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,8 @@ def test_shuffled_correspondences_are_refused(fountain):  # noqa: F811
         estimate = estimate_pose(points2D, shuffled, fountain["camera"], LOOSE)
         if estimate is None:
             continue
-        assert pose_error(estimate.cam_from_world, fountain["truth"])[0] > 5.0  # known wrong
+        t, r = pose_error(estimate.cam_from_world, fountain["truth"])
+        assert t > 5.0 or r > 10.0, (t, r)  # known wrong: outside (5 m, 10 deg)
         verdict = verify_pose(estimate, points2D, shuffled, fountain["camera"], LOOSE.max_reproj_error,
                               DEFAULT_VERIFICATION)
         assert not verdict.passed and verdict.reason.startswith("verification: score"), verdict.cues

@@ -59,14 +59,14 @@ spec:
               seed: 0
               bound_by_min_inliers: true
             verification:
-              threshold: 0.5
+              threshold: 0.27
               grid: 8
               weights:
-              - -6.0
-              - 1.5
-              - 4.0
-              - 6.0
-              - -3.0
+              - -2.87
+              - 0.0
+              - 0.0
+              - 12.97
+              - -5.49
           extract: true
           max_body_bytes: 33554432
           max_keypoints: 16384
