@@ -35,16 +35,16 @@ from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.records import read_records
 
-# The paper's formula: on the tiny scene at 256 SIFT keypoints and VLAD-16 it localizes 6 of 8 queries,
-# the default fusion 2 of 8; this test compares two consumers of one map, so it wants many poses.
+# The paper's formula: on the tiny scene at 256 SIFT keypoints and VLAD-16 it returns more poses than the
+# default fusion; this test compares two consumers of one map (their returned and refused queries alike).
 CONFIG = pipeline_preset("fuseloc-heavy-paper").with_feature(**{**DEMO_FEATURES, "max_keypoints": 256})
 CONFIG = replace(CONFIG, global_descriptor=replace(CONFIG.global_descriptor, num_clusters=16))
 # Two 0.5-CPU actors fit the test session's 2 CPUs beside the Serve replica (0.5 CPU).
 BATCH = replace(BATCH_PRESETS["heavy"], batch_size=4, extract_cpus=0.5, match_cpus=0.5)
-# Measured on seed 0 (256 SIFT keypoints, VLAD-16, heavy): 6 of the 8 queries (0.75) localized,
-# the same 6 by both paths (512 keypoints: 7 of 8, ~15 s slower); the floor leaves room for one
-# query lost to platform differences.
-MIN_LOCALIZED = 5 / 8
+# Measured on seed 0 (256 SIFT keypoints, VLAD-16, heavy, the paper's formula): 5 of 8 poses come back
+# unverified but only 2 are right (the others 24-308 m off); verification (on by default) returns
+# exactly those 2, by both paths (docs/verification.md). The floor keeps at least one returned pose to compare.
+MIN_LOCALIZED = 1 / 8
 
 
 def free_port() -> int:
