@@ -34,11 +34,11 @@ def register(subparsers) -> None:
                         description="Bring your own data: every path is checked, the manifest stores them relative "
                                     "to itself. `fuseloc run OUT/dataset.json` then maps and localizes; a model whose "
                                     "points2D are another feature's keypoints gets the run's features attached.")
-    cr.add_argument("--model", required=True, metavar="MODEL", help="COLMAP model folder (binary or text)")
+    cr.add_argument("--model", required=True, metavar="MODEL", help="COLMAP model of the map (a folder, binary or text)")
     cr.add_argument("--images", required=True, metavar="DIR", help="images folder (the model's names are relative to it)")
     cr.add_argument("--queries", default=None, metavar="FILE", help="hloc query list (name MODEL WIDTH HEIGHT params...)")
     cr.add_argument("--ground-truth", default=None, metavar="FILE",
-                    help="query poses, name qw qx qy qz tx ty tz (cam_from_world; default: none)")
+                    help="ground-truth poses (of the queries: name qw qx qy qz tx ty tz, cam_from_world; default: none)")
     cr.add_argument("--name", default=None, help="dataset name (default: the model's parent folder)")
     cr.add_argument("--out", required=True, help="output folder (gets dataset.json)")
     cr.set_defaults(func=_create)

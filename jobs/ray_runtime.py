@@ -78,7 +78,10 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, temp_dir: 
     runtime_env = {"env_vars": {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}}
     if address:
         logger.info("joining the Ray cluster at %s", address)
-        ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+        if _is_loopback(address):  # a local cluster of ours: its node is registered as 127.0.0.1
+            _join_loopback(ray, dict(address=address, log_to_driver=False, runtime_env=runtime_env))
+        else:
+            ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
     else:
         kwargs = {}
         if temp_dir is not None:
@@ -111,6 +114,27 @@ def token_auth_enabled() -> bool | None:
     except ImportError:
         return None
     return get_authentication_mode() == AuthenticationMode.TOKEN
+
+
+def _is_loopback(address: str) -> bool:
+    host = address.split("://")[-1].rsplit(":", 1)[0].strip("[]")
+    return host in (LOOPBACK, "localhost", "::1")
+
+
+def _join_loopback(ray, kwargs: dict) -> None:
+    """Join a cluster bound to loopback (another `fuseloc` command's local cluster, a test
+    session's): the driver must look for its raylet at 127.0.0.1 too, which Ray only does in
+    its single-machine mode (otherwise it waits for a node at the machine's address)."""
+    from ray._private import ray_constants  # noqa: PLC0415
+
+    single = ray_constants.ENABLE_RAY_CLUSTER
+    if single:
+        ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        ray.init(_node_ip_address=LOOPBACK, **kwargs)
+    finally:
+        if single:
+            ray_constants.ENABLE_RAY_CLUSTER = True
 
 
 def _start_local(ray, kwargs: dict) -> None:

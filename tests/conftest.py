@@ -1,6 +1,7 @@
 """Shared fixtures. Real data lives in ../shared (present in CI); missing data fails, never skips."""
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -51,3 +52,35 @@ def ray_session(tmp_path_factory):
     init_ray(num_cpus=2, temp_dir=tmp_path_factory.mktemp("ray"), object_store_memory=1 << 30)
     yield ray
     ray.shutdown()
+
+
+BUCKET = "fuseloc-test"
+S3_ENV = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION", "AWS_ENDPOINT_URL")
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A real S3 API (moto server, in-memory) on a free loopback port, with the environment
+    pointing s3fs at it; restored afterwards. One per session: moto's backend is per process,
+    so a second server in the same run would already hold the bucket."""
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one log line per request otherwise
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
+    saved = {k: os.environ.get(k) for k in S3_ENV}
+    os.environ.update(AWS_ACCESS_KEY_ID="fuseloc-test", AWS_SECRET_ACCESS_KEY="fuseloc-test",
+                      AWS_DEFAULT_REGION="us-east-1", AWS_ENDPOINT_URL=endpoint)
+    import s3fs
+
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    fs.mkdir(BUCKET)
+    yield endpoint
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    server.stop()

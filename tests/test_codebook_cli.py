@@ -10,8 +10,8 @@ import uuid
 
 import pytest
 import zarr
+from conftest import BUCKET
 from test_codebook_store import assert_codebooks_equal, begin_for, make_codebook, write_ranges
-from test_object_store import BUCKET, s3_server  # noqa: F401  (the session's S3 server fixture)
 
 from fuseloc.jobs.cli import main
 from fuseloc.storage.codebook_file import load_codebook, save_codebook

@@ -80,17 +80,18 @@ def test_store_naming_a_local_hub_folder_runs_nothing(tmp_path, clean_hub_env, m
     evil = hub_folder(tmp_path / "bucket-writer", marker)
     store = store_with_global(tmp_path, GlobalConfig(name="hub", hub_repo=str(evil), hub_entry="get_trained_model",
                                                      hub_source="local", resize=(64, 64)))
-    encoder = encoder_of(store)  # the version itself loads: its data is fine
+    open_codebook(store)  # the version itself loads: its data is fine
+    # the consumer refuses it up front, before any query or download
     with pytest.raises(UntrustedHubModelError, match=r"refusing torch\.hub model .*bucket-writer.*local folder"
                                                      r".*megaloc.*eigenplaces.*salad.*FUSELOC_HUB_DIRS") as info:
-        encoder.encode(IMAGE)
+        encoder_of(store)
     assert isinstance(info.value, FuseLocError)
     assert not marker.exists()
     # an operator who configured a local copy of a published model changes nothing for it
     good = hub_folder(tmp_path / "operator-copy", tmp_path / "operator-ran")
     monkeypatch.setenv("FUSELOC_HUB_DIRS", f"eigenplaces={good}")
     with pytest.raises(UntrustedHubModelError, match="local folder"):
-        encoder_of(store).global_extractor
+        encoder_of(store)
     assert not marker.exists() and not (tmp_path / "operator-ran").exists()
     assert not clean_hub_env.exists()  # torch.hub was never called
 

@@ -25,9 +25,11 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import replace
@@ -315,10 +317,13 @@ def single_node(fountain, tmp_path_factory):
     """The reference: the build, then the batch job on its codebook, on a single-node Ray (2 CPUs)
     started by a driver of its own (the same configurations as the multi-node runs)."""
     out = tmp_path_factory.mktemp("multinode_single")
+    # Ray's socket paths must stay under the 107-byte limit of Unix sockets, whatever pytest's
+    # base temp folder is: the local cluster's files go to a short folder of their own
+    ray_dir = Path(tempfile.mkdtemp(prefix="fl-ray-"))
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    env.update(RAY_TMPDIR=str(out), TMPDIR=str(out))
+    env.update(RAY_TMPDIR=str(ray_dir), TMPDIR=str(ray_dir))
     store = out / "store"
-    spec = {"local_temp": str(out / "ray"), "jobs": [
+    spec = {"local_temp": str(ray_dir / "ray"), "jobs": [
         {"kind": "build", "model": fountain["model"], "images": fountain["images"], "store": store,
          "spill": out / "spill"},
         {"kind": "batch", "manifest": fountain["batch_manifest"], "codebook": store, "out": out / "batch"}]}
@@ -327,7 +332,8 @@ def single_node(fountain, tmp_path_factory):
         lines = driver.finish()
     finally:
         driver.close()
-        _kill_all(_leftovers(out))  # the driver stops its local Ray at exit; nothing may stay anyway
+        _kill_all(_leftovers(out) + _leftovers(ray_dir))  # the driver stops its Ray at exit; nothing may stay anyway
+        shutil.rmtree(ray_dir, ignore_errors=True)
     build, batch = lines
     return {"store": store, "version": build["version"], "spill": out / "spill", "batch": out / "batch",
             "seconds": {"build": build["seconds"], "batch": batch["seconds"]}}
@@ -342,8 +348,9 @@ def cluster(tmp_path_factory):
     and started once more in a fresh folder."""
     roots = []
     for attempt in range(2):
-        # a short folder: Ray's socket paths must stay under the 107-byte limit of Unix sockets
-        roots.append(Path(tmp_path_factory.mktemp("mn")))
+        # a short folder whatever pytest's base temp is: Ray's socket paths must stay under the
+        # 107-byte limit of Unix sockets
+        roots.append(Path(tempfile.mkdtemp(prefix="fl-mn-")))
         c = MultiNodeCluster(roots[-1])
         try:
             c.ready()
@@ -356,7 +363,10 @@ def cluster(tmp_path_factory):
         yield c
     finally:
         c.close()
-    assert not [p for root in roots for p in _leftovers(root)], "processes of the cluster outlived it"
+    left = [p for root in roots for p in _leftovers(root)]
+    for root in roots:
+        shutil.rmtree(root, ignore_errors=True)
+    assert not left, "processes of the cluster outlived it"
 
 
 # ----------------------------------------------------------------------------- the jobs

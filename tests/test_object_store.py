@@ -13,7 +13,6 @@ PyPI, so it is not exercised here.
 """
 from __future__ import annotations
 
-import logging
 import multiprocessing as mp
 import os
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BUCKET  # noqa: E402  (the session's S3 server lives in conftest.py)
 
 # Every store test that takes the `store` fixture is collected here again, with the fixture
 # below: the object-store path passes the same codebook and versioning tests as the local one.
@@ -41,36 +41,7 @@ from test_codebook_store import (  # noqa: F401
 
 from fuseloc.storage.codebook_store import CodebookStore
 
-BUCKET = "fuseloc-test"
 SPAWN = mp.get_context("spawn")  # zarr and s3fs run event-loop threads: never fork them
-S3_ENV = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION", "AWS_ENDPOINT_URL")
-
-
-@pytest.fixture(scope="session")
-def s3_server():
-    """A real S3 API (moto server, in-memory) on a free loopback port, with the environment
-    pointing s3fs at it; restored afterwards."""
-    from moto.server import ThreadedMotoServer
-
-    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # one log line per request otherwise
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    host, port = server.get_host_and_port()
-    endpoint = f"http://{host}:{port}"
-    saved = {k: os.environ.get(k) for k in S3_ENV}
-    os.environ.update(AWS_ACCESS_KEY_ID="fuseloc-test", AWS_SECRET_ACCESS_KEY="fuseloc-test",
-                      AWS_DEFAULT_REGION="us-east-1", AWS_ENDPOINT_URL=endpoint)
-    import s3fs
-
-    fs = s3fs.S3FileSystem(skip_instance_cache=True)
-    fs.mkdir(BUCKET)
-    yield endpoint
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-    server.stop()
 
 
 @pytest.fixture
