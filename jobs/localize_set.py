@@ -351,11 +351,12 @@ def encode_queries(encoder, images_root: str | Path, names: Sequence[str], featu
     names = list(names)
     todo = [n for n in names if n not in store or n not in cached]
     for name in tqdm(todo, desc=f"query features ({encoder.feature.tag})", unit="img", disable=len(todo) < 2):
-        image = read_image(Path(images_root) / name)
-        local = store.get(name) if name in store else None
-        if local is None:
+        # the pixels only where something still needs them (a VLAD over stored features does not)
+        needs_pixels = name not in store or encoder.needs_image_for_global()
+        image = read_image(Path(images_root) / name) if needs_pixels else None
+        if name not in store:
             store.put(name, encoder.local(image))
-            local = store.get(name)  # the float32 round trip every later reader sees
+        local = store.get(name)  # the float32 round trip every later reader sees
         if name not in cached:
             cached[name] = encoder.global_(image, local)
     if todo:

@@ -39,6 +39,7 @@ import signal
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -121,38 +122,38 @@ def _is_loopback(address: str) -> bool:
     return host in (LOOPBACK, "localhost", "::1")
 
 
-def _join_loopback(ray, kwargs: dict) -> None:
-    """Join a cluster bound to loopback (another `fuseloc` command's local cluster, a test
-    session's): the driver must look for its raylet at 127.0.0.1 too, which Ray only does in
-    its single-machine mode (otherwise it waits for a node at the machine's address)."""
+@contextmanager
+def _single_machine_mode(on: bool = True):
+    """Ray's single-machine mode (`ray_constants.ENABLE_RAY_CLUSTER` False, as on macOS /
+    Windows) for one `ray.init`: only in it does Ray keep a loopback node IP instead of
+    replacing it with the machine's address."""
     from ray._private import ray_constants  # noqa: PLC0415
 
-    single = ray_constants.ENABLE_RAY_CLUSTER
-    if single:
+    switch = on and ray_constants.ENABLE_RAY_CLUSTER
+    if switch:
         ray_constants.ENABLE_RAY_CLUSTER = False
     try:
-        ray.init(_node_ip_address=LOOPBACK, **kwargs)
+        yield
     finally:
-        if single:
+        if switch:
             ray_constants.ENABLE_RAY_CLUSTER = True
+
+
+def _join_loopback(ray, kwargs: dict) -> None:
+    """Join a cluster bound to loopback (another `fuseloc` command's local cluster, a test
+    session's): the driver must look for its raylet at 127.0.0.1 too."""
+    with _single_machine_mode():
+        ray.init(_node_ip_address=LOOPBACK, **kwargs)
 
 
 def _start_local(ray, kwargs: dict) -> None:
-    from ray._private import ray_constants  # noqa: PLC0415
-
     node_ip = os.environ.get(NODE_IP_ENV) or LOOPBACK
     token = secrets.token_hex(8)
     os.environ[CLUSTER_TOKEN_ENV] = token  # every process the cluster starts inherits it
-    # Ray replaces a loopback node IP with the machine's address unless it runs in its
-    # single-machine mode (ray_constants.ENABLE_RAY_CLUSTER False, as on macOS / Windows).
-    single = node_ip == LOOPBACK and ray_constants.ENABLE_RAY_CLUSTER
-    if single:
-        ray_constants.ENABLE_RAY_CLUSTER = False
     try:
-        ray.init(_node_ip_address=node_ip, **kwargs)
+        with _single_machine_mode(node_ip == LOOPBACK):
+            ray.init(_node_ip_address=node_ip, **kwargs)
     finally:
-        if single:
-            ray_constants.ENABLE_RAY_CLUSTER = True
         os.environ.pop(CLUSTER_TOKEN_ENV, None)  # the driver's own later children are not the cluster's
     from ray._private import worker as ray_worker  # noqa: PLC0415
 
