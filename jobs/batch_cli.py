@@ -3,6 +3,7 @@
     fuseloc batch localize data/dataset.json --codebook stores/city --localizer heavy --out runs/heavy
     fuseloc batch localize data/dataset.json --codebook map/codebook.npz --localizer light --out runs/light \\
         --feature-dir map/features/sift-k512-r640 --global-descriptors map/global-vlad16-sift-k512-r640-queries.npz
+    fuseloc batch localize data/dataset.json --codebook stores/city --variant hloc --out runs/hloc   # the baseline
 
 Writes results-{label}.txt, records-{label}.parquet, batch.json and (with ground truth)
 summary.json into --out; re-running the same command resumes (queries with records are skipped).
@@ -14,10 +15,12 @@ from pathlib import Path
 
 from .cli_options import (
     add_feature_dir_arg,
+    add_hloc_args,
     add_localizer_args,
     add_manifest_arg,
     add_ray_args,
     add_version_arg,
+    method_configs,
     renamed,
 )
 
@@ -26,10 +29,9 @@ def _config(args):
     from dataclasses import replace
 
     from .batch_localize import BatchConfig
-    from .cli_options import localizer_config
 
-    base = BatchConfig(localizer=localizer_config(args))
-    localizer = base.localizer
+    method, localizer, hloc, matcher = method_configs(args)
+    base = BatchConfig(localizer=localizer, method=method, hloc=hloc, matcher=matcher)
     changes = {k: getattr(args, k) for k in ("batch_size", "extract_actors", "match_actors") if getattr(args, k) is not None}
     if args.actor_cpus is not None:
         changes.update(extract_cpus=args.actor_cpus, match_cpus=args.actor_cpus)
@@ -56,7 +58,8 @@ def register(subparsers) -> None:
     lo.add_argument("--codebook", required=True,
                     help="codebook: a .npz file, a store folder or a store URL (s3://...)")
     add_version_arg(lo)
-    add_localizer_args(lo)
+    add_localizer_args(lo, variants=("light", "heavy", "hloc"))
+    add_hloc_args(lo)
     lo.add_argument("--out", required=True, type=Path, help="output folder (records parts, results, summary)")
     add_ray_args(lo, local_cluster=False, modules=("ray", "ray.data"))
     add_feature_dir_arg(lo, "the queries', precomputed; default: extracted by the feature actors")

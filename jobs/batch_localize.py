@@ -42,7 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import ConfigError, FuseLocError, ShapeError, UnknownNameError
-from ..pipeline.localize import LOCALIZER_PRESETS, LocalizerConfig
+from ..pipeline.hloc_baseline import HierarchicalConfig
+from ..pipeline.localize import LOCALIZER_POSE, LOCALIZER_PRESETS, LocalizerConfig, localizer_preset
+from ..pipeline.matchers import MatcherConfig
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +58,9 @@ class BatchConfig:
     """How to run a batch localization.
 
     localizer: variant, ratio test, index and RANSAC settings (the run's fingerprint with the map).
+    method: "fuseloc" (the localizer) or "hloc", the hierarchical baseline with `hloc` and
+        `matcher` (top-k retrieval over the codebook's database globals, 2D-2D matching against
+        the database features the codebook records, lifted to 3D through its map model).
     version: codebook store version (None: the latest; a .npz codebook has one, its file name).
     features: precomputed query local features, a FeatureStore folder (e.g.
         `features/sift-k512-r640`); None: extracted from the images by stage 1.
@@ -69,6 +74,9 @@ class BatchConfig:
     """
 
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    method: str = "fuseloc"
+    hloc: HierarchicalConfig = field(default_factory=HierarchicalConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
     version: str | None = None
     features: str | Path | None = None
     global_descriptors: str | Path | None = None
@@ -82,6 +90,10 @@ class BatchConfig:
     plots: bool = False
 
     def __post_init__(self):
+        from .localize_set import METHODS
+
+        if self.method not in METHODS:
+            raise UnknownNameError("localization method", self.method, METHODS)
         for name in ("batch_size", "extract_actors", "match_actors", "num_threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"BatchConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -91,8 +103,13 @@ class BatchConfig:
 
 
 #: Named configurations (`fuseloc batch localize --localizer NAME`): one per localizer preset
-#: (`pipeline.localize.LOCALIZER_PRESETS`), so a batch run localizes as `fuseloc run` does.
-BATCH_PRESETS: dict[str, BatchConfig] = {name: BatchConfig(localizer=c) for name, c in LOCALIZER_PRESETS.items()}
+#: (`pipeline.localize.LOCALIZER_PRESETS`), so a batch run localizes as `fuseloc run` does, and
+#: `hloc`, the hierarchical baseline at the same RANSAC and verification as the presets.
+BATCH_PRESETS: dict[str, BatchConfig] = {
+    **{name: BatchConfig(localizer=c) for name, c in LOCALIZER_PRESETS.items()},
+    "hloc": BatchConfig(localizer=localizer_preset("light"), method="hloc",
+                        hloc=HierarchicalConfig(pose=LOCALIZER_POSE)),
+}
 
 
 def batch_preset(name: str) -> BatchConfig:
@@ -244,18 +261,41 @@ class QueryLocalizerActor:
     returns (name, localized, part) rows. The codebook arrives as an object-store reference
     (one copy for every actor on a node); the FAISS index is built once, here."""
 
-    def __init__(self, codebook_ref: list, localizer_config: LocalizerConfig, parts_dir: str, num_threads: int):
+    def __init__(self, codebook_ref: list, localizer_config: LocalizerConfig, parts_dir: str, num_threads: int,
+                 method: str = "fuseloc", hloc_config: HierarchicalConfig | None = None,
+                 matcher_config: MatcherConfig | None = None):
         import dataclasses
 
         import ray
 
-        from ..pipeline.localize import Localizer
+        from .localize_set import make_localizer
 
         codebook = ray.get(codebook_ref[0])  # wrapped in a list so Ray hands over the reference
         index_config = dataclasses.replace(localizer_config.index, num_threads=num_threads)
-        self.localizer = Localizer(codebook, config=dataclasses.replace(localizer_config, index=index_config))
+        self.method = method
+        self.localizer = make_localizer(codebook, method, dataclasses.replace(localizer_config, index=index_config),
+                                        hloc_config, matcher_config)
+        self.dim = codebook.dim
         self.parts_dir = Path(parts_dir)
         _limit_threads(num_threads)
+
+    def _localize(self, queries: list) -> dict:
+        """(name, LocalFeatures, global `[G]`, camera, timings) per query -> results by name. The
+        direct localizer fuses and searches the whole batch at once; hloc goes query by query
+        (its 2D-2D matching is per retrieved image anyway)."""
+        if self.method == "hloc":
+            results = {}
+            for name, local, gdesc, camera, timings in queries:
+                r = self.localizer.localize_features(local, gdesc, camera, name)
+                r.timings = {**timings, **r.timings}
+                results[name] = r
+            return results
+        fused = []
+        for name, local, gdesc, camera, timings in queries:
+            q = self.localizer.fuse_query(local, gdesc, camera, name)
+            q.timings = {**timings, **q.timings}
+            fused.append(q)
+        return {r.name: r for r in self.localizer.localize_fused(fused)} if fused else {}
 
     def __call__(self, batch):
         import pyarrow as pa
@@ -266,23 +306,21 @@ class QueryLocalizerActor:
 
         t0 = time.perf_counter()
         rows = batch.to_pylist()
-        fused, failed = [], {}
+        queries, failed = [], {}
         for row in rows:
             name, timings = row["name"], json.loads(row["timings"])
             if row["error"]:
                 failed[name] = failure(name, self.localizer.variant, row["error"], timings=timings)
                 continue
             n = row["num_keypoints"]
-            dim = len(row["descriptors"]) // (4 * n) if n else self.localizer.codebook.dim
+            dim = len(row["descriptors"]) // (4 * n) if n else self.dim
             keypoints = _from_bytes(row["keypoints"], n, 2)
             descriptors = _from_bytes(row["descriptors"], n, dim)
             local = LocalFeatures(keypoints=keypoints, descriptors=descriptors, scores=np.zeros(n, np.float32),
                                   image_size=(0, 0))
             gdesc = np.frombuffer(row["global"], dtype=np.float32)
-            q = self.localizer.fuse_query(local, gdesc, _camera(row["camera"]), name)
-            q.timings = {**timings, **q.timings}
-            fused.append(q)
-        results = {r.name: r for r in self.localizer.localize_fused(fused)} if fused else {}
+            queries.append((name, local, gdesc, _camera(row["camera"]), timings))
+        results = self._localize(queries)
         results.update(failed)
         ordered = [results[row["name"]] for row in rows]
         share = (time.perf_counter() - t0) / len(ordered)
@@ -301,9 +339,11 @@ def _digest(names: list[str]) -> str:
     return hashlib.sha1("\n".join(names).encode()).hexdigest()[:16]
 
 
-def codebook_fingerprint(codebook, localizer_config: LocalizerConfig) -> str:
+def codebook_fingerprint(codebook, localizer_config: LocalizerConfig, method: str = "fuseloc",
+                         hloc_config: HierarchicalConfig | None = None, matcher_config: MatcherConfig | None = None) -> str:
     """Content hash of the map (points, descriptors, database globals, transforms, meta) and the
-    localizer configuration: records of a run are valid for exactly this pair."""
+    localizer configuration (hloc's too, for method "hloc"): records of a run are valid for
+    exactly this pair."""
     h = hashlib.sha256()
     for a in (codebook.point_ids, codebook.xyz, codebook.descriptors, codebook.db_global):
         h.update(np.ascontiguousarray(a).tobytes())
@@ -313,6 +353,9 @@ def codebook_fingerprint(codebook, localizer_config: LocalizerConfig) -> str:
             h.update(np.ascontiguousarray(state[k]).tobytes())
     h.update(json.dumps(codebook.meta, sort_keys=True, default=str).encode())
     h.update(json.dumps(asdict(localizer_config), sort_keys=True, default=str).encode())
+    if method != "fuseloc":
+        h.update(json.dumps([method, asdict(hloc_config or HierarchicalConfig()),
+                             asdict(matcher_config or MatcherConfig())], sort_keys=True, default=str).encode())
     return h.hexdigest()
 
 
@@ -407,15 +450,13 @@ def localize_batch(manifest, codebook: str | Path, config: BatchConfig | str, ou
     from tqdm import tqdm
 
     from ..pipeline.codebook import codebook_fuser
-    from ..pipeline.hloc_baseline import HierarchicalConfig
-    from ..pipeline.matchers import MatcherConfig
     from ..pipeline.query_encoder import QueryEncoder
     from ..storage.codebooks import open_codebook
     from ..storage.poses import write_poses
     from ..storage.queries import read_query_list
     from ..storage.records import write_records
     from .evaluate_cli import evaluate_files
-    from .localize_set import _manifest, localization_label, records_path
+    from .localize_set import _manifest, localization_label, make_localizer, records_path
     from .ray_runtime import init_ray
 
     if isinstance(config, str):
@@ -426,15 +467,19 @@ def localize_batch(manifest, codebook: str | Path, config: BatchConfig | str, ou
     version, book = open_codebook(codebook, config.version)
     encoder = QueryEncoder.from_codebook(book)  # ConfigError here, not in an actor
     fuser = codebook_fuser(book)
-    if config.localizer.variant == "heavy" and len(book.db_global) == 0:  # fail here, not in an actor
-        raise ShapeError(f"heavy variant: codebook {codebook} holds no database global descriptors")
-    label = config.label or localization_label("fuseloc", config.localizer, HierarchicalConfig(), MatcherConfig())
+    needs_db_global = config.method == "hloc" or config.localizer.variant == "heavy"
+    if needs_db_global and len(book.db_global) == 0:  # fail here, not in an actor
+        raise ShapeError(f"{config.method if config.method == 'hloc' else 'heavy variant'}: codebook {codebook} "
+                         "holds no database global descriptors")
+    if config.method == "hloc":
+        make_localizer(book, "hloc", config.localizer, config.hloc, config.matcher)  # ConfigError here too
+    label = config.label or localization_label(config.method, config.localizer, config.hloc, config.matcher)
     queries = read_query_list(m.queries)
     names = [q.name for q in queries]
     _check_precomputed(config, names, book.dim, fuser.truncation.in_dim)
 
     out_dir = Path(out_dir)
-    fingerprint = codebook_fingerprint(book, config.localizer)
+    fingerprint = codebook_fingerprint(book, config.localizer, config.method, config.hloc, config.matcher)
     parts = _check_run(out_dir, fingerprint, resume)
     done = done_names(parts)
     todo = [q for q in queries if q.name not in done]
@@ -466,7 +511,9 @@ def localize_batch(manifest, codebook: str | Path, config: BatchConfig | str, ou
             QueryLocalizerActor, batch_size=config.batch_size, batch_format="pyarrow",
             compute=ActorPoolStrategy(size=config.match_actors), num_cpus=config.match_cpus,
             fn_constructor_kwargs=dict(codebook_ref=[book_ref], localizer_config=config.localizer,
-                                       parts_dir=str(parts.resolve()), num_threads=config.num_threads))
+                                       parts_dir=str(parts.resolve()), num_threads=config.num_threads,
+                                       method=config.method, hloc_config=config.hloc,
+                                       matcher_config=config.matcher))
         t = time.perf_counter()
         localized, first = 0, None
         with tqdm(total=len(todo), desc=f"batch localize ({label})", unit="query") as bar:

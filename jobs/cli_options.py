@@ -160,6 +160,32 @@ def add_localizer_args(p: argparse.ArgumentParser, preset: str | None = "light",
                         "default: the preset's operating point, docs/verification.md)")
 
 
+def add_hloc_args(p: argparse.ArgumentParser) -> None:
+    """The hierarchical baseline's flags (`--variant hloc`), after `add_localizer_args`."""
+    p.add_argument("--num-retrieved", type=int, default=None, metavar="N",
+                   help="database images retrieved per query (hloc baseline; default: 10)")
+    p.add_argument("--matcher", default=None,
+                   help="2D-2D matcher (hloc baseline): mnn or lightglue (default: mnn)")
+
+
+def method_configs(args: argparse.Namespace):
+    """(method, LocalizerConfig, HierarchicalConfig, MatcherConfig) of the localizer and hloc
+    flags: `--variant hloc` is the hierarchical baseline, with the localizer's RANSAC and
+    verification so both are compared at one operating point."""
+    from dataclasses import replace
+
+    from ..pipeline.hloc_baseline import HierarchicalConfig
+    from ..pipeline.matchers import MatcherConfig
+
+    localizer = localizer_config(args)
+    method = "hloc" if args.variant == "hloc" else "fuseloc"
+    hloc = HierarchicalConfig(pose=localizer.pose, verification=localizer.verification,
+                              **({} if args.num_retrieved is None else {"num_retrieved": args.num_retrieved}))
+    if method == "hloc":
+        localizer = replace(localizer, variant="light")
+    return method, localizer, hloc, MatcherConfig(args.matcher or MatcherConfig().name)
+
+
 def localizer_config(args: argparse.Namespace, base=None):
     """The LocalizerConfig the flags describe: `--localizer` (or `base` when the flag is None),
     then each given flag on top. Unknown names raise UnknownNameError, bad values ConfigError."""

@@ -5,24 +5,23 @@
 """
 from __future__ import annotations
 
-from .cli_options import add_feature_dir_arg, add_localizer_args, add_manifest_arg, add_version_arg, localizer_config
+from .cli_options import (
+    add_feature_dir_arg,
+    add_hloc_args,
+    add_localizer_args,
+    add_manifest_arg,
+    add_version_arg,
+    method_configs,
+)
 
 
 def _localize(args) -> int:
-    from dataclasses import replace
-
-    from ..pipeline.hloc_baseline import HierarchicalConfig
-    from ..pipeline.matchers import MatcherConfig
     from .localize_set import localize_queries
 
-    method = "hloc" if args.variant == "hloc" else "fuseloc"
-    localizer = localizer_config(args)
-    hloc = HierarchicalConfig(num_retrieved=args.num_retrieved, pose=localizer.pose)
-    if method == "hloc":
-        localizer = replace(localizer, variant="light")
+    method, localizer, hloc, matcher = method_configs(args)
     path = localize_queries(args.manifest, args.codebook, localizer, args.out, method, version=args.version,
                             feature_dir=args.feature_dir, global_dir=args.global_dir, hloc_config=hloc,
-                            matcher_config=MatcherConfig(args.matcher))
+                            matcher_config=matcher)
     print(path)
     return 0
 
@@ -34,10 +33,7 @@ def register(subparsers) -> None:
                     help="codebook: a .npz file, a store folder or a store URL (s3://...)")
     add_version_arg(lo)
     add_localizer_args(lo, variants=("light", "heavy", "hloc"))
-    lo.add_argument("--num-retrieved", type=int, default=10, metavar="N",
-                    help="database images retrieved per query (hloc baseline; default: 10)")
-    lo.add_argument("--matcher", default="mnn",
-                    help="2D-2D matcher (hloc baseline): mnn or lightglue (default: mnn)")
+    add_hloc_args(lo)
     add_feature_dir_arg(lo, "the queries'; default: the codebook's folder/features")
     lo.add_argument("--global-dir", default=None, metavar="DIR",
                     help="folder of the query global descriptors (global-TAG-queries.npz; default: the codebook's "

@@ -317,6 +317,17 @@ def _localizer(codebook, method: str, localizer_config, hloc_config, matcher_con
                                  codebook.db_image_names, matcher=get_matcher(matcher_config), config=hloc_config)
 
 
+def make_localizer(codebook, method: str = "fuseloc", localizer_config: LocalizerConfig | None = None,
+                   hloc_config: HierarchicalConfig | None = None, matcher_config: MatcherConfig | None = None):
+    """The localizer of `method` over a loaded codebook, with the map model and database features
+    the codebook records (hloc needs both; `fuseloc` the codebook alone)."""
+    if method not in METHODS:
+        raise UnknownNameError("localization method", method, METHODS)
+    local_meta = codebook.meta.get("local_features", {})
+    return _localizer(codebook, method, localizer_config or LocalizerConfig(), hloc_config or HierarchicalConfig(),
+                      matcher_config or MatcherConfig(), local_meta.get("model"), local_meta.get("store"))
+
+
 def _state_digest(state: dict) -> str:
     """Short content hash of a fitted global state (which vocabulary a cached descriptor used)."""
     h = hashlib.sha1()
@@ -406,9 +417,7 @@ def localize_queries(manifest, codebook: str | Path, localizer_config: Localizer
 
     queries = read_query_list(m.queries)
     qlocal, qglobal = encode_queries(encoder, m.images, [q.name for q in queries], feature_dir, global_dir)
-    local_meta = book.meta.get("local_features", {})
-    localizer = _localizer(book, method, localizer_config, hloc_config, matcher_config,
-                           local_meta.get("model"), local_meta.get("store"))
+    localizer = make_localizer(book, method, localizer_config, hloc_config, matcher_config)
     label = label or localization_label(method, localizer_config, hloc_config, matcher_config)
     results = []
     for q in tqdm(queries, desc=f"localize ({label})", unit="query", disable=len(queries) < 2):

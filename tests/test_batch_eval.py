@@ -161,3 +161,25 @@ def test_bad_inputs_fail_before_any_work(fountain, tmp_path):
     assert main(["batch", "localize", str(fountain["full"]), "--codebook", str(tmp_path / "missing.npz"),
                  "--out", str(tmp_path / "c")]) == 2
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_batch_hloc_equals_single_process_hloc(fountain, ray_session, tmp_path):
+    """The hierarchical baseline through the batch job: the same flags as `fuseloc localize
+    --variant hloc`, the same poses, and a fingerprint of its own (fuseloc records are not its)."""
+    common = ["--variant", "hloc", "--num-retrieved", "3", "--feature-dir", str(fountain["features"])]
+    assert main(["localize", str(fountain["full"]), str(fountain["codebook"]), *common,
+                 "--global-dir", str(fountain["out"]), "--out", str(tmp_path / "single")]) == 0
+    single = _by_name(read_records(tmp_path / "single" / "records-hloc-top3-mnn.parquet"))
+    assert sum(r.localized for r in single.values()) == 4 and not single[OTHER_SCENE].localized
+
+    out = tmp_path / "batch"
+    assert main(["batch", "localize", str(fountain["full"]), "--codebook", str(fountain["codebook"]), *common,
+                 "--global-descriptors", str(fountain["query_globals"]), "--batch-size", "2",
+                 "--actor-cpus", "0.5", "--no-plots", "--out", str(out)]) == 0
+    batch = _by_name(read_records(out / "records-hloc-top3-mnn.parquet"))
+    assert set(batch) == set(single)
+    assert_same_results(batch, single)
+    assert all(r.variant == "hloc" and len(r.info["retrieved"]) == 3 for r in batch.values())
+    assert json.loads((out / "summary.json").read_text())["recall"][0] == pytest.approx(0.8)
+    with pytest.raises(FuseLocError, match="another codebook or localizer configuration"):
+        localize_batch(fountain["full"], fountain["codebook"], BATCH_PRESETS["heavy"], out)
