@@ -35,6 +35,7 @@ from ..core.errors import FuseLocError
 COMMAND_MODULES = [
     "jobs.map_cli",
     "jobs.evaluate_cli",
+    "jobs.view_cli",
     "jobs.dataset_cli",
     "jobs.scene_cli",
     "jobs.global_cli",
@@ -190,7 +191,7 @@ def route_third_party_logging() -> None:
 #: Top-level modules of pyproject's optional extras: a command that needs a missing one says
 #: which extra installs it (`pip install 'fuseloc[cluster]'`), instead of a traceback.
 EXTRAS = {"ray": "cluster", "fastapi": "cluster", "starlette": "cluster", "multipart": "cluster",
-          "python_multipart": "cluster", "skimage": "scene", "s3fs": "s3", "gcsfs": "gcs"}
+          "python_multipart": "cluster", "skimage": "scene", "s3fs": "s3", "gcsfs": "gcs", "plotly": "viz"}
 
 
 def main(argv: list[str] | None = None) -> int:

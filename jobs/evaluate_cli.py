@@ -2,9 +2,13 @@
 
 Prints the table (precision, medians in cm / deg, recall at each threshold), and writes into
 the output folder (default: the folder of RESULTS) `summary.json` (see `Evaluation.to_dict`,
-plus the inputs and the plot paths), `error_cdf.png` and `query_map.png`. With records whose
-poses carry verification scores, also the precision-recall curve over the score threshold
-(`score_curve` in summary.json, `pr_curve.png`).
+plus the inputs and the plot paths), `error_cdf.png` and `query_map.png` (estimated against
+true query positions seen from above, over the map with --model; with --records, poses refused
+by verification are marked apart from queries without a pose). With records whose poses carry
+verification scores, also the precision-recall curve over the score threshold (`score_curve` in
+summary.json, `pr_curve.png`). With --3d, `view_3d.html`: the map and the query cameras in an
+interactive 3D view, one self-contained file (plotly, the 'viz' extra; `fuseloc view` draws
+the same from a model alone).
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ SUMMARY_NAME = "summary.json"
 CDF_NAME = "error_cdf.png"
 QUERY_MAP_NAME = "query_map.png"
 PR_CURVE_NAME = "pr_curve.png"
+VIEW_3D_NAME = "view_3d.html"
 
 
 def merge_thresholds(extra: Sequence[Sequence[float]] | None,
@@ -45,6 +50,7 @@ def evaluate_files(
     model_path: str | Path | None = None,
     label: str | None = None,
     plots: bool = True,
+    view_3d: bool = False,
 ) -> Path:
     """Score a benchmark-format results file (`name qw qx qy qz tx ty tz`) against a
     ground-truth pose file of the same format. Queries in the ground truth but not in the
@@ -52,6 +58,7 @@ def evaluate_files(
     matches, inliers, timings and verification scores (the precision-recall curve when any
     pose is scored). `model_path`: COLMAP model drawn under the query map.
     `thresholds`: (metres, degrees) pairs, default the benchmark's DEFAULT_THRESHOLDS.
+    `plots`: the PNGs; `view_3d`: the interactive 3D view (VIEW_3D_NAME; needs plotly).
     Returns the path of summary.json."""
     from ..pipeline.evaluation import DEFAULT_THRESHOLDS, evaluate, score_curve
     from ..storage.colmap import read_model
@@ -63,7 +70,12 @@ def evaluate_files(
     estimates = read_poses(results_path)
     ground_truth = read_poses(gt_path)
     records = read_records(records_path) if records_path is not None else None
-    model = read_model(model_path) if plots and model_path is not None else None  # fail before any output
+    if view_3d:
+        from ..pipeline.view_3d import require_plotly
+
+        require_plotly()  # fail before any output
+    drawn = plots or view_3d
+    model = read_model(model_path) if drawn and model_path is not None else None  # fail before any output
     evaluation = evaluate(estimates, ground_truth, thresholds or DEFAULT_THRESHOLDS, records=records)
     curve = score_curve(records, ground_truth, evaluation.thresholds) if records is not None else None
     label = label or results_path.stem
@@ -71,13 +83,21 @@ def evaluate_files(
     print(evaluation.format_table(label))
 
     plot_paths = {}
+    if drawn:
+        from ..pipeline.query_outcomes import query_outcomes
+
+        outcomes = query_outcomes(ground_truth, estimates, records)
     if plots:
         from ..pipeline import viz
 
         plot_paths["error_cdf"] = str(viz.plot_error_cdf({label: evaluation}, out / CDF_NAME))
-        plot_paths["query_map"] = str(viz.plot_query_map(evaluation, ground_truth, out / QUERY_MAP_NAME, model=model))
+        plot_paths["query_map"] = str(viz.plot_query_map(outcomes, out / QUERY_MAP_NAME, model=model))
         if curve is not None:
             plot_paths["pr_curve"] = str(viz.plot_precision_recall({label: curve}, out / PR_CURVE_NAME))
+    if view_3d:
+        from ..pipeline.view_3d import write_view_3d
+
+        plot_paths["view_3d"] = str(write_view_3d(out / VIEW_3D_NAME, model=model, outcomes=outcomes))
     summary = {
         "label": label,
         "results": str(results_path),
@@ -97,7 +117,7 @@ def _handler(args) -> int:
     evaluate_files(
         args.results, args.ground_truth, out_dir=args.out, records_path=args.records,
         thresholds=merge_thresholds(args.threshold), model_path=args.model, label=args.label,
-        plots=not args.no_plots,
+        plots=not args.no_plots, view_3d=args.view_3d,
     )
     return 0
 
@@ -115,8 +135,12 @@ def register(subparsers) -> None:
     p.add_argument("--threshold", nargs=2, type=float, action="append", metavar=("T_M", "R_DEG"),
                    help="extra recall threshold in metres and degrees, added to the benchmark's "
                         "(0.25 m, 2°), (0.5 m, 5°), (5 m, 10°); repeatable")
-    p.add_argument("--model", type=Path, metavar="MODEL", help="COLMAP model of the map (drawn under the query map)")
+    p.add_argument("--model", type=Path, metavar="MODEL",
+                   help="COLMAP model of the map (drawn under the query map and in the 3D view)")
     p.add_argument("--label", help="results label (table and plots; default: the RESULTS file stem)")
     p.add_argument("--out", type=Path, help="output folder (default: the folder of RESULTS)")
     p.add_argument("--no-plots", action="store_true", help="write summary.json only (no plots)")
+    p.add_argument("--3d", dest="view_3d", action="store_true",
+                   help=f"also write the interactive 3D view ({VIEW_3D_NAME}: the map with --model, true and "
+                        "estimated query cameras; one self-contained HTML file)")
     p.set_defaults(func=_handler)

@@ -1,5 +1,6 @@
-"""Quick-look pictures (PNG): error curves, maps seen from above, keypoints, and the paper's
-Figure 2 (matched map points inside / outside the query's ground-truth frustum).
+"""Quick-look pictures (PNG): error curves, maps seen from above, estimated against true query
+positions on the map (`plot_query_map`), keypoints, and the paper's Figure 2 (matched map points
+inside / outside the query's ground-truth frustum). The interactive 3D view is `pipeline.view_3d`.
 
 Figures are drawn on `matplotlib.figure.Figure` objects with the Agg canvas, never through
 pyplot, so importing this module changes no global backend and works without a display.
@@ -14,16 +15,20 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+from matplotlib import colormaps, patheffects
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
 from matplotlib.collections import LineCollection
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from ..core.errors import FuseLocError, ShapeError
 from ..core.geometry import camera_center, project, to_camera
 from ..core.shapes import check_shape
 from ..storage.images import read_image
-from .evaluation import PRECISION_THRESHOLD, Evaluation, ScoreCurve, threshold_label
+from .evaluation import DEFAULT_THRESHOLDS, PRECISION_THRESHOLD, Evaluation, ScoreCurve, threshold_label
+from .query_outcomes import NO_POSE, REJECTED, RIGHT, WRONG, QueryOutcomes
 
 logger = logging.getLogger(__name__)
 
@@ -202,10 +207,11 @@ def topdown_axes(poses: Sequence[pycolmap.Rigid3d], up: np.ndarray | None = None
     return np.stack([e1, np.cross(up, e1), up])
 
 
-def _subsample(points: np.ndarray, colors: np.ndarray | None, limit: int):
+def _subsample(points: np.ndarray, colors: np.ndarray | None, limit: int, seed: int = 0):
+    """(points, colours) or a seeded random subset of `limit` of them, in their order."""
     if len(points) <= limit:
         return points, colors
-    keep = np.sort(np.random.default_rng(0).choice(len(points), limit, replace=False))
+    keep = np.sort(np.random.default_rng(seed).choice(len(points), limit, replace=False))
     return points[keep], None if colors is None else colors[keep]
 
 
@@ -235,19 +241,26 @@ def _model_arrays(reconstruction: pycolmap.Reconstruction):
     return images, xyz, rgb
 
 
+#: Frustum edges over `frustum_corners`' rows: apex to each corner, then the far rectangle.
+FRUSTUM_EDGES = ((0, 1), (0, 2), (0, 3), (0, 4), (1, 2), (2, 3), (3, 4), (4, 1))
+
+
+def frustum_corners(camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, depth: float) -> np.ndarray:
+    """`[5 x 3]` world points: the camera centre, then the image corners (0, 0), (w, 0), (w, h),
+    (0, h) seen at camera-frame depth `depth`."""
+    corners = np.array([[0, 0], [camera.width, 0], [camera.width, camera.height], [0, camera.height]],
+                       dtype=np.float64)
+    rays = np.c_[camera.cam_from_img(corners), np.ones(4)] * depth
+    R, t = cam_from_world.rotation.matrix(), cam_from_world.translation
+    return np.vstack([camera_center(cam_from_world), (rays - t) @ R])  # x_w = R^T (x_c - t)
+
+
 def _frusta_segments(images, basis: np.ndarray, depth: float) -> np.ndarray:
-    """`[M x 2 x 2]` segments: each camera's frustum (apex to image corners at `depth`, and the
-    far rectangle), projected onto the map plane."""
+    """`[M x 2 x 2]` segments: each camera's frustum (`FRUSTUM_EDGES`), projected onto the map plane."""
     segs = []
     for im, cam in images:
-        pose = im.cam_from_world()
-        corners = np.array([[0, 0], [cam.width, 0], [cam.width, cam.height], [0, cam.height]], dtype=np.float64)
-        rays = np.c_[cam.cam_from_img(corners), np.ones(4)] * depth
-        R, t = pose.rotation.matrix(), pose.translation
-        world = np.vstack([camera_center(pose), (rays - t) @ R])  # x_w = R^T (x_c - t)
-        p = world @ basis[:2].T
-        for a, b in ((0, 1), (0, 2), (0, 3), (0, 4), (1, 2), (2, 3), (3, 4), (4, 1)):
-            segs.append([p[a], p[b]])
+        p = frustum_corners(cam, im.cam_from_world(), depth) @ basis[:2].T
+        segs.extend([p[a], p[b]] for a, b in FRUSTUM_EDGES)
     return np.array(segs).reshape(-1, 2, 2)
 
 
@@ -282,52 +295,189 @@ def plot_map_topdown(reconstruction: pycolmap.Reconstruction, path: str | Path, 
     return _save(fig, path)
 
 
-def plot_query_map(evaluation: Evaluation, gt_poses: Mapping[str, pycolmap.Rigid3d], path: str | Path,
-                   model: pycolmap.Reconstruction | None = None, up: np.ndarray | None = None,
-                   title: str | None = None) -> Path:
-    """Queries on the map from above, at their ground-truth positions, coloured by translation
-    error (log scale); failures as red crosses. With `model`, its points and database camera
-    centres are drawn in grey underneath and fix the up axis."""
-    missing = [n for n in evaluation.names if n not in gt_poses]
-    if missing:
-        raise FuseLocError(f"plot_query_map: no ground-truth pose for {len(missing)} queries, e.g. {missing[0]!r}")
-    q_poses = [gt_poses[n] for n in evaluation.names]
-    images, xyz, _ = _model_arrays(model) if model is not None else ([], np.zeros((0, 3)), None)
-    db_poses = [im.cam_from_world() for im, _ in images]
-    basis = topdown_axes(db_poses or q_poses, up, points=xyz if len(xyz) else None)
-    q = np.array([camera_center(p) for p in q_poses]) @ basis[:2].T
-    db = np.array([camera_center(p) for p in db_poses]).reshape(-1, 3) @ basis[:2].T
-    pts = _subsample(xyz, None, MAX_PLOT_POINTS)[0] @ basis[:2].T
+# ---------------------------------------------------------------------------------- queries from above
 
-    fig = Figure(figsize=(9, 8), dpi=100, layout="constrained")
+#: Position errors' colours: small errors green, large red, on a fixed log scale so that the
+#: maps of two runs (local-only and FuseLoc, say) use the same colour for the same error.
+ERROR_CMAP = "RdYlGn_r"
+ERROR_RANGE_M = (0.01, 100.0)
+REJECTED_COLOR = "#7b3294"  # purple: refused by verification
+NO_POSE_COLOR = "k"
+_OUTLINE = [patheffects.withStroke(linewidth=2.6, foreground="0.15")]  # pale colours stay visible
+
+
+def error_norm() -> LogNorm:
+    """The position-error colour scale (metres, `ERROR_RANGE_M`, values outside clipped to its ends)."""
+    return LogNorm(*ERROR_RANGE_M, clip=True)
+
+
+def scene_frame(points_xy: np.ndarray, must_show: np.ndarray, pad: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
+    """(lo `[2]`, hi `[2]`): the map's frame, covering `must_show` `[M x 2]` (cameras, true query
+    positions) and the bulk (1-99 %) of the points `[N x 2]`, padded. Estimates never widen it:
+    a pose 500 m off would shrink the scene to a dot. Neither side is under a quarter of the other."""
+    parts = [must_show.reshape(-1, 2)]
+    if len(points_xy):
+        parts.append(np.percentile(points_xy, [1, 99], axis=0))
+    b = np.concatenate(parts)
+    b = b[np.isfinite(b).all(axis=1)]
+    if not len(b):
+        raise FuseLocError("scene_frame: nothing to frame (no points, cameras or queries)")
+    lo, hi = b.min(0), b.max(0)
+    size = max(float(np.max(hi - lo)), 1e-3)
+    grow = np.maximum(0.25 * size - (hi - lo), 0) / 2  # a street seen from above stays visible
+    return lo - grow - pad * size, hi + grow + pad * size
+
+
+def clip_to_frame(start: np.ndarray, end: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Segments from `start` `[N x 2]` (inside the frame) to `end` `[N x 2]`, cut where they
+    leave the frame [lo, hi]: (new ends `[N x 2]`, clipped `[N]` bool)."""
+    d = end - start
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d > 0, (hi - start) / d, np.where(d < 0, (lo - start) / d, np.inf)).min(axis=1)
+    t = np.clip(t, 0.0, None)
+    return start + np.minimum(t, 1.0)[:, None] * d, t < 1.0
+
+
+def _map_figure(lo: np.ndarray, hi: np.ndarray) -> tuple[Figure, object]:
+    """A figure whose axes show exactly the frame [lo, hi] in square metres."""
+    dx, dy = hi - lo
+    axes_h = float(np.clip(8.0 * dy / dx, 3.5, 10.0))
+    fig = Figure(figsize=(10, axes_h + 2.6), dpi=100, layout="constrained")
     ax = fig.add_subplot()
-    if len(pts):
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.5, c=MAP_COLOR, linewidths=0, rasterized=True, label="map points")
-    if len(db):
-        ax.scatter(db[:, 0], db[:, 1], s=10, marker="^", c="0.45", linewidths=0, label="database cameras")
-    ok = evaluation.localized
-    err = evaluation.translation_errors_m
-    if ok.any():
-        lo = min(max(err[ok].min(), 1e-3), evaluation.thresholds[0][0] / 10)  # exact poses: 1 mm
-        hi = max(err[ok].max(), max(t for t, _ in evaluation.thresholds))
-        sc = ax.scatter(q[ok, 0], q[ok, 1], c=np.clip(err[ok], lo, hi), norm=LogNorm(lo, hi), cmap="viridis_r",
-                        s=30, edgecolors="k", linewidths=0.4, label="localized queries", zorder=3)
-        cb = fig.colorbar(sc, ax=ax, shrink=0.8)
-        cb.set_label("translation error [m]")
-        for t, _ in evaluation.thresholds:
-            cb.ax.axhline(t, color="k", lw=0.8, ls="--")
-    if (~ok).any():
-        ax.scatter(q[~ok, 0], q[~ok, 1], marker="x", c=OUTSIDE_COLOR, s=40, linewidths=1.5,
-                   label=f"not localized ({int((~ok).sum())})", zorder=4)
-    _robust_limits(ax, pts, np.vstack([q, db]))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("map x [m]")
     ax.set_ylabel("map y [m]")
-    ax.legend(loc="best", fontsize=8)
-    recall = ", ".join(f"{threshold_label(t, r)}: {p:.1f}%" for (t, r), p in
-                       zip(evaluation.thresholds, evaluation.recall_percent))
-    ax.set_title(title or f"Query positions (ground truth) coloured by translation error\n"
-                          f"{evaluation.num_localized}/{evaluation.num_queries} localized; recall {recall}", fontsize=10)
-    return _save(fig, path)
+    return fig, ax
+
+
+def _draw_context(ax, images, points_xy: np.ndarray, basis: np.ndarray, size: float) -> list:
+    """Map points and database camera frusta in grey; returns their legend handles."""
+    handles = []
+    if len(points_xy):
+        ax.scatter(points_xy[:, 0], points_xy[:, 1], s=1.5, c=MAP_COLOR, linewidths=0, rasterized=True, zorder=1)
+        handles.append(Line2D([], [], ls="", marker=".", color=MAP_COLOR, label="map points"))
+    if images:
+        segs = _frusta_segments(images, basis, 0.025 * size)
+        ax.add_collection(LineCollection(segs, colors=MAP_COLOR, linewidths=0.6, zorder=1))
+        handles.append(Line2D([], [], color=MAP_COLOR, lw=0.8, marker=">", ms=6, mfc="none",
+                              label=f"database cameras ({len(images)}; frusta seen from above)"))
+    return handles
+
+
+def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np.ndarray, lo, hi) -> list:
+    """Arrows from truth to estimate, coloured by position error, and the estimates' markers
+    (a dot when right, an X when wrong); an arrow to an estimate outside the frame ends at the
+    frame's edge with the error written there. Returns the legend handles."""
+    cmap, norm = colormaps[ERROR_CMAP], error_norm()
+    idx = np.flatnonzero(outcomes.mask(RIGHT, WRONG))
+    ends, clipped = clip_to_frame(true_xy[idx], est_xy[idx], lo, hi)
+    min_arrow = 0.01 * float(np.max(hi - lo))  # shorter ones: the marker alone
+    for i, start, end, cut in zip(idx, true_xy[idx], ends, clipped):
+        err = outcomes.translation_errors_m[i]
+        if np.linalg.norm(end - start) >= min_arrow:
+            ax.annotate("", xy=end, xytext=start, zorder=3,
+                        arrowprops={"arrowstyle": "-|>", "color": cmap(norm(err)), "lw": 1.3, "shrinkA": 0,
+                                    "shrinkB": 0, "mutation_scale": 11, "path_effects": _OUTLINE})
+        if cut:
+            ax.annotate(f"{err:.0f} m", xy=end, xytext=(0, 0), textcoords="offset points", fontsize=7, zorder=5,
+                        ha="right" if end[0] >= hi[0] - 1e-9 else "left",
+                        va="top" if end[1] >= hi[1] - 1e-9 else "bottom",
+                        bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "0.5", "lw": 0.5, "alpha": 0.85})
+    handles = []
+    for kind, marker, size, what in ((RIGHT, "o", 26, "right"), (WRONG, "X", 70, "wrong")):
+        shown = np.array([outcomes.kinds[i] == kind for i in idx], dtype=bool) & ~clipped
+        sel = idx[shown]
+        if len(sel):
+            ax.scatter(est_xy[sel, 0], est_xy[sel, 1], c=outcomes.translation_errors_m[sel], cmap=cmap, norm=norm,
+                       marker=marker, s=size, edgecolors="k", linewidths=0.6, zorder=4)
+        n = outcomes.count(kind)
+        if n:
+            beyond = "within" if kind == RIGHT else "beyond"
+            handles.append(Line2D([], [], ls="", marker=marker, ms=7 if kind == RIGHT else 9, mfc=cmap(0.5 if
+                                  kind == RIGHT else 0.95), mec="k",
+                                  label=f"estimate, {what}: {beyond} {threshold_label(*PRECISION_THRESHOLD)} ({n})"))
+    if len(idx):
+        handles.insert(0, Line2D([], [], color="0.3", lw=1.3, marker=">", ms=5,
+                                 label="arrow: from the true position to the estimate"))
+    if clipped.any():
+        handles.append(Line2D([], [], color="0.3", lw=1.3, marker="$|$", ms=9,
+                              label=f"estimate outside the frame ({int(clipped.sum())}): arrow cut at the edge, "
+                                    "its error written there"))
+    return handles
+
+
+def _draw_failures(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, refused_xy: np.ndarray, lo, hi) -> list:
+    """Queries without a returned pose, at their true positions: refused by verification (a
+    purple square, dashed to where the refused pose was) or no pose at all (a black cross)."""
+    handles = []
+    rej = np.flatnonzero(outcomes.mask(REJECTED))
+    if len(rej):
+        ends, _ = clip_to_frame(true_xy[rej], refused_xy[rej], lo, hi)
+        segs = np.stack([true_xy[rej], ends], axis=1)
+        ax.add_collection(LineCollection(segs, colors=REJECTED_COLOR, linewidths=0.9, linestyles="--", zorder=2))
+        ax.scatter(true_xy[rej, 0], true_xy[rej, 1], marker="s", s=70, facecolors="none",
+                   edgecolors=REJECTED_COLOR, linewidths=1.5, zorder=4)
+        handles.append(Line2D([], [], color=REJECTED_COLOR, ls="--", lw=0.9, marker="s", ms=8, mfc="none", mew=1.5,
+                              label=f"refused by verification ({len(rej)}): dashed to the refused pose"))
+    none = np.flatnonzero(outcomes.mask(NO_POSE))
+    if len(none):
+        ax.scatter(true_xy[none, 0], true_xy[none, 1], marker="x", s=50, c=NO_POSE_COLOR, linewidths=1.6, zorder=4)
+        handles.append(Line2D([], [], ls="", marker="x", ms=8, mew=1.6, color=NO_POSE_COLOR,
+                              label=f"no pose returned ({len(none)})"))
+    return handles
+
+
+def _error_colorbar(fig, ax) -> None:
+    cb = fig.colorbar(ScalarMappable(error_norm(), colormaps[ERROR_CMAP]), ax=ax, shrink=0.8, extend="both")
+    cb.set_label("position error of the estimate (camera centre distance) [m]")
+    for t in sorted({t for t, _ in DEFAULT_THRESHOLDS}):
+        cb.ax.axhline(t, color="k", lw=0.8, ls="--")
+
+
+def query_map_figure(outcomes: QueryOutcomes, model: pycolmap.Reconstruction | None = None,
+                     up: np.ndarray | None = None, title: str | None = None) -> Figure:
+    """Estimated against true query camera positions, seen from above (`QueryOutcomes` from
+    `pipeline.query_outcomes.query_outcomes`): an arrow from each true position (open circle)
+    to its estimate, coloured by the position error (`ERROR_RANGE_M`, log scale, a colour bar
+    in metres); right estimates as dots, wrong ones (beyond PRECISION_THRESHOLD) as X, queries
+    refused by verification or without a pose marked at their true positions. With `model`, its
+    points and database camera frusta in grey, and the up axis from its cameras (`up` `[3]`
+    overrides). The frame is the scene's (`scene_frame`), never widened by a far estimate.
+    `plot_query_map` saves it."""
+    if not outcomes.num_queries or not outcomes.has_ground_truth:
+        raise FuseLocError("plot_query_map: needs queries with ground-truth poses")
+    images, xyz, _ = _model_arrays(model) if model is not None else ([], np.zeros((0, 3)), None)
+    db_poses = [im.cam_from_world() for im, _ in images]
+    basis = topdown_axes(db_poses or list(outcomes.true_poses), up, points=xyz if len(xyz) else None)
+    plane = basis[:2].T
+    true_xy, est_xy, refused_xy = (c @ plane for c in (outcomes.true_centres, outcomes.estimated_centres,
+                                                      outcomes.refused_centres))
+    pts = _subsample(xyz, None, MAX_PLOT_POINTS)[0] @ plane
+    db = np.array([camera_center(p) for p in db_poses]).reshape(-1, 3) @ plane
+    lo, hi = scene_frame(pts, np.vstack([true_xy, db]))
+
+    fig, ax = _map_figure(lo, hi)
+    handles = _draw_context(ax, images, pts, basis, float(np.max(hi - lo)))
+    ax.scatter(true_xy[:, 0], true_xy[:, 1], marker="o", s=30, facecolors="none", edgecolors="k", linewidths=0.9,
+               zorder=3)
+    handles.append(Line2D([], [], ls="", marker="o", ms=6, mfc="none", mec="k", label="true position (ground truth)"))
+    handles += _draw_estimates(ax, outcomes, true_xy, est_xy, lo, hi)
+    handles += _draw_failures(ax, outcomes, true_xy, refused_xy, lo, hi)
+    _error_colorbar(fig, ax)
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8, frameon=False)
+    ax.set_title(title or f"Query cameras seen from above: {outcomes.count(RIGHT, WRONG)} localized, "
+                          f"{outcomes.count(RIGHT)} right (within {threshold_label(*PRECISION_THRESHOLD)}), "
+                          f"{outcomes.num_queries} queries\narrows run from each true position to its estimate, "
+                          "coloured by the position error", fontsize=10)
+    return fig
+
+
+def plot_query_map(outcomes: QueryOutcomes, path: str | Path, model: pycolmap.Reconstruction | None = None,
+                   up: np.ndarray | None = None, title: str | None = None) -> Path:
+    """`query_map_figure` (estimated against true query positions from above) as a PNG."""
+    return _save(query_map_figure(outcomes, model, up, title), path)
 
 
 # ---------------------------------------------------------------------------------- images

@@ -13,6 +13,7 @@ from fuseloc.core.errors import FuseLocError, ShapeError
 from fuseloc.core.geometry import camera_center, project, rigid
 from fuseloc.pipeline import viz
 from fuseloc.pipeline.evaluation import evaluate
+from fuseloc.pipeline.query_outcomes import query_outcomes
 from fuseloc.storage.colmap import add_posed_image
 from fuseloc.storage.images import read_image
 from fuseloc.storage.strecha import scene_cameras
@@ -189,9 +190,9 @@ def test_map_and_query_plots(tmp_path, fountain):
     est = {queries[0]: gt[queries[0]], queries[1]: rigid(gt[queries[1]].rotation.matrix(),
                                                          gt[queries[1]].translation + [0.3, 0, 0])}
     ev = evaluate(est, gt)
-    assert _png_ok(viz.plot_query_map(ev, gt, tmp_path / "queries.png", model=rec))
-    with pytest.raises(FuseLocError, match="no ground-truth pose"):
-        viz.plot_query_map(ev, {queries[0]: gt[queries[0]]}, tmp_path / "x.png")
+    assert _png_ok(viz.plot_query_map(query_outcomes(gt, est), tmp_path / "queries.png", model=rec))
+    with pytest.raises(FuseLocError, match="needs queries with ground-truth poses"):
+        viz.plot_query_map(query_outcomes(None, est), tmp_path / "x.png")
     with pytest.raises(FuseLocError, match="no posed images and no points"):
         viz.plot_map_topdown(pycolmap.Reconstruction(), tmp_path / "x.png")
 
@@ -200,3 +201,113 @@ def test_map_and_query_plots(tmp_path, fountain):
     assert _png_ok(out)
     with pytest.raises(FuseLocError, match="no evaluations"):
         viz.plot_error_cdf({}, tmp_path / "x.png")
+
+
+# ---------------------------------------------------------------------------------- estimates against truth
+
+def shifted(pose: pycolmap.Rigid3d, metres, turn_deg: float = 0.0) -> pycolmap.Rigid3d:
+    """`pose` with its camera centre moved by `metres` `[3]` (world) and turned by `turn_deg`
+    about its own optical axis."""
+    R = Rotation.from_euler("z", turn_deg, degrees=True).as_matrix() @ pose.rotation.matrix()
+    return rigid(R, -R @ (camera_center(pose) + np.asarray(metres, dtype=np.float64)))
+
+
+def outcome_fixture(cams):
+    """(map, ground truth, estimates, records) on fountain-P11's real cameras: every fourth image
+    a query, one query for each kind of outcome: right (1 cm off), wrong by position (500 m off:
+    far outside the scene), wrong by rotation only (turned 180 deg in place), refused by
+    verification (its refused pose kept in the record), and no pose."""
+    from fuseloc.core.results import LocalizationResult
+    from fuseloc.pipeline.localize import pose_to_info
+
+    names = sorted(cams)
+    queries = names[1::2][:5]
+    db = [n for n in names if n not in queries]
+    gt = {n: cams[n][1] for n in queries}
+    right, far, turned, refused, nothing = queries
+    est = {right: shifted(gt[right], [0.01, 0, 0]), far: shifted(gt[far], [500.0, 0, 0]),
+           turned: shifted(gt[turned], [0, 0, 0], 180.0)}
+    records = [LocalizationResult(n, p, num_matches=300, num_inliers=120, score=0.9) for n, p in est.items()]
+    refused_pose = shifted(gt[refused], [3.0, -1.0, 0])
+    records.append(LocalizationResult(refused, None, num_matches=80, num_inliers=14, score=0.1,
+                                      reason="verification: score 0.10 < 0.27",
+                                      info={"verification": {"score": 0.1, "threshold": 0.27, "passed": False,
+                                                             "pose": pose_to_info(refused_pose)}}))
+    records.append(LocalizationResult(nothing, None, num_matches=5, reason="too few 2D-3D matches: 5 < 12"))
+    return _fountain_model(cams, db), gt, est, records
+
+
+def test_query_outcomes_kinds_and_errors(fountain):
+    _, cams = fountain
+    _, gt, est, records = outcome_fixture(cams)
+    right, far, turned, refused, nothing = sorted(gt)
+    o = query_outcomes(gt, est, records)
+    assert o.names == tuple(sorted(gt)) and o.has_ground_truth
+    assert o.kinds == ("right", "wrong", "wrong", "rejected", "no pose")
+    assert o.translation_errors_m[:3] == pytest.approx([0.01, 500.0, 0.0], abs=1e-6)
+    assert o.rotation_errors_deg[2] == pytest.approx(180.0) and np.isinf(o.translation_errors_m[3:]).all()
+    assert np.allclose(o.estimated_centres[1], camera_center(gt[far]) + [500, 0, 0])
+    assert np.isnan(o.estimated_centres[3:]).all()
+    assert np.allclose(o.refused_centres[3], camera_center(gt[refused]) + [3, -1, 0])
+    assert np.isnan(o.refused_centres[[0, 1, 2, 4]]).all()
+    from fuseloc.pipeline.query_outcomes import refused_errors
+
+    assert refused_errors(o)[3, 0] == pytest.approx(np.sqrt(10.0))
+    assert o.scores[3] == pytest.approx(0.1) and np.isnan(o.scores[4]) and o.reasons[4].startswith("too few")
+    # The records alone give the same estimates; without records, refused and no pose are one kind.
+    assert query_outcomes(gt, None, records).kinds == o.kinds
+    assert query_outcomes(gt, est).kinds == ("right", "wrong", "wrong", "no pose", "no pose")
+    # Without ground truth: the estimates, unscored.
+    bare = query_outcomes(None, est)
+    assert bare.names == tuple(sorted(est)) and set(bare.kinds) == {"estimated"}
+    assert np.isnan(bare.translation_errors_m).all() and not bare.has_ground_truth
+    with pytest.raises(FuseLocError, match="not in the ground truth: 'elsewhere.jpg'"):
+        query_outcomes(gt, {**est, "elsewhere.jpg": gt[right]})
+    with pytest.raises(FuseLocError, match="more than once"):
+        query_outcomes(gt, None, records + records[:1])
+
+
+def test_clip_to_frame():
+    lo, hi = np.array([0.0, 0.0]), np.array([10.0, 5.0])
+    start = np.array([[5.0, 2.5], [5.0, 2.5], [1.0, 1.0], [2.0, 4.0]])
+    end = np.array([[6.0, 3.0], [505.0, 2.5], [1.0, -99.0], [-8.0, 14.0]])
+    got, clipped = viz.clip_to_frame(start, end, lo, hi)
+    assert clipped.tolist() == [False, True, True, True]
+    assert got.tolist() == [[6.0, 3.0], [10.0, 2.5], [1.0, 0.0], [1.0, 5.0]]
+
+
+def _legend_texts(fig) -> list[str]:
+    return [t.get_text() for legend in fig.legends for t in legend.get_texts()]
+
+
+def test_query_map_draws_estimates_in_the_scene_frame(tmp_path, fountain):
+    _, cams = fountain
+    rec, gt, est, records = outcome_fixture(cams)
+    right, far, *_ = sorted(gt)
+    o = query_outcomes(gt, est, records)
+    fig = viz.query_map_figure(o, model=rec)
+    ax = fig.axes[0]
+    # The frame is the scene's: the same as without the 500 m estimate, which lies far outside it.
+    near = viz.query_map_figure(query_outcomes(gt, {right: est[right]}, records[:1]), model=rec).axes[0]
+    assert ax.get_xlim() == near.get_xlim() and ax.get_ylim() == near.get_ylim()
+    assert np.ptp(ax.get_xlim()) < 50 and np.ptp(ax.get_ylim()) < 50  # fountain-P11 is ~15 m across
+    basis = viz.topdown_axes([im.cam_from_world() for im in rec.images.values()])
+    far_xy = o.estimated_centres[1] @ basis[:2].T
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert not (x0 <= far_xy[0] <= x1 and y0 <= far_xy[1] <= y1)
+    # Its arrow ends on the frame's edge, where its error is written.
+    (label,) = [t for t in ax.texts if t.get_text() == "500 m"]
+    ex, ey = label.xy
+    assert min(abs(ex - x0), abs(ex - x1), abs(ey - y0), abs(ey - y1)) < 1e-6
+    assert x0 - 1e-6 <= ex <= x1 + 1e-6 and y0 - 1e-6 <= ey <= y1 + 1e-6
+    legend = _legend_texts(fig)
+    for expected in ("true position (ground truth)", "arrow: from the true position to the estimate",
+                     "estimate, right: within 5m/10° (1)", "estimate, wrong: beyond 5m/10° (2)",
+                     "refused by verification (1): dashed to the refused pose", "no pose returned (1)",
+                     "database cameras (6; frusta seen from above)", "map points"):
+        assert expected in legend, (expected, legend)
+    assert any(t.startswith("estimate outside the frame (1)") for t in legend)
+    assert ax.get_title().startswith("Query cameras seen from above: 3 localized, 1 right (within 5m/10°), 5 queries")
+    colorbar = fig.axes[1]
+    assert "position error" in colorbar.get_ylabel() and "[m]" in colorbar.get_ylabel()
+    assert _png_ok(viz.plot_query_map(o, tmp_path / "map.png", model=rec))
