@@ -113,6 +113,11 @@ class Run:
     def stage_record(self, name: str) -> Path:
         return self.out / "stages" / f"{name}.json"
 
+    def records(self) -> dict:
+        """Every finished stage's record, in the order they finished."""
+        found = [json.loads(p.read_text()) for p in (self.out / "stages").glob("*.json")]
+        return {r["stage"]: r for r in sorted(found, key=lambda r: r["finished"])}
+
     def stage(self, name: str, cmd: list[str], *, log_name: str | None = None) -> dict:
         """Run `cmd` once (skipped when its record exists); returns the record."""
         record = self.stage_record(name)
@@ -158,11 +163,15 @@ def run_all(run: Run, stages: set[str] | None = None) -> dict:
                                                  str(run.seed), "--workers", str(run.workers), str(run.scene)])
     if want("ray-idle"):
         records["ray-idle"] = run.stage("ray-idle", [sys.executable, "-m", "bench.city_scale", "--idle-cluster"])
-    feature = ["--feature", run.feature]
-    geometry = run.stage("geometry", [*FUSELOC, "map", "triangulate", str(run.manifest), *feature,
-                                      "--two-view-tracks", "--out", str(run.out / "map")])
-    records["geometry"] = geometry
-    model = _last_line(geometry)
+    if want("geometry"):
+        records["geometry"] = run.stage("geometry", [*FUSELOC, "map", "triangulate", str(run.manifest), "--feature",
+                                                     run.feature, "--two-view-tracks", "--out", str(run.out / "map")])
+    if stages is not None and not {n.split("-")[0] for n in stages} & {"codebook", "queries", "batch", "service"}:
+        return records
+    geometry = run.stage_record("geometry")
+    if not geometry.is_file():
+        raise SystemExit("the later stages need the map: run the geometry stage first")
+    model = _last_line(json.loads(geometry.read_text()))
     images = json.loads(run.manifest.read_text())["images"]
     images = str((run.scene / images).resolve())
     store, vanilla_store = run.out / "store", run.out / "store-vanilla"
@@ -303,7 +312,8 @@ def main(argv=None) -> int:
     run = Run(args.out, args.preset, args.seed, args.feature, args.workers)
     print(f"city end to end: preset {args.preset} seed {args.seed} feature {args.feature}, {load_average()}")
     t0 = time.perf_counter()
-    records = run_all(run, set(args.stages) if args.stages else None)
+    run_all(run, set(args.stages) if args.stages else None)
+    records = run.records()
     summary = {"preset": args.preset, "seed": args.seed, "feature": args.feature, "workers": args.workers,
                "stages": {k: {f: v[f] for f in ("wall_s", "cpu_s", "peak_rss_mb", "load_start", "load_end")}
                           for k, v in records.items()},
