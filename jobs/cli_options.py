@@ -10,6 +10,7 @@ are in jobs/cli.py's docstring):
     add_feature_dir_arg(parser, "default: ...")     # --feature-dir
     add_version_arg(parser)                         # --version (a codebook store version)
     add_ray_args(parser)                            # --address [--num-cpus --ray-temp-dir]
+    add_actors_arg(parser, "default: ...")          # --actors (a Ray job's worker pool)
     add_localizer_args(parser); localizer_config(args)
     add_fusion_args(parser); fusion_from_args(base, args)
     renamed(parser, "--old", "--new")               # the old name fails, naming the new one
@@ -79,6 +80,11 @@ def add_ray_args(p: argparse.ArgumentParser, local_cluster: bool = True, modules
         p.add_argument("--ray-temp-dir", default=None, metavar="DIR",
                        help="temp folder of a local Ray cluster (default: Ray's)")
     p.set_defaults(third_party=modules)
+
+
+def add_actors_arg(p: argparse.ArgumentParser, detail: str) -> None:
+    """`--actors N`: the size of a Ray job's worker (actor) pool."""
+    p.add_argument("--actors", type=int, default=None, metavar="N", help=f"maximum actor-pool size ({detail})")
 
 
 class _Renamed(argparse.Action):

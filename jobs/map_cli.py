@@ -3,9 +3,10 @@
     fuseloc map triangulate data/fountain/dataset.json --feature aliked-n16 --matcher mnn --out maps/
     fuseloc map attach data/cambridge/KingsCollege/dataset.json --feature sift --radius 5 --out maps/
 
-`triangulate` builds 3D points for the manifest's model of known poses; `attach` re-expresses
-the manifest's shipped SfM model with our features. Both print the model's statistics and the
-path of the model folder they wrote (its points2D index the stored keypoints).
+`triangulate` builds 3D points for the manifest's model of known poses (feature extraction and
+pair matching on `--actors` Ray workers, jobs/map_geometry.py; `--actors 0`: in this process);
+`attach` re-expresses the manifest's shipped SfM model with our features. Both print the model's
+statistics and the path of the model folder they wrote (its points2D index the stored keypoints).
 
     fuseloc map build maps/map-aliked-n16-k1024-r1024-mnn/model --images data/fountain/images --store stores/fountain
     fuseloc map update maps/map-aliked-n16-k1024-r1024-mnn --new-model new/model --images data/fountain/images \\
@@ -23,6 +24,7 @@ import json
 import logging
 
 from .cli_options import (
+    add_actors_arg,
     add_feature_dir_arg,
     add_fusion_args,
     add_local_feature_args,
@@ -60,11 +62,25 @@ def _report(model_path) -> None:
     print(model_path)
 
 
+def geometry_config(args: argparse.Namespace):
+    """The GeometryConfig of `--actors` (None: the measured default)."""
+    from .map_geometry import GeometryConfig
+
+    return GeometryConfig(actors=args.actors)
+
+
+def ray_init_args(args: argparse.Namespace) -> dict:
+    """`init_ray`'s arguments from `add_ray_args`' flags."""
+    return {"address": args.address, "num_cpus": args.num_cpus, "temp_dir": args.ray_temp_dir}
+
+
 def _triangulate(args) -> int:
     from ..pipeline.matchers import MatcherConfig
-    from ..pipeline.triangulation import TriangulationConfig, triangulate_map
+    from ..pipeline.triangulation import TriangulationConfig
+    from .map_geometry import triangulate_map_on_ray
 
     manifest = _manifest(args.manifest)
+    geometry = geometry_config(args)
     feature = local_feature_config(args)
     matcher = MatcherConfig(name=args.matcher, ratio=args.ratio if args.ratio > 0 else None)
     config = TriangulationConfig(
@@ -74,8 +90,9 @@ def _triangulate(args) -> int:
         ignore_two_view_tracks=not args.two_view_tracks,
         final_max_reproj_error=args.final_max_reproj_error,
     )
-    model = triangulate_map(manifest.images, manifest.model, feature, matcher, args.out, pairs=args.pairs,
-                            config=config, feature_dir=args.feature_dir)
+    model = triangulate_map_on_ray(manifest.images, manifest.model, feature, matcher, args.out, pairs=args.pairs,
+                                   config=config, feature_dir=args.feature_dir, geometry=geometry,
+                                   ray_init=ray_init_args(args))
     _report(model)
     return 0
 
@@ -89,6 +106,17 @@ def _attach(args) -> int:
                                      feature_dir=args.feature_dir)
     _report(model)
     return 0
+
+
+def add_geometry_args(p: argparse.ArgumentParser) -> None:
+    """The Ray flags of the map geometry job (jobs/map_geometry.py): `--actors` and the cluster."""
+    from .map_geometry import AUTO_ACTORS, GeometryConfig
+
+    default = GeometryConfig()
+    add_actors_arg(p, f"Ray workers that extract features and match pairs; 0: all in this process, without Ray; "
+                      f"default: {AUTO_ACTORS} for maps of {default.ray_min_images} images or more, else 0, the "
+                      f"fastest measured, docs/scale.md")
+    add_ray_args(p)
 
 
 def register(subparsers) -> None:
@@ -116,6 +144,7 @@ def register(subparsers) -> None:
     tri.add_argument("--two-view-tracks", action="store_true", help="also create points seen in two images only")
     tri.add_argument("--final-max-reproj-error", type=float, default=None, metavar="PX",
                      help="reprojection error threshold of an extra final filter (px; default: off)")
+    add_geometry_args(tri)
     tri.set_defaults(func=_triangulate)
 
     att = sub.add_parser("attach", help="attach our features to the manifest's shipped SfM model",
@@ -156,8 +185,7 @@ def _register_build(map_subparsers) -> None:
                    help="points per store chunk (also the reduce's unit; default: the build preset's)")
     p.add_argument("--shard-images", type=int, default=None, metavar="N",
                    help="images per shard (default: the build preset's)")
-    p.add_argument("--actors", type=int, default=None, metavar="N",
-                   help="maximum actor-pool size (default: the build preset's)")
+    add_actors_arg(p, "default: the build preset's")
     p.add_argument("--gpus-per-actor", type=float, default=None, metavar="N",
                    help="GPUs reserved per actor (networks on cuda if > 0; default: the build preset's)")
     p.add_argument("--fit-sample", type=int, default=None, metavar="N",
@@ -225,7 +253,7 @@ def _register_update(map_subparsers) -> None:
     p.add_argument("--out", required=True, help="output folder (the updated map)")
     add_version_arg(p, "the parent; default: the latest")
     p.add_argument("--shard-images", type=int, default=None, metavar="N", help="images per shard (default: the cpu build preset's)")
-    p.add_argument("--actors", type=int, default=None, metavar="N", help="maximum actor-pool size (default: the cpu build preset's)")
+    add_actors_arg(p, "default: the cpu build preset's")
     p.add_argument("--spill-dir", default=None, metavar="DIR", help="resumable work folder (default: OUT/spill)")
     p.add_argument("--keep-spill", action="store_true", help="keep the work folder after publishing")
     add_ray_args(p)

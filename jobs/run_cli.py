@@ -81,6 +81,39 @@ def run_config_from_args(args):
     return manifest, config
 
 
+def _map_geometry(manifest, config, args) -> None:
+    """The map geometry on Ray (jobs/map_geometry.py, `--actors` workers): where `run_pipeline`
+    would triangulate (a model without points and no finished map in --out) a map large enough
+    for Ray, the job builds the map into the same folder first, and `run_pipeline` reuses it. A
+    local cluster started here is stopped again (the rest of the run does not use Ray)."""
+    from pathlib import Path
+
+    from ..pipeline.triangulation import MapPaths, run_name
+    from ..storage.colmap import read_model
+    from ..storage.manifest import load_manifest
+    from .localize_set import FEATURES_DIR
+    from .map_cli import geometry_config, ray_init_args
+    from .map_geometry import triangulate_map_on_ray
+    from .ray_runtime import stop_local_ray
+
+    geometry = geometry_config(args)
+    m = load_manifest(manifest).check().resolve()
+    reference = read_model(m.model)
+    if reference.num_points3D() > 0 or not geometry.actors_for(reference.num_images()) \
+            or MapPaths(Path(args.out) / run_name(config.feature, config.matcher)).complete:
+        return  # run_pipeline attaches, reuses or triangulates in this process
+    import ray
+
+    started = not ray.is_initialized()
+    try:
+        triangulate_map_on_ray(m.images, m.model, config.feature, config.matcher, args.out,
+                               config=config.triangulation, feature_dir=Path(args.out) / FEATURES_DIR,
+                               geometry=geometry, ray_init=ray_init_args(args))
+    finally:
+        if started:
+            stop_local_ray()
+
+
 def _run(args) -> int:
     from .localize_set import PIPELINE_PRESETS, run_pipeline
 
@@ -93,6 +126,8 @@ def _run(args) -> int:
         from ..core.errors import ConfigError
 
         raise ConfigError("fuseloc run needs MANIFEST (or --config) and --out DIR")
+    if not args.no_triangulate:
+        _map_geometry(manifest, config, args)
     print(run_pipeline(manifest, config, args.out, triangulate=not args.no_triangulate, plots=not args.no_plots))
     return 0
 
@@ -119,4 +154,7 @@ def register(subparsers) -> None:
     add_localizer_args(r, preset=None)
     add_local_feature_args(r, feature=None, resize_max=None)
     add_fusion_args(r)
+    from .map_cli import add_geometry_args
+
+    add_geometry_args(r)
     r.set_defaults(func=_run)

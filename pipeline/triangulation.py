@@ -1,9 +1,17 @@
 """Map geometry from known poses: features -> pairs -> matches -> verification -> 3D points.
 
-`triangulate_map` is the stage function (hloc's `triangulation.main` in spirit). Geometric
-verification uses the known relative pose of each pair rather than estimating a fundamental
-matrix: a match is an inlier when its Sampson distance to the ground-truth epipolar geometry is
-below a pixel threshold. With exact poses that is both cheaper and more robust (RANSAC on F can
+`triangulate_map` is the stage function (hloc's `triangulation.main` in spirit), a chain of
+stages that the Ray job (jobs/map_geometry.py) runs too, its stages 1 and 2 sharded over workers:
+
+0. `plan_map`: check the reference, choose the pairs, write `pairs.txt`;
+1. `extract_map_features`: local features into the FeatureStore (resumable);
+2. `match_and_verify`: match pairs and verify the matches against the known poses;
+3. `write_database`: keypoints, matches and verified geometries into COLMAP's database;
+4. `triangulate_database`: COLMAP's point triangulator, filters, `model/` and `map.json`.
+
+Geometric verification uses the known relative pose of each pair rather than estimating a
+fundamental matrix: a match is an inlier when its Sampson distance to the ground-truth epipolar
+geometry is below a pixel threshold. With exact poses that is both cheaper and more robust (RANSAC on F can
 lock onto a dominant plane or a repeated structure). COLMAP's point triangulator then builds and
 merges tracks with the poses held fixed.
 
@@ -18,7 +26,7 @@ original-image pixels (the model's unit) with the map's resize factor.
 Run layout (`MapPaths`), under `out_dir/map-{feature.tag}-{matcher}/`: `features/{feature.tag}/`
 (the resumable FeatureStore; map.json's "features" names it), `pairs.txt`, `database.db`
 (COLMAP), `model/` (the COLMAP model, returned), `map.json` (configuration, resize factor,
-model statistics).
+model statistics); the Ray job adds its resumable work folder `geometry/`.
 """
 from __future__ import annotations
 
@@ -26,6 +34,8 @@ import json
 import logging
 import shutil
 import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -104,6 +114,11 @@ class MapPaths:
     @property
     def info(self) -> Path:
         return self.root / "map.json"
+
+    @property
+    def complete(self) -> bool:
+        """Whether the run finished: its model and map.json are written (the model last but one)."""
+        return self.info.is_file() and (self.model / "points3D.bin").is_file()
 
 
 def run_name(feature_config: FeatureConfig, matcher_config) -> str:
@@ -262,26 +277,53 @@ def _load_reference(reference_model) -> pycolmap.Reconstruction:
     return read_model(reference_model)
 
 
-def triangulate_map(images_root: str | Path, reference_model, feature_config: FeatureConfig, matcher_config,
-                    out_dir: str | Path, pairs=None, config: TriangulationConfig = TriangulationConfig(),
-                    feature_dir: str | Path | None = None, overwrite_features: bool = False) -> Path:
-    """Triangulate 3D points for a model of known poses. Returns the written model folder.
+# -- the stages ------------------------------------------------------------------------------
 
-    images_root: folder the model's image names are relative to.
-    reference_model: COLMAP model folder (or a pycolmap.Reconstruction) with the posed images;
-        its points, if any, are discarded.
-    feature_config / matcher_config: the local features (their keypoints become the model's
-        points2D) and how pairs are matched (`fuseloc.pipeline.matchers.MatcherConfig`).
-    out_dir: parent folder; the run goes to `out_dir/map-{feature.tag}-{matcher}/` (MapPaths).
-    pairs: None (from pose covisibility), a pair-file path, or a list of (name0, name1).
-    feature_dir: a shared features folder to use instead of the run's `features/` (the store
-        is its `{feature.tag}` subfolder, as `extract_features` lays it out).
-    """
-    from ..storage.colmap import model_stats, write_model
-    from ..storage.feature_store import FeatureStore
+@dataclass
+class MapPlan:
+    """What `plan_map` prepared for the stages: the checked reference (posed images, its points
+    dropped), the image names (sorted), the pairs (written to `paths.pairs`) and the settings.
+
+    feature_dir: the features folder `extract_features` writes into (the store is its
+    `{feature.tag}` subfolder, `feature_root`)."""
+
+    paths: MapPaths
+    images_root: Path
+    reference: pycolmap.Reconstruction
+    names: list[str]
+    pairs: list[tuple[str, str]]
+    feature_config: FeatureConfig
+    matcher_config: object
+    config: TriangulationConfig
+    feature_dir: Path
+    t_start: float
+
+    @property
+    def images(self) -> dict[str, pycolmap.Image]:
+        return {im.name: im for im in self.reference.images.values()}
+
+    @property
+    def feature_root(self) -> Path:
+        from .features.extract import feature_store_path
+
+        return feature_store_path(self.feature_dir, self.feature_config)
+
+    @property
+    def scale(self) -> float:
+        return resize_factor(self.feature_config, self.reference)
+
+    @property
+    def max_epipolar_px(self) -> float:
+        """The verification threshold in original pixels (the model's unit)."""
+        return self.config.max_epipolar_error * self.scale
+
+
+def plan_map(images_root: str | Path, reference_model, feature_config: FeatureConfig, matcher_config,
+             out_dir: str | Path, pairs=None, config: TriangulationConfig = TriangulationConfig(),
+             feature_dir: str | Path | None = None) -> MapPlan:
+    """Stage 0: check the reference, choose the pairs and write them to the run's `pairs.txt`
+    (arguments as `triangulate_map`'s)."""
     from ..storage.pairs import read_pairs, write_pairs
-    from .features.extract import extract_features
-    from .matchers import get_matcher
 
     t_start = time.perf_counter()
     images_root = Path(images_root)
@@ -295,16 +337,9 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
     # the output keeps the poses and intrinsics, never the reference's points or observations
     reference.delete_all_points2D_and_points3D()
     images = {im.name: im for im in reference.images.values()}
-    names = sorted(images)
 
     paths = MapPaths(Path(out_dir) / run_name(feature_config, matcher_config))
     paths.root.mkdir(parents=True, exist_ok=True)
-    logger.info("map %s: %d images from %s", paths.root, len(names), images_root)
-    feature_root = extract_features(images_root, names, feature_config,
-                                    feature_dir if feature_dir is not None else paths.features,
-                                    overwrite=overwrite_features)
-    store = FeatureStore(feature_root)
-
     if pairs is None:
         pair_list = pairs_from_covisibility(reference)
     elif isinstance(pairs, (str, Path)):
@@ -315,46 +350,104 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
         if unknown:
             raise FuseLocError(f"{len(unknown)} paired images are not in the reference model, e.g. {unknown[0]!r}")
     write_pairs(pair_list, paths.pairs)
+    logger.info("map %s: %d images from %s, %d pairs", paths.root, len(images), images_root, len(pair_list))
+    return MapPlan(paths=paths, images_root=images_root, reference=reference, names=sorted(images),
+                   pairs=pair_list, feature_config=feature_config, matcher_config=matcher_config, config=config,
+                   feature_dir=Path(feature_dir) if feature_dir is not None else paths.features, t_start=t_start)
 
-    scale = resize_factor(feature_config, reference)
-    max_epipolar_px = config.max_epipolar_error * scale
-    matcher = get_matcher(matcher_config)
-    db = _create_database(paths.database, reference)
-    n_matches = n_inliers = n_pairs_used = 0
-    # Descriptors of a large map do not fit in memory: keep keypoints only, and a small cache of
-    # features for matching (pairs come grouped by their first image).
-    features = lru_cache(maxsize=_FEATURE_CACHE)(store.get)
-    keypoints: dict[str, np.ndarray] = {}
+
+def extract_map_features(plan: MapPlan, names: list[str] | None = None, overwrite: bool = False) -> Path:
+    """Stage 1: local features of `names` (default: every image of the map) into the map's
+    FeatureStore; images already there are skipped unless `overwrite`. Returns the store folder."""
+    from .features.extract import extract_features
+
+    return extract_features(plan.images_root, plan.names if names is None else names, plan.feature_config,
+                            plan.feature_dir, overwrite=overwrite)
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """One pair's 2D-2D matches `[M x 2]` and the rows of them verified against the known poses
+    `[K x 2]` (int64 keypoint indices into image0's and image1's stored features)."""
+
+    name0: str
+    name1: str
+    matches: np.ndarray
+    inliers: np.ndarray
+
+
+def match_and_verify(plan: MapPlan, pairs: list[tuple[str, str]] | None = None, matcher=None,
+                     progress: bool = True) -> Iterator[PairMatches]:
+    """Stage 2: match each pair (default: the plan's) with the stored features and verify the
+    matches against the known poses; yields PairMatches in pair order. `matcher`: a built
+    matcher to reuse (default: built here from the plan's configuration)."""
+    from ..storage.feature_store import FeatureStore
+    from .matchers import get_matcher
+
+    pairs = plan.pairs if pairs is None else pairs
+    matcher = matcher if matcher is not None else get_matcher(plan.matcher_config)
+    images, max_px = plan.images, plan.max_epipolar_px
+    # Descriptors of a large map do not fit in memory: a small cache of features for matching
+    # (pairs come grouped by their first image).
+    features = lru_cache(maxsize=_FEATURE_CACHE)(FeatureStore(plan.feature_root).get)
+    for name0, name1 in tqdm(pairs, desc=f"match ({plan.matcher_config.name}) + verify", unit="pair",
+                             disable=not progress):
+        f0, f1 = features(name0), features(name1)
+        matches = np.asarray(matcher.match(f0, f1), dtype=np.int64).reshape(-1, 2)
+        inliers = verify_matches(f0, f1, matches, images[name0], images[name1], max_px)
+        yield PairMatches(name0, name1, matches, inliers)
+
+
+def write_database(plan: MapPlan, verified: Iterable[PairMatches]) -> dict:
+    """Stage 3: a fresh COLMAP database (`paths.database`) with the model's cameras and images,
+    every image's stored keypoints, and each pair's matches and verified geometry, in the order
+    given. Returns the match counts (pairs, matches, verified_matches, pairs_used)."""
+    from ..storage.feature_store import FeatureStore
+
+    store = FeatureStore(plan.feature_root)
+    images = plan.images
+    db = _create_database(plan.paths.database, plan.reference)
+    counts = {"pairs": 0, "matches": 0, "verified_matches": 0, "pairs_used": 0}
     try:
-        for name in tqdm(names, desc="keypoints -> database", unit="image"):
-            keypoints[name] = np.ascontiguousarray(store.get(name).keypoints, dtype=np.float32)
-            db.write_keypoints(images[name].image_id, keypoints[name])
-        for name0, name1 in tqdm(pair_list, desc=f"match ({matcher_config.name}) + verify", unit="pair"):
-            f0, f1 = features(name0), features(name1)
-            matches = np.asarray(matcher.match(f0, f1), dtype=np.int64).reshape(-1, 2)
-            inliers = verify_matches(f0, f1, matches, images[name0], images[name1], max_epipolar_px)
-            n_matches += len(matches)
-            n_inliers += len(inliers)
-            n_pairs_used += len(inliers) >= config.min_inliers
-            _write_pair(db, images[name0], images[name1], matches, inliers)
+        for name in tqdm(plan.names, desc="keypoints -> database", unit="image", disable=len(plan.names) < 2):
+            db.write_keypoints(images[name].image_id, np.ascontiguousarray(store.get(name).keypoints, dtype=np.float32))
+        for pair in verified:
+            counts["pairs"] += 1
+            counts["matches"] += len(pair.matches)
+            counts["verified_matches"] += len(pair.inliers)
+            counts["pairs_used"] += len(pair.inliers) >= plan.config.min_inliers
+            _write_pair(db, images[pair.name0], images[pair.name1], pair.matches, pair.inliers)
     finally:
         db.close()
+    if counts["pairs"] != len(plan.pairs):
+        raise FuseLocError(f"{plan.paths.database}: {counts['pairs']} pairs written, the plan has {len(plan.pairs)}")
     logger.info("%d pairs: %d matches, %d verified (%.0f%%) at %.1f px; %d pairs with >= %d inliers",
-                len(pair_list), n_matches, n_inliers, 100 * n_inliers / max(n_matches, 1), max_epipolar_px,
-                n_pairs_used, config.min_inliers)
+                counts["pairs"], counts["matches"], counts["verified_matches"],
+                100 * counts["verified_matches"] / max(counts["matches"], 1), plan.max_epipolar_px,
+                counts["pairs_used"], plan.config.min_inliers)
+    return counts
 
+
+def triangulate_database(plan: MapPlan, counts: dict) -> Path:
+    """Stage 4: COLMAP's point triangulator over the database with the poses fixed, the final
+    filter, the keypoint invariant checked, the model written atomically and `map.json` beside
+    it (`counts`: `write_database`'s). Returns the model folder."""
+    from ..storage.colmap import model_stats, write_model
+    from ..storage.feature_store import FeatureStore
+
+    paths, config, scale = plan.paths, plan.config, plan.scale
     tmp_model = paths.root / "model.tmp"
     shutil.rmtree(tmp_model, ignore_errors=True)
     tmp_model.mkdir()
     t_tri = time.perf_counter()
-    rec = pycolmap.triangulate_points(reference, paths.database, images_root, tmp_model, clear_points=True,
+    rec = pycolmap.triangulate_points(plan.reference, paths.database, plan.images_root, tmp_model, clear_points=True,
                                       options=_pipeline_options(config, scale), refine_intrinsics=False)
     logger.info("triangulated %d points in %.1f s", rec.num_points3D(), time.perf_counter() - t_tri)
     removed = filter_points(rec, None if config.final_max_reproj_error is None else config.final_max_reproj_error * scale,
                             config.min_tri_angle_deg, config.min_track_length)
     if removed:
         logger.info("final filter removed %d points", removed)
-    _check_observations_are_keypoints(rec, keypoints)
+    _check_observations_are_keypoints(rec, FeatureStore(plan.feature_root))
 
     shutil.rmtree(tmp_model)
     tmp_model.mkdir()
@@ -363,27 +456,105 @@ def triangulate_map(images_root: str | Path, reference_model, feature_config: Fe
     tmp_model.replace(paths.model)  # a reader never sees a half-written model
 
     stats = model_stats(rec)
+    matcher = plan.matcher_config
     info = {
-        "feature": asdict(feature_config),
-        "matcher": asdict(matcher_config) if hasattr(matcher_config, "__dataclass_fields__") else str(matcher_config),
+        "feature": asdict(plan.feature_config),
+        "matcher": asdict(matcher) if hasattr(matcher, "__dataclass_fields__") else str(matcher),
         "triangulation": asdict(config),
         "resize_factor": scale,
-        "features": str(Path(feature_root).resolve()),
-        "pairs": len(pair_list),
-        "matches": n_matches,
-        "verified_matches": n_inliers,
+        "features": str(plan.feature_root.resolve()),
+        "pairs": counts["pairs"],
+        "matches": counts["matches"],
+        "verified_matches": counts["verified_matches"],
         "stats": stats,
-        "seconds": round(time.perf_counter() - t_start, 2),
+        "seconds": round(time.perf_counter() - plan.t_start, 2),
     }
     paths.info.write_text(json.dumps(info, indent=2, default=str))
     logger.info("model %s: %s", paths.model, stats)
     return paths.model
 
 
-def _check_observations_are_keypoints(rec: pycolmap.Reconstruction, keypoints: dict[str, np.ndarray]) -> None:
+def triangulate_map(images_root: str | Path, reference_model, feature_config: FeatureConfig, matcher_config,
+                    out_dir: str | Path, pairs=None, config: TriangulationConfig = TriangulationConfig(),
+                    feature_dir: str | Path | None = None, overwrite_features: bool = False) -> Path:
+    """Triangulate 3D points for a model of known poses, in this process. Returns the written
+    model folder. (`jobs.map_geometry.triangulate_map_on_ray` runs stages 1 and 2 on Ray.)
+
+    images_root: folder the model's image names are relative to.
+    reference_model: COLMAP model folder (or a pycolmap.Reconstruction) with the posed images;
+        its points, if any, are discarded.
+    feature_config / matcher_config: the local features (their keypoints become the model's
+        points2D) and how pairs are matched (`fuseloc.pipeline.matchers.MatcherConfig`).
+    out_dir: parent folder; the run goes to `out_dir/map-{feature.tag}-{matcher}/` (MapPaths).
+    pairs: None (from pose covisibility), a pair-file path, or a list of (name0, name1).
+    feature_dir: a shared features folder to use instead of the run's `features/` (the store
+        is its `{feature.tag}` subfolder, as `extract_features` lays it out).
+    """
+    clock = StageClock()
+    with clock("plan"):
+        plan = plan_map(images_root, reference_model, feature_config, matcher_config, out_dir, pairs, config,
+                        feature_dir)
+    return triangulate_plan(plan, overwrite_features, clock)
+
+
+def triangulate_plan(plan: MapPlan, overwrite_features: bool = False, clock: StageClock | None = None) -> Path:
+    """Stages 1-4 of a plan in this process; map.json records each stage's wall and CPU seconds
+    (`clock`'s earlier stages included). Returns the model folder."""
+    clock = clock or StageClock()
+    with clock("extract"):
+        extract_map_features(plan, overwrite=overwrite_features)
+    with clock("match+database"):  # one pass: each pair is written as soon as it is verified
+        counts = write_database(plan, match_and_verify(plan))
+    with clock("triangulate"):
+        model = triangulate_database(plan, counts)
+    update_map_info(plan.paths, stages=clock.record())
+    return model
+
+
+class StageClock:
+    """Wall and CPU seconds of this process per named stage:
+
+        clock = StageClock()
+        with clock("extract") as lap: ...      # lap.wall, lap.cpu once the block is left
+        clock.record()                         # {"extract": {"wall_s": 1.2, "cpu_s": 1.1}, ...}
+    """
+
+    @dataclass
+    class Lap:
+        wall: float = 0.0
+        cpu: float = 0.0
+        extra_cpu: float = 0.0  # CPU seconds spent elsewhere for this stage (e.g. Ray workers)
+
+    def __init__(self):
+        self.laps: dict[str, StageClock.Lap] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        lap = self.laps[name] = StageClock.Lap()
+        wall, cpu = time.perf_counter(), time.process_time()
+        try:
+            yield lap
+        finally:
+            lap.wall, lap.cpu = time.perf_counter() - wall, time.process_time() - cpu
+
+    def record(self) -> dict[str, dict[str, float]]:
+        return {name: {"wall_s": round(lap.wall, 2), "cpu_s": round(lap.cpu + lap.extra_cpu, 2)}
+                for name, lap in self.laps.items()}
+
+
+def update_map_info(paths: MapPaths, **fields) -> Path:
+    """Add `fields` to the run's map.json (written by `triangulate_database`)."""
+    from ..storage.atomic import write_text_atomic
+
+    info = json.loads(paths.info.read_text())
+    info.update(fields)
+    return write_text_atomic(paths.info, json.dumps(info, indent=2, default=str))
+
+
+def _check_observations_are_keypoints(rec: pycolmap.Reconstruction, store) -> None:
     """Guard the invariant the codebook relies on: points2D are the stored keypoints, in order."""
     for image in rec.images.values():
-        kp = keypoints[image.name]
+        kp = store.get(image.name).keypoints
         xy = np.array([p.xy for p in image.points2D]).reshape(-1, 2)
         if xy.shape != kp.shape or (len(kp) and np.abs(xy - kp).max() > 1e-3):
             raise FuseLocError(f"triangulated image {image.name!r}: points2D do not match the stored keypoints")

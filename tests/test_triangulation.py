@@ -68,6 +68,8 @@ def test_triangulated_fountain_is_accurate(fountain):
     # mean reprojection error in full-resolution pixels, and at the 800 px the detector saw
     assert stats["mean_reprojection_error_px"] / scale < 1.5
     assert stats["mean_reprojection_error_px"] < 3.0
+    # the single-process stages, timed in map.json
+    assert set(fountain["info"]["stages"]) == {"plan", "extract", "match+database", "triangulate"}
     for image in rec.images.values():  # the poses stay the imported ones, exactly
         ref_image = ref.find_image_with_name(image.name)
         assert np.allclose(image.cam_from_world().matrix(), ref_image.cam_from_world().matrix(), atol=1e-9)
