@@ -12,7 +12,7 @@ triangulation settings of `fuseloc run` (`MAP_TRIANGULATION`). One local Ray clu
 
 Per stage (map.json's `stages`): wall seconds and CPU seconds (the driver's, plus the workers'
 for the Ray stages extract and match; the single-process path matches and writes the database in
-one pass). The bar (issue 16): 2 workers at least 1.7x faster than 1, end to end (stages summed,
+one pass; `reference` is the Ray path's copy of the posed model for the workers). The bar (issue 16): 2 workers at least 1.7x faster than 1, end to end (stages summed,
 Ray start-up excluded). Configurations run in the order given, `--rounds` times (the median is
 reported); the load average is printed beside the figures, since on a shared machine only
 ratios taken in the same run compare. `--doc FILE` writes the table into FILE's section
@@ -33,7 +33,7 @@ from bench.common import ROOT, load_average, markdown_table
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # the driver as the Ray workers: one thread each
 
 SECTION = "Map geometry on Ray"
-STAGES = ("plan", "extract", "match", "match+database", "database", "triangulate")
+STAGES = ("plan", "reference", "extract", "match", "match+database", "database", "triangulate")
 
 
 def _reference(manifest, images: int | None):
@@ -112,7 +112,7 @@ def section(args, results: dict[int, dict], ray_start_s: float, command: str, sm
                   f"{results[1]['stages']['extract']['wall_s'] / results[2]['stages']['extract']['wall_s']:.2f}x, "
                   f"match {results[1]['stages']['match']['wall_s'] / results[2]['stages']['match']['wall_s']:.2f}x.", ""]
     if 0 in results and 2 in results:
-        lines += [f"Single process vs 2 Ray workers: "
+        lines += [f"2 Ray workers vs the single process: "
                   f"{results[0]['stages_wall_s'] / results[2]['stages_wall_s']:.2f}x.", ""]
     lines += ["Load average at each configuration's end: " + "; ".join(
         f"{_label(a)}: {r['load'].removeprefix('load average ')}" for a, r in results.items()) + ".", ""]
@@ -139,6 +139,62 @@ def write_section(doc: Path, text: str) -> None:
     doc.write_text(new.rstrip("\n") + "\n")
 
 
+def measure(args) -> dict:
+    """Run every configuration; the raw results (also written to `--json` after each one)."""
+    from fuseloc.jobs.map_geometry import GeometryConfig
+    from fuseloc.jobs.ray_runtime import init_ray
+    from fuseloc.pipeline.features.registry import default_config
+    from fuseloc.storage.manifest import load_manifest
+
+    manifest = load_manifest(Path(args.scene)).check().resolve()
+    feature = default_config(args.feature)
+    work = Path(args.work)
+    t = time.perf_counter()
+    init_ray(num_cpus=args.num_cpus, temp_dir=work / "ray")
+    small_n = GeometryConfig().ray_min_images if args.small is None else args.small
+    data = {"args": {**vars(args), "small": small_n}, "ray_start_s": time.perf_counter() - t, "runs": {}, "small": {}}
+
+    def save():
+        if args.json:  # after every configuration: an interrupted run keeps what it measured
+            Path(args.json).write_text(json.dumps(data, indent=1))
+
+    reference = _reference(manifest, args.images)
+    for r in range(args.rounds):
+        for actors in args.actors:
+            result = run_one(manifest, reference, feature, actors, work / f"actors-{actors}")
+            result["feature_tag"] = feature.tag
+            data["runs"].setdefault(str(actors), []).append(result)
+            print(f"round {r + 1}, {_label(actors)}: {result['stages_wall_s']:.1f} s wall, "
+                  f"{result['stages_cpu_s']:.1f} s CPU, {result['load']}", flush=True)
+            save()
+    if small_n:
+        small_reference = _reference(manifest, small_n)
+        for actors in (2, 0):
+            result = data["small"][str(actors)] = run_one(manifest, small_reference, feature, actors,
+                                                          work / f"small-actors-{actors}")
+            print(f"first {small_n} images, {_label(actors)}: {result['stages_wall_s']:.1f} s wall, "
+                  f"{result['load']}", flush=True)
+            save()
+    return data
+
+
+def render(data: dict) -> str:
+    args = argparse.Namespace(**data["args"])
+    results = {int(a): _median_run(rs) for a, rs in data["runs"].items()}
+    small = {int(a): r for a, r in data.get("small", {}).items()}
+    command = ".venv/bin/python -m bench.geometry_scaling " + " ".join(
+        ["--scene", args.scene, "--feature", args.feature, "--actors", *map(str, args.actors),
+         "--rounds", str(args.rounds), "--num-cpus", str(args.num_cpus), "--small", str(args.small)]
+        + (["--images", str(args.images)] if args.images else []) + (["--doc", args.doc] if args.doc else []))
+    return section(args, results, data["ray_start_s"], command, args.small, small)
+
+
+def write_doc(doc: str, text: str) -> None:
+    path = Path(doc) if Path(doc).is_absolute() else ROOT / doc
+    write_section(path, text)
+    print(f"wrote section {SECTION!r} of {path}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="outputs/city-small", help="dataset folder or manifest with known poses")
@@ -153,55 +209,22 @@ def main(argv=None) -> int:
     p.add_argument("--work", default="/tmp/geometry-scaling", help="scratch folder (deleted per configuration)")
     p.add_argument("--doc", default=None, help="markdown file to write the section into (e.g. docs/scale.md)")
     p.add_argument("--json", default=None, help="also write the raw results here")
+    p.add_argument("--from-json", default=None, metavar="FILE",
+                   help="write the section from the results a run saved with --json (nothing is measured)")
     args = p.parse_args(argv)
 
     import logging
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from fuseloc.jobs.ray_runtime import init_ray
-    from fuseloc.pipeline.features.registry import default_config
-    from fuseloc.storage.manifest import load_manifest
-
-    manifest = load_manifest(Path(args.scene)).check().resolve()
-    feature = default_config(args.feature)
-    work = Path(args.work)
-    t = time.perf_counter()
-    init_ray(num_cpus=args.num_cpus, temp_dir=work / "ray")
-    ray_start = time.perf_counter() - t
-    reference = _reference(manifest, args.images)
-    runs: dict[int, list[dict]] = {a: [] for a in args.actors}
-    for r in range(args.rounds):
-        for actors in args.actors:
-            result = run_one(manifest, reference, feature, actors, work / f"actors-{actors}")
-            result["feature_tag"] = feature.tag
-            runs[actors].append(result)
-            print(f"round {r + 1}, {_label(actors)}: {result['stages_wall_s']:.1f} s wall, "
-                  f"{result['stages_cpu_s']:.1f} s CPU, {result['load']}", flush=True)
-            if args.json:  # after every configuration: an interrupted run keeps what it measured
-                Path(args.json).write_text(json.dumps({"runs": runs, "ray_start_s": ray_start}, indent=1))
-    from fuseloc.jobs.map_geometry import GeometryConfig
-
-    small_n = GeometryConfig().ray_min_images if args.small is None else args.small
-    small = {}
-    if small_n:
-        small_reference = _reference(manifest, small_n)
-        for actors in (2, 0):
-            small[actors] = run_one(manifest, small_reference, feature, actors, work / f"small-actors-{actors}")
-            print(f"first {small_n} images, {_label(actors)}: {small[actors]['stages_wall_s']:.1f} s wall, "
-                  f"{small[actors]['load']}", flush=True)
-        if args.json:
-            Path(args.json).write_text(json.dumps({"runs": runs, "small": small, "ray_start_s": ray_start}, indent=1))
-    results = {a: _median_run(rs) for a, rs in runs.items()}
-    command = ".venv/bin/python -m bench.geometry_scaling " + " ".join(
-        ["--scene", args.scene, "--feature", args.feature, "--actors", *map(str, args.actors),
-         "--rounds", str(args.rounds), "--num-cpus", str(args.num_cpus), "--small", str(small_n)]
-        + (["--images", str(args.images)] if args.images else []) + (["--doc", args.doc] if args.doc else []))
-    text = section(args, results, ray_start, command, small_n, small)
+    if args.from_json:
+        data = json.loads(Path(args.from_json).read_text())
+        data["args"]["doc"] = args.doc or data["args"].get("doc")
+    else:
+        data = measure(args)
+    text = render(data)
     print(text)
     if args.doc:
-        doc = Path(args.doc) if Path(args.doc).is_absolute() else ROOT / args.doc
-        write_section(doc, text)
-        print(f"wrote section {SECTION!r} of {doc}")
+        write_doc(args.doc, text)
     return 0
 
 

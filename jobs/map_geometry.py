@@ -167,6 +167,16 @@ def _worker_plan(spec: dict) -> MapPlan:
                    config=spec["config"], feature_dir=Path(spec["feature_dir"]), t_start=time.perf_counter())
 
 
+class ShardFailed(FuseLocError):
+    """A shard of the geometry job failed; the message names the stage, the shard and the cause."""
+
+
+def _describe(stage: str, items: list) -> str:
+    """`2 images from db/0001.png` / `128 pairs from db/0001.png db/0002.png`."""
+    first = " ".join(items[0]) if isinstance(items[0], tuple) else items[0]
+    return f"{len(items)} {'images' if stage == 'extract' else 'pairs'} from {first}"
+
+
 class _ShardWorker:
     """Ray Data actor base: a batch of shard ids -> one statistics row per shard. Any error of
     a shard becomes a FuseLocError naming the stage and shard (returned in its row, re-raised
@@ -187,23 +197,14 @@ class _ShardWorker:
     def _timed(self, shard: int) -> dict:
         t_wall, t_cpu = time.perf_counter(), time.process_time()
         items = self.items(shard)
-        self.attempts.start_attempt(shard, self.worker_retries, f"{self.stage} of {items[0]} ...")
+        self.attempts.start_attempt(shard, self.worker_retries, f"{self.stage}: {_describe(self.stage, items)}")
         try:
             row = self.run(shard, items)
         except Exception as e:  # noqa: BLE001 (ours or a library's: reported with its shard, not as a Ray traceback)
-            raise _shard_error(self.stage, shard, items, e) from e
+            raise ShardFailed(f"{self.stage} shard {shard} ({_describe(self.stage, items)}): "
+                              f"{type(e).__name__}: {e}") from e
         return {"shard": shard, "skipped": False, **row, "seconds_wall": time.perf_counter() - t_wall,
                 "seconds_cpu": time.process_time() - t_cpu}
-
-
-class ShardFailed(FuseLocError):
-    """A shard of the geometry job failed; the message names the stage, the shard and the cause."""
-
-
-def _shard_error(stage: str, shard: int, items: list, error: Exception) -> FuseLocError:
-    first = items[0] if not isinstance(items[0], tuple) else " ".join(items[0])
-    return ShardFailed(f"{stage} shard {shard} ({len(items)} {'images' if stage == 'extract' else 'pairs'} from "
-                       f"{first}): {type(error).__name__}: {error}")
 
 
 class ExtractShards(_ShardWorker):
@@ -316,8 +317,9 @@ def triangulate_map_on_ray(images_root: str | Path, reference_model, feature_con
         logger.info("geometry: %d images, in this process", len(plan.names))
         return triangulate_plan(plan, clock=clock)
     work = _Work(plan.paths)
-    with clock("ray start"):
+    with clock("reference"):  # the workers' copy of the posed model
         _write_reference(plan, work)
+    with clock("ray start"):
         init_ray(**(ray_init or {}))
     spec = {"root": str(plan.paths.root), "images_root": str(plan.images_root), "feature_config": feature_config,
             "matcher_config": matcher_config, "config": config, "feature_dir": str(plan.feature_dir)}

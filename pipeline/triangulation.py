@@ -37,7 +37,7 @@ import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -298,7 +298,7 @@ class MapPlan:
     feature_dir: Path
     t_start: float
 
-    @property
+    @cached_property
     def images(self) -> dict[str, pycolmap.Image]:
         return {im.name: im for im in self.reference.images.values()}
 
