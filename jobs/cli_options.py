@@ -164,6 +164,9 @@ def add_localizer_args(p: argparse.ArgumentParser, preset: str | None = "light",
     p.add_argument("--verification-threshold", type=float, default=None, metavar="S",
                    help="least verification score of a returned pose ([0, 1]; 0: every pose returned, scored; "
                         "default: the preset's operating point, docs/verification.md)")
+    p.add_argument("--candidates", type=int, default=None, metavar="K",
+                   help="database images heavy fuses the query with, nearest first (one matching and PnP per "
+                        "candidate, the best verified pose wins; default: the preset's, 1 as in the paper)")
 
 
 def add_hloc_args(p: argparse.ArgumentParser) -> None:
@@ -224,6 +227,8 @@ def localizer_config(args: argparse.Namespace, base=None):
         if not args.pose_threshold > 0:
             raise ConfigError(f"--pose-threshold must be > 0 px, got {args.pose_threshold}")
         changes["pose"] = replace(config.pose, max_reproj_error=args.pose_threshold)
+    if args.candidates is not None:
+        changes["candidates"] = args.candidates  # LocalizerConfig refuses k < 1
     if args.verification_threshold is not None:
         from ..pipeline.verification import DEFAULT_VERIFICATION
 

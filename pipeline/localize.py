@@ -2,7 +2,10 @@
 
 light: each query keypoint's descriptor is fused with the query's own truncated global
     descriptor; heavy: with the truncated global descriptor of the query's nearest database
-    image (by global descriptor, over `codebook.db_global`). Both use the codebook's own
+    image (by global descriptor, over `codebook.db_global`), or with each of its `candidates`
+    nearest ones (beyond the paper, which uses one): one fused matching per candidate, then
+    either one RANSAC-PnP per candidate with the best verified pose winning ("best") or one
+    RANSAC-PnP over the union of the candidates' matches ("merged"). Both use the codebook's own
     `Fuser` (its FusionConfig and truncation state), so query descriptors go through exactly the
     transform the map was built with. With lambda = 1 both reduce to local-only matching.
 
@@ -38,6 +41,10 @@ from .verification import DEFAULT_VERIFICATION, Verdict, VerificationConfig, ver
 logger = logging.getLogger(__name__)
 
 VARIANTS = ("light", "heavy")
+#: How heavy's candidates become one pose: "best": one RANSAC-PnP per candidate, the pose with
+#: the highest verification score wins (more inliers on a tie); "merged": one RANSAC-PnP over
+#: the union of every candidate's 2D-3D matches.
+CANDIDATE_MODES = ("best", "merged")
 
 
 #: RANSAC-PnP of the direct matcher: 8 px in original pixels, calibrated on the Strecha scenes
@@ -57,6 +64,10 @@ class LocalizerConfig:
     index: the FAISS index; pose: RANSAC-PnP.
     verification: the score every pose gets and the threshold it must reach to be returned
     (`pipeline.verification`; None: every RANSAC pose is returned, unscored).
+    candidates: heavy only: the database images, nearest first by global descriptor, whose
+    truncated global descriptor is fused in (1: the paper's nearest one; light has one
+    candidate, its own global descriptor, and ignores it); candidate_mode: how they become one
+    pose (CANDIDATE_MODES).
     """
 
     variant: str = "light"
@@ -65,10 +76,19 @@ class LocalizerConfig:
     index: IndexConfig = field(default_factory=IndexConfig)
     pose: PoseConfig = field(default_factory=lambda: LOCALIZER_POSE)
     verification: VerificationConfig | None = DEFAULT_VERIFICATION
+    candidates: int = 1
+    candidate_mode: str = "best"
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise UnknownNameError("localizer variant", self.variant, VARIANTS)
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, (int, np.integer)) \
+                or self.candidates < 1:
+            raise ConfigError(f"LocalizerConfig.candidates must be an integer >= 1 (database images heavy "
+                              f"fuses with, nearest first), got {self.candidates!r}")
+        object.__setattr__(self, "candidates", int(self.candidates))
+        if self.candidate_mode not in CANDIDATE_MODES:
+            raise UnknownNameError("heavy candidate mode", self.candidate_mode, CANDIDATE_MODES)
         if self.ratio is not None and not 0 < self.ratio <= 1:
             raise ConfigError(f"LocalizerConfig.ratio must be in (0, 1], got {self.ratio}")
 
@@ -196,6 +216,9 @@ class Localizer:
                              f"produces {self.fuser.truncation.out_dim}")
         if config.variant == "heavy" and len(codebook.db_global) == 0:
             raise ShapeError("heavy variant: the codebook holds no database global descriptors")
+        if config.variant == "heavy" and config.candidates > len(codebook.db_global):
+            raise ConfigError(f"heavy variant: {config.candidates} candidates asked for, but the codebook holds "
+                              f"only {len(codebook.db_global)} database images")
         if index is not None and (index.dim != codebook.dim or len(index) != codebook.num_points):
             raise ShapeError(f"index {index} does not belong to a codebook of "
                              f"{codebook.num_points} x {codebook.dim}")
@@ -248,18 +271,25 @@ class Localizer:
             raise ShapeError(f"query {name}: global descriptor has shape {list(global_desc.shape)}, "
                              f"the codebook expects [{self.fuser.truncation.in_dim}]")
 
+        candidates = 1
         if variant == "heavy":
             t = time.perf_counter()
-            nearest, sims = self.retrieval.search(global_desc[None], 1)
+            candidates = self.config.candidates
+            nearest, sims = self.retrieval.search(global_desc[None], candidates)
             j = int(nearest[0, 0])
             info.update(retrieved=str(self.codebook.db_image_names[j]), retrieved_similarity=float(sims[0, 0]))
-            global_desc = self.codebook.db_global[j]
+            if candidates > 1:
+                info["candidates"] = [str(self.codebook.db_image_names[i]) for i in nearest[0]]
+            globals_ = self.codebook.db_global[nearest[0]]
             timings["retrieval"] = time.perf_counter() - t
+        else:
+            globals_ = global_desc[None]
         info["num_keypoints"] = len(local)
         t = time.perf_counter()
-        fused = self.fuser(local.descriptors, global_desc) if len(local) else None
+        # one fused set per candidate, stacked: the codebook search treats them as one query
+        fused = np.concatenate([self.fuser(local.descriptors, g) for g in globals_]) if len(local) else None
         timings["fuse"] = time.perf_counter() - t
-        return FusedQuery(name, camera, local.keypoints, fused, timings, info)
+        return FusedQuery(name, camera, local.keypoints, fused, timings, info, candidates)
 
     def matches(self, local: LocalFeatures, global_desc: np.ndarray, camera: pycolmap.Camera,
                 name: str = "query") -> tuple[np.ndarray, np.ndarray]:
@@ -268,9 +298,27 @@ class Localizer:
         q = self.fuse_query(local, global_desc, camera, name)
         if q.fused is None:
             return np.zeros((0, 2), np.float32), np.zeros((0, 3))
-        rows, points = match_to_codebook(self.index, q.fused, self.config.ratio)
-        rows, points = self.filter_matches(rows, points, {})
+        (matches,) = self.search_fused([q])
+        sets = self.candidate_matches(q, matches.rows, matches.points, {})
+        rows = np.concatenate([r for r, _ in sets])
+        points = np.concatenate([p for _, p in sets])
         return q.keypoints[rows], self.codebook.xyz[points]
+
+    def candidate_matches(self, query: "FusedQuery", rows: np.ndarray, points: np.ndarray,
+                          info: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The RANSAC inputs of one query from its searched rows `[K]` (into the stacked fused
+        sets of `fuse_query`) and codebook rows `[K]`: one (keypoint rows, codebook rows) pair
+        per candidate ("best"), or one for the union of them ("merged"), each after the
+        covisibility vote. With one candidate: `[filter_matches(rows, points)]`."""
+        n, k = len(query.keypoints), query.candidates
+        if k == 1:
+            return [self.filter_matches(rows, points, info)]
+        if self.config.candidate_mode == "merged":
+            # a keypoint matched to the same point through several candidates counts once
+            pairs = np.unique(np.stack([rows % n, points], axis=1), axis=0)
+            return [self.filter_matches(pairs[:, 0], pairs[:, 1], info)]
+        which = rows // n
+        return [self.filter_matches(rows[which == c] - c * n, points[which == c], {}) for c in range(k)]
 
     def filter_matches(self, rows: np.ndarray, points: np.ndarray, info: dict) -> tuple[np.ndarray, np.ndarray]:
         """Query rows `[K]` and codebook rows `[K]` after the covisibility vote (unchanged
@@ -320,19 +368,47 @@ class Localizer:
         if matches.batch_size > 1:
             info["batch_size"] = matches.batch_size
         num_matches = len(rows)
+        t = time.perf_counter()
+        sets = self.candidate_matches(query, rows, points, info)
         if self.visibility is not None:
-            t = time.perf_counter()
-            rows, points = self.filter_matches(rows, points, info)
             timings["covisibility"] = time.perf_counter() - t
-        t = time.perf_counter()
-        points2D, points3D = query.keypoints[rows], self.codebook.xyz[points]
-        estimate = estimate_pose(points2D, points3D, query.camera, self.config.pose)
-        timings["pose"] = time.perf_counter() - t
-        t = time.perf_counter()
-        verdict = verify_pose(estimate, points2D, points3D, query.camera, self.config.pose.max_reproj_error,
-                              self.config.verification)
-        timings["verify"] = time.perf_counter() - t
-        return pose_result(query.name, variant, estimate, num_matches, self.config.pose, timings, info, verdict)
+        # each candidate's 2D-3D matches before the vote (what num_matches counts)
+        searched = np.bincount(rows // len(query.keypoints), minlength=len(sets)) if len(sets) > 1 else [num_matches]
+        timings["pose"] = timings["verify"] = 0.0
+        outcomes = []  # (estimate, verdict, matches) per candidate
+        for c, (cand_rows, cand_points) in enumerate(sets):
+            t = time.perf_counter()
+            points2D, points3D = query.keypoints[cand_rows], self.codebook.xyz[cand_points]
+            estimate = estimate_pose(points2D, points3D, query.camera, self.config.pose)
+            timings["pose"] += time.perf_counter() - t
+            t = time.perf_counter()
+            verdict = verify_pose(estimate, points2D, points3D, query.camera, self.config.pose.max_reproj_error,
+                                  self.config.verification)
+            timings["verify"] += time.perf_counter() - t
+            outcomes.append((estimate, verdict, int(searched[c])))
+        if len(outcomes) == 1:
+            estimate, verdict, _ = outcomes[0]
+            if query.candidates > 1:  # merged: the union of the candidates' matches went to RANSAC
+                info["merged_matches"] = len(sets[0][0])
+            return pose_result(query.name, variant, estimate, num_matches, self.config.pose, timings, info, verdict)
+        best = max(range(len(outcomes)), key=lambda c: candidate_rank(*outcomes[c][:2], -c))
+        estimate, verdict, best_matches = outcomes[best]
+        names = info.get("candidates", [None] * len(outcomes))
+        info["candidate_poses"] = [
+            {"image": names[c], "matches": m, "kept": len(sets[c][0]), "inliers": e.num_inliers if e is not None else 0,
+             "score": v.score if v is not None else None, "pose": pose_to_info(e.cam_from_world) if e else None}
+            for c, (e, v, m) in enumerate(outcomes)]
+        info["winner"] = names[best]
+        return pose_result(query.name, variant, estimate, best_matches, self.config.pose, timings, info, verdict)
+
+
+def candidate_rank(estimate: PoseEstimate | None, verdict: Verdict | None, tie: int = 0) -> tuple:
+    """Sort key of one candidate's pose (higher wins): a pose beats no pose, then the higher
+    verification score (the operating point's measure of a right pose), then more inliers, then
+    `tie` (the caller passes minus the retrieval rank: the nearer database image)."""
+    if estimate is None:
+        return (0, 0.0, 0, tie)
+    return (1, verdict.score if verdict is not None else 0.0, estimate.num_inliers, tie)
 
 
 @dataclass
@@ -350,8 +426,9 @@ class FusedMatches:
 class FusedQuery:
     """One validated query ready for the codebook search (`Localizer.fuse_query`).
 
-    keypoints `[N x 2]` (COLMAP pixels); fused `[N x D]` float32 fused descriptors (None when
-    the query has no keypoints); timings/info so far (retrieval, fusion)."""
+    keypoints `[N x 2]` (COLMAP pixels); fused `[C N x D]` float32 fused descriptors, one `[N x
+    D]` block per candidate global descriptor (C = `candidates`: 1 for light and the paper's
+    heavy; None when the query has no keypoints); timings/info so far (retrieval, fusion)."""
 
     name: str
     camera: pycolmap.Camera
@@ -359,3 +436,4 @@ class FusedQuery:
     fused: np.ndarray | None
     timings: dict
     info: dict
+    candidates: int = 1

@@ -1,0 +1,186 @@
+"""Heavy over several retrieved candidates: what k database images buy against their time.
+
+    .venv/bin/python -m bench.heavy_candidates --datasets city-small city-small-s1 --threads 1
+
+Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset>, read only (the
+map's codebook with the default fusion, `DEFAULT_FUSION`: unit-norm global at lambda 0.7; the
+queries' precomputed SIFT features and VLAD descriptors; the ground truth). Every
+configuration is the `--localizer` preset (default `heavy`, as shipped: its index and
+verification; RANSAC-PnP `--pose`: `benchmark`, the setup of every table in docs/benchmark.md,
+8 px and at most 10^4 iterations, or `preset`, the preset's own) with `candidates` = k and `candidate_mode` best (one RANSAC-PnP per candidate,
+the best verified pose wins) or merged (one RANSAC-PnP over the union of the candidates'
+matches); k = 1 is the paper's heavy. The configurations share one index and run interleaved
+per query, in a rotating order, so load changes on the shared machine hit them alike.
+
+Reported per configuration: recall at (0.25 m, 2 deg) and (5 m, 10 deg), precision (share of
+returned poses within (5 m, 10 deg)), the same recall without verification (the RANSAC pose of
+every query), per query condition, and the time per query (matching + PnP: retrieval, fusion,
+search, vote, PnP, verification; extraction excluded) as mean / p50 / p90 and the ratio of the
+mean to k = 1's. Records go to `--out`/<dataset>/<config>.parquet, the summary beside them
+(<config>.json).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import ROOT, load_average, markdown_table, set_threads
+from bench.fuseloc_benchmark import condition_of
+from bench.index_localization import BENCH, CODEBOOK, load_queries
+
+logger = logging.getLogger("heavy_candidates")
+
+FINE, COARSE = (0.25, 2.0), (5.0, 10.0)
+DEFAULT_KS = (1, 2, 3, 5)
+
+
+def configurations(ks, modes) -> list[tuple[str, int, str]]:
+    """(label, k, mode): k = 1 once (both modes are the same there), then each k > 1 per mode."""
+    out = [("k1", 1, "best")] if 1 in ks else []
+    out += [(f"k{k}-{m}", k, m) for m in modes for k in ks if k > 1]
+    return out
+
+
+def within(t: np.ndarray, r: np.ndarray, th) -> np.ndarray:
+    return (t <= th[0]) & (r <= th[1])
+
+
+def summarize(names, results, ground_truth, seconds) -> dict:
+    """Recall (verified and not), precision, per condition and time of one configuration."""
+    from fuseloc.core.geometry import pose_error
+    from fuseloc.pipeline.evaluation import scored_pose
+
+    err = {"verified": [], "unverified": []}
+    for r in results:
+        gt = ground_truth[r.name]
+        for key, pose in (("verified", r.cam_from_world), ("unverified", scored_pose(r))):
+            err[key].append(pose_error(pose, gt) if pose is not None else (np.inf, np.inf))
+    t, rot = (np.array(x) for x in zip(*err["verified"]))
+    tu, ru = (np.array(x) for x in zip(*err["unverified"]))
+    localized = np.isfinite(t)
+    conds = np.array([condition_of(n) for n in names])
+    ms = 1000 * np.asarray(seconds)
+    out = {
+        "queries": len(names),
+        "localized": int(localized.sum()),
+        "fine": 100 * float(within(t, rot, FINE).mean()),
+        "coarse": 100 * float(within(t, rot, COARSE).mean()),
+        "precision": 100 * float(within(t, rot, COARSE)[localized].mean()) if localized.any() else float("nan"),
+        "fine_unverified": 100 * float(within(tu, ru, FINE).mean()),
+        "coarse_unverified": 100 * float(within(tu, ru, COARSE).mean()),
+        "mean_ms": float(ms.mean()), "p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "conditions": {},
+    }
+    for c in sorted(set(conds)):
+        m = conds == c
+        loc = localized[m]
+        out["conditions"][c] = {
+            "fine": 100 * float(within(t[m], rot[m], FINE).mean()),
+            "coarse": 100 * float(within(t[m], rot[m], COARSE).mean()),
+            "precision": 100 * float(within(t[m], rot[m], COARSE)[loc].mean()) if loc.any() else float("nan"),
+        }
+    winners = [r.info.get("winner") for r in results if r.info.get("winner") is not None]
+    if winners:
+        retrieved = [r.info.get("retrieved") for r in results if r.info.get("winner") is not None]
+        out["winner_not_top1"] = int(sum(w != t1 for w, t1 in zip(winners, retrieved)))
+    return out
+
+
+def run_dataset(dataset: str, base: str, ks, modes, out: Path, max_queries: int | None,
+                pose: str = "benchmark") -> dict[str, dict]:
+    from fuseloc.pipeline.fusion import DEFAULT_FUSION
+    from fuseloc.pipeline.index import build_index
+    from fuseloc.pipeline.localize import Localizer, localizer_preset
+    from fuseloc.storage.codebook_file import load_codebook
+    from fuseloc.storage.records import write_records
+
+    qs = load_queries(dataset)
+    queries = qs.queries
+    if max_queries and max_queries < len(queries):  # evenly spaced: every condition
+        queries = [queries[i] for i in np.linspace(0, len(queries) - 1, max_queries).round().astype(int)]
+    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=DEFAULT_FUSION.tag))
+    configs = configurations(ks, modes)
+    preset = localizer_preset(base)
+    if pose == "benchmark":
+        from bench.fuseloc_benchmark import POSE
+
+        preset = preset.replace(pose=POSE)
+    index = build_index(codebook.descriptors, preset.index)
+    localizers = {label: Localizer(codebook, preset.replace(candidates=k, candidate_mode=mode), index=index)
+                  for label, k, mode in configs}
+    logger.info("%s: %d queries, codebook %s (%d points, %s), preset %s, %s; %s", dataset, len(queries),
+                DEFAULT_FUSION.tag, codebook.num_points, index, base, preset.pose, load_average())
+    warm = queries[0]  # untimed: first-call costs
+    for loc in localizers.values():
+        loc.localize_features(qs.store.get(warm.name), qs.globals[warm.name], warm.camera, warm.name)
+    results = {label: [] for label, *_ in configs}
+    seconds = {label: [] for label, *_ in configs}
+    labels = [label for label, *_ in configs]
+    for i, q in enumerate(queries):
+        local, g = qs.store.get(q.name), qs.globals[q.name]
+        j = i % len(labels)
+        for label in labels[j:] + labels[:j]:  # rotating order
+            t = time.perf_counter()
+            r = localizers[label].localize_features(local, g, q.camera, q.name)
+            seconds[label].append(time.perf_counter() - t)
+            results[label].append(r)
+        if (i + 1) % 12 == 0:
+            logger.info("%s: %d/%d queries; %s", dataset, i + 1, len(queries), load_average())
+    names = [q.name for q in queries]
+    folder = out / dataset
+    folder.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    for label in labels:
+        summary[label] = summarize(names, results[label], qs.ground_truth, seconds[label])
+        write_records(results[label], folder / f"{label}.parquet")
+        (folder / f"{label}.json").write_text(json.dumps({"summary": summary[label], "seconds": seconds[label]}))
+    return summary
+
+
+def format_tables(dataset: str, summary: dict[str, dict]) -> str:
+    base = summary.get("k1", next(iter(summary.values())))["mean_ms"]
+    head = ["config", "localized", "(0.25 m, 2°)", "(5 m, 10°)", "precision", "unverified (0.25 m, 2°) / (5 m, 10°)",
+            "mean ms", "p50 ms", "p90 ms", "mean / k1"]
+    rows = [[label, f"{s['localized']}/{s['queries']}", f"{s['fine']:.1f}", f"{s['coarse']:.1f}",
+             f"{s['precision']:.1f}", f"{s['fine_unverified']:.1f} / {s['coarse_unverified']:.1f}",
+             f"{s['mean_ms']:.0f}", f"{s['p50_ms']:.0f}", f"{s['p90_ms']:.0f}", f"{s['mean_ms'] / base:.2f}x"]
+            for label, s in summary.items()]
+    conds = list(next(iter(summary.values()))["conditions"])
+    crows = [[label, *[f"{s['conditions'][c]['fine']:.0f} / {s['conditions'][c]['coarse']:.0f} / "
+                       f"{s['conditions'][c]['precision']:.0f}" for c in conds]] for label, s in summary.items()]
+    return (f"### {dataset}\n\n" + markdown_table(head, rows) + "\n\nPer condition, (0.25 m, 2°) / (5 m, 10°) / "
+            "precision, %:\n\n" + markdown_table(["config", *conds], crows) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", default=["city-small", "city-small-s1"])
+    ap.add_argument("--localizer", default="heavy", help="the localizer preset the candidates are added to")
+    ap.add_argument("--ks", type=int, nargs="+", default=list(DEFAULT_KS))
+    ap.add_argument("--modes", nargs="+", default=["best", "merged"], choices=["best", "merged"])
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "topk")
+    ap.add_argument("--pose", default="benchmark", choices=["benchmark", "preset"],
+                    help="RANSAC-PnP: the benchmark's (8 px, at most 10^4 iterations) or the preset's own")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-queries", type=int, default=None)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("fuseloc").setLevel(logging.WARNING)
+    set_threads(args.threads)
+    print(f"{args.threads} thread(s); before: {load_average()}", flush=True)
+    for dataset in args.datasets:
+        summary = run_dataset(dataset, args.localizer, args.ks, args.modes, args.out, args.max_queries,
+                              args.pose)
+        print(f"after {dataset}: {load_average()}\n\n" + format_tables(dataset, summary), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
