@@ -8,8 +8,8 @@ frusta, the true query cameras (black), the estimated ones coloured by their pos
 top-down map's colours, `pipeline.viz.ERROR_CMAP` on `ERROR_RANGE_M`) with a line from truth to
 estimate, poses refused by verification (purple, dashed) and queries with no pose (black
 crosses). Hovering a camera shows its image name, its errors and its verification score. The
-view is framed on the scene (`pipeline.viz.scene_frame`'s rule, in 3D): an estimate far outside
-it is cut at the box, as in the top-down map. Query frusta borrow the shape (field of view) of
+view is framed on the scene (`pipeline.viz.scene_frame`, in 3D): an estimate far outside it is
+cut at the box, as in the top-down map. Query frusta borrow the shape (field of view) of
 the model's first camera, since pose files carry no intrinsics.
 
 Every trace carries `meta = {"role": ROLE}` (ROLES), and the query traces name their queries in
@@ -29,7 +29,7 @@ from ..core.geometry import camera_center
 from ..storage.atomic import write_text_atomic
 from .evaluation import format_pose_error
 from .query_outcomes import NO_POSE, REJECTED, RIGHT, WRONG, QueryOutcomes, refused_errors
-from .viz import ERROR_CMAP, ERROR_RANGE_M, _model_arrays, _subsample, frustum_corners, topdown_axes
+from .viz import ERROR_CMAP, ERROR_RANGE_M, _model_arrays, _subsample, frustum_corners, scene_frame, topdown_axes
 
 logger = logging.getLogger(__name__)
 
@@ -97,35 +97,27 @@ def _hover(outcomes: QueryOutcomes, i: int, refused: np.ndarray) -> str:
     return "<br>".join(lines)
 
 
-def scene_box(points: np.ndarray, must_show: np.ndarray, pad: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
-    """(lo `[3]`, hi `[3]`): the bulk (1-99 %) of the points `[N x 3]` and every row of
-    `must_show` `[M x 3]` (cameras, true query positions; NaN rows ignored), padded."""
-    parts = [must_show.reshape(-1, 3)]
-    if len(points):
-        parts.append(np.percentile(points, [1, 99], axis=0))
-    b = np.concatenate(parts)
-    b = b[np.isfinite(b).all(axis=1)]
-    lo, hi = (b.min(0), b.max(0)) if len(b) else (np.full(3, -1.0), np.full(3, 1.0))
-    size = max(float(np.max(hi - lo)), 1e-3)
-    return lo - pad * size, hi + pad * size
+def _eye(basis: np.ndarray, views: np.ndarray) -> np.ndarray:
+    """Where the 3D view looks from (plotly's eye, from the box centre): above the map, across
+    the cameras' main spread (`basis` rows: spread, across, up), on the side they look away
+    from (mean viewing direction of `views` `[M x 3]`): behind an arc of cameras facing a
+    facade, beside a street rather than along it, which would foreshorten it."""
+    v = views.mean(0) if len(views) else -basis[1]
+    side = basis[1] if np.dot(v, basis[1]) <= 0 else -basis[1]
+    eye = side + 0.9 * basis[2]  # box units scale all axes alike (aspectratio follows the box): a direction stays one
+    return 1.15 * eye / np.linalg.norm(eye)
 
 
 def _scene_layout(lo: np.ndarray, hi: np.ndarray, basis: np.ndarray, views: np.ndarray) -> dict:
-    """Axes fixed to the box (equal scale), looking from behind and above the cameras (mean
-    viewing direction `views` `[M x 3]`), with the map's up axis up."""
+    """Axes fixed to the box (equal scale), the map's up axis up, seen from `_eye`."""
     size = hi - lo
-    up = basis[2]
-    v = views.mean(0) if len(views) else basis[1]
-    v = v - np.dot(v, up) * up
-    v = v / np.linalg.norm(v) if np.linalg.norm(v) > 0.3 else basis[1]
-    eye = -v + 0.8 * up
-    eye = 1.9 * eye / np.linalg.norm(eye) * size / size.max()  # plotly's eye: in box-relative units
     axis = {"showbackground": False, "showgrid": False, "zeroline": False, "showticklabels": False, "title": ""}
     return {
         "xaxis": {**axis, "range": [lo[0], hi[0]]}, "yaxis": {**axis, "range": [lo[1], hi[1]]},
         "zaxis": {**axis, "range": [lo[2], hi[2]]},
         "aspectmode": "manual", "aspectratio": dict(zip("xyz", (size / size.max()).tolist())),
-        "camera": {"up": dict(zip("xyz", up.tolist())), "eye": dict(zip("xyz", eye.tolist()))},
+        "camera": {"up": dict(zip("xyz", basis[2].tolist())),
+                   "eye": dict(zip("xyz", _eye(basis, views).tolist()))},
     }
 
 
@@ -174,7 +166,7 @@ def _query_traces(go, outcomes: QueryOutcomes, camera: pycolmap.Camera, depth: f
     if none:
         traces.append(go.Scatter3d(**_xyz(outcomes.true_centres[none]), mode="markers",
                                    name=f"no pose returned ({len(none)})", hovertext=[hover[i] for i in none],
-                                   hoverinfo="text", marker={"symbol": "x", "size": 5, "color": "black"},
+                                   hoverinfo="text", marker={"symbol": "x", "size": 6, "color": "black"},
                                    customdata=names[none], meta={"role": "no-pose"}))
     return traces
 
@@ -243,7 +235,7 @@ def write_view_3d(path: str | Path, model: pycolmap.Reconstruction | None = None
     if outcomes is not None:
         must_show = np.vstack([must_show, outcomes.true_centres if outcomes.has_ground_truth
                                else outcomes.estimated_centres])
-    lo, hi = scene_box(_subsample(xyz, None, MAX_VIEW_POINTS)[0], must_show)
+    lo, hi = scene_frame(_subsample(xyz, None, MAX_VIEW_POINTS)[0], must_show)
     depth = 0.03 * float(np.max(hi - lo))
     camera = images[0][1] if images else _DEFAULT_CAMERA
 

@@ -311,20 +311,22 @@ def error_norm() -> LogNorm:
     return LogNorm(*ERROR_RANGE_M, clip=True)
 
 
-def scene_frame(points_xy: np.ndarray, must_show: np.ndarray, pad: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
-    """(lo `[2]`, hi `[2]`): the map's frame, covering `must_show` `[M x 2]` (cameras, true query
-    positions) and the bulk (1-99 %) of the points `[N x 2]`, padded. Estimates never widen it:
-    a pose 500 m off would shrink the scene to a dot. Neither side is under a quarter of the other."""
-    parts = [must_show.reshape(-1, 2)]
-    if len(points_xy):
-        parts.append(np.percentile(points_xy, [1, 99], axis=0))
-    b = np.concatenate(parts)
-    b = b[np.isfinite(b).all(axis=1)]
-    if not len(b):
+def scene_frame(points: np.ndarray, must_show: np.ndarray, pad: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
+    """(lo `[D]`, hi `[D]`): the scene's frame (D = 2 from above, 3 in 3D). It covers every row
+    of `must_show` `[M x D]` (cameras, true query positions; NaN rows ignored) and the bulk
+    (2-98 %) of the map `points` `[N x D]` as far as half the cameras' extent beyond them (stray
+    points far out do not shrink the scene to a dot), padded. Estimates never widen it: a pose
+    500 m off would. No side is under a quarter of the longest (a street seen from above)."""
+    shown = must_show[np.isfinite(must_show).all(axis=1)]
+    if not len(shown) and not len(points):
         raise FuseLocError("scene_frame: nothing to frame (no points, cameras or queries)")
-    lo, hi = b.min(0), b.max(0)
+    lo, hi = (shown.min(0), shown.max(0)) if len(shown) else np.percentile(points, [2, 98], axis=0)
+    if len(points) and len(shown):
+        reach = 0.5 * float(np.max(hi - lo)) if np.max(hi - lo) > 0 else np.inf
+        p_lo, p_hi = np.percentile(points, [2, 98], axis=0)
+        lo, hi = np.minimum(lo, np.maximum(p_lo, lo - reach)), np.maximum(hi, np.minimum(p_hi, hi + reach))
     size = max(float(np.max(hi - lo)), 1e-3)
-    grow = np.maximum(0.25 * size - (hi - lo), 0) / 2  # a street seen from above stays visible
+    grow = np.maximum(0.25 * size - (hi - lo), 0) / 2
     return lo - grow - pad * size, hi + grow + pad * size
 
 

@@ -73,7 +73,7 @@ def test_view_is_self_contained_and_holds_the_scene(tmp_path, scene):
     path = write_view_3d(tmp_path / "view.html", model=rec, outcomes=outcomes, max_points=500)
     traces, layout, html = read_view(path)
     # Offline: plotly's JavaScript is inside, no script is fetched from anywhere.
-    assert not re.search(r"<script[^>]*\bsrc\s*=", html, re.I)
+    assert not re.search(r"<script[^>]*\bsrc\s*=", html, re.IGNORECASE)
     assert "Plotly.newPlot" in html and len(html) > 3_000_000  # plotly.min.js embedded
     assert set(traces) == set(ROLES)
 
@@ -102,7 +102,7 @@ def test_view_is_self_contained_and_holds_the_scene(tmp_path, scene):
     # The box is the scene's: the 500 m estimate lies outside it.
     box = np.array([layout["scene"][f"{a}axis"]["range"] for a in "xyz"])
     assert (np.ptp(box, axis=1) < 60).all()
-    inside = lambda p: bool(((box[:, 0] <= p) & (p <= box[:, 1])).all())  # noqa: E731
+    inside = lambda p: bool(((box[:, 0] <= p) & (p <= box[:, 1])).all())
     assert not inside(outcomes.estimated_centres[1]) and all(inside(c) for c in outcomes.true_centres)
     assert "3 localized / 1 right / 5" in layout["title"]["text"]
     # The subsample is seeded: the same file again.
@@ -115,14 +115,14 @@ def test_view_without_ground_truth_or_queries(tmp_path, scene):
     traces, _, _ = read_view(write_view_3d(tmp_path / "bare.html", outcomes=query_outcomes(None, est), model=rec))
     assert {"points", "database", "estimated", "estimate-centres"} == set(traces)
     assert traces["estimated"]["name"] == f"estimated query cameras ({len(est)})"
-    traces, layout, _ = read_view(write_view_3d(tmp_path / "map.html", model=rec))
+    traces, _, _ = read_view(write_view_3d(tmp_path / "map.html", model=rec))
     assert set(traces) == {"points", "database"}
     assert len(_xyz(traces["points"])) == rec.num_points3D()  # below the default limit: all of them
     with pytest.raises(FuseLocError, match="nothing to draw"):
         write_view_3d(tmp_path / "x.html")
 
 
-def test_fuseloc_view(tmp_path, files, scene, capsys):
+def test_fuseloc_view(tmp_path, files, capsys):
     out = tmp_path / "view.html"
     assert main(["view", str(files["model"]), "--results", str(files["results"]), "--records", str(files["records"]),
                  "--ground-truth", str(files["gt"]), "--max-points", "300", "--label", "fountain",
@@ -136,8 +136,7 @@ def test_fuseloc_view(tmp_path, files, scene, capsys):
     assert set(read_view(tmp_path / "map.html")[0]) == {"points", "database"}
 
 
-def test_fuseloc_view_bad_input(tmp_path, files, scene, capsys):
-    _, gt, _, _ = scene
+def test_fuseloc_view_bad_input(tmp_path, files, capsys):
     assert main(["view", str(tmp_path / "missing"), "--out", str(tmp_path / "v.html")]) == 2
     assert "COLMAP model: no such folder" in capsys.readouterr().err
     # Results naming an image the ground truth does not know: nothing is written.

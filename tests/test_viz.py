@@ -240,7 +240,7 @@ def outcome_fixture(cams):
 def test_query_outcomes_kinds_and_errors(fountain):
     _, cams = fountain
     _, gt, est, records = outcome_fixture(cams)
-    right, far, turned, refused, nothing = sorted(gt)
+    right, far, _, refused, _ = sorted(gt)
     o = query_outcomes(gt, est, records)
     assert o.names == tuple(sorted(gt)) and o.has_ground_truth
     assert o.kinds == ("right", "wrong", "wrong", "rejected", "no pose")
@@ -276,6 +276,25 @@ def test_clip_to_frame():
     assert got.tolist() == [[6.0, 3.0], [10.0, 2.5], [1.0, 0.0], [1.0, 5.0]]
 
 
+def test_scene_frame_holds_the_cameras_not_stray_points():
+    rng = np.random.default_rng(0)
+    cameras = np.c_[np.linspace(0, 40, 9), np.zeros(9)]  # a street, 40 m long
+    facades = np.c_[rng.uniform(-5, 45, 970), rng.choice([-6.0, 6.0], 970) + rng.normal(0, 0.3, 970)]
+    stray = rng.uniform(300, 600, size=(10, 2))  # 1 % of the points, far out (bad triangulations)
+    lo, hi = viz.scene_frame(np.vstack([facades, stray]), cameras)
+    assert (lo <= [0, -6]).all() and (hi >= [40, 6]).all()  # the cameras and the facades they see
+    assert (hi - lo).max() < 60 and (hi - lo).min() >= 0.25 * (hi - lo).max()  # no stray point, street not a line
+    # More stray points than the percentile drops: at most half the cameras' extent beyond them.
+    lo, hi = viz.scene_frame(np.vstack([facades, rng.uniform(300, 600, size=(100, 2))]), cameras)
+    assert hi.max() < 40 + 20 + 0.06 * 80
+    # In 3D the same rule; NaN rows (queries without ground truth) are ignored.
+    lo3, hi3 = viz.scene_frame(np.c_[facades, rng.uniform(0, 10, 970)], np.vstack([np.c_[cameras, np.ones(9)],
+                                                                                    np.full((1, 3), np.nan)]))
+    assert lo3.shape == (3,) and (hi3 - lo3).max() < 60
+    with pytest.raises(FuseLocError, match="nothing to frame"):
+        viz.scene_frame(np.zeros((0, 2)), np.full((2, 2), np.nan))
+
+
 def _legend_texts(fig) -> list[str]:
     return [t.get_text() for legend in fig.legends for t in legend.get_texts()]
 
@@ -283,7 +302,7 @@ def _legend_texts(fig) -> list[str]:
 def test_query_map_draws_estimates_in_the_scene_frame(tmp_path, fountain):
     _, cams = fountain
     rec, gt, est, records = outcome_fixture(cams)
-    right, far, *_ = sorted(gt)
+    right = min(gt)
     o = query_outcomes(gt, est, records)
     fig = viz.query_map_figure(o, model=rec)
     ax = fig.axes[0]
