@@ -314,17 +314,17 @@ def error_norm() -> LogNorm:
 def scene_frame(points: np.ndarray, must_show: np.ndarray, pad: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
     """(lo `[D]`, hi `[D]`): the scene's frame (D = 2 from above, 3 in 3D). It covers every row
     of `must_show` `[M x D]` (cameras, true query positions; NaN rows ignored) and the bulk
-    (2-98 %) of the map `points` `[N x D]` as far as half the cameras' extent beyond them (stray
+    (5-95 %) of the map `points` `[N x D]` as far as the cameras' extent beyond them (stray
     points far out do not shrink the scene to a dot), padded. Estimates never widen it: a pose
     500 m off would. No side is under a quarter of the longest (a street seen from above)."""
     shown = must_show[np.isfinite(must_show).all(axis=1)]
     if not len(shown) and not len(points):
         raise FuseLocError("scene_frame: nothing to frame (no points, cameras or queries)")
-    lo, hi = (shown.min(0), shown.max(0)) if len(shown) else np.percentile(points, [2, 98], axis=0)
-    if len(points) and len(shown):
-        reach = 0.5 * float(np.max(hi - lo)) if np.max(hi - lo) > 0 else np.inf
-        p_lo, p_hi = np.percentile(points, [2, 98], axis=0)
-        lo, hi = np.minimum(lo, np.maximum(p_lo, lo - reach)), np.maximum(hi, np.minimum(p_hi, hi + reach))
+    bulk = np.percentile(points, [5, 95], axis=0) if len(points) else None
+    lo, hi = (shown.min(0), shown.max(0)) if len(shown) else bulk
+    if bulk is not None and len(shown):
+        reach = float(np.max(hi - lo)) if np.max(hi - lo) > 0 else np.inf
+        lo, hi = np.minimum(lo, np.maximum(bulk[0], lo - reach)), np.maximum(hi, np.minimum(bulk[1], hi + reach))
     size = max(float(np.max(hi - lo)), 1e-3)
     grow = np.maximum(0.25 * size - (hi - lo), 0) / 2
     return lo - grow - pad * size, hi + grow + pad * size
@@ -340,38 +340,41 @@ def clip_to_frame(start: np.ndarray, end: np.ndarray, lo: np.ndarray, hi: np.nda
     return start + np.minimum(t, 1.0)[:, None] * d, t < 1.0
 
 
-def _map_figure(lo: np.ndarray, hi: np.ndarray) -> tuple[Figure, object]:
-    """A figure whose axes show exactly the frame [lo, hi] in square metres."""
+def _map_figure(lo: np.ndarray, hi: np.ndarray, panels: int) -> tuple[Figure, list]:
+    """A figure of `panels` axes side by side, each showing exactly the frame [lo, hi] in square
+    metres."""
     dx, dy = hi - lo
-    axes_h = float(np.clip(8.0 * dy / dx, 3.5, 10.0))
-    fig = Figure(figsize=(10, axes_h + 2.6), dpi=100, layout="constrained")
-    ax = fig.add_subplot()
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("map x [m]")
-    ax.set_ylabel("map y [m]")
-    return fig, ax
+    width = 8.0 if panels == 1 else 5.5
+    axes_h = float(np.clip(width * dy / dx, 3.0, 10.0))
+    fig = Figure(figsize=(width * panels + 2.0, axes_h + 2.6), dpi=100, layout="constrained")
+    axes = list(np.atleast_1d(fig.subplots(1, panels, sharex=True, sharey=True)))
+    for ax in axes:
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("map x [m]")
+    axes[0].set_ylabel("map y [m]")
+    return fig, axes
 
 
-def _draw_context(ax, images, points_xy: np.ndarray, basis: np.ndarray, size: float) -> list:
-    """Map points and database camera frusta in grey; returns their legend handles."""
-    handles = []
+def _draw_context(ax, images, points_xy: np.ndarray, basis: np.ndarray, size: float) -> dict:
+    """Map points and database camera frusta in grey; returns their legend handles by label."""
+    handles = {}
     if len(points_xy):
         ax.scatter(points_xy[:, 0], points_xy[:, 1], s=1.5, c=MAP_COLOR, linewidths=0, rasterized=True, zorder=1)
-        handles.append(Line2D([], [], ls="", marker=".", color=MAP_COLOR, label="map points"))
+        handles["map points"] = Line2D([], [], ls="", marker=".", color=MAP_COLOR)
     if images:
         segs = _frusta_segments(images, basis, 0.025 * size)
         ax.add_collection(LineCollection(segs, colors=MAP_COLOR, linewidths=0.6, zorder=1))
-        handles.append(Line2D([], [], color=MAP_COLOR, lw=0.8, marker=">", ms=6, mfc="none",
-                              label=f"database cameras ({len(images)}; frusta seen from above)"))
+        handles[f"database cameras ({len(images)}; frusta seen from above)"] = Line2D(
+            [], [], color=MAP_COLOR, lw=0.8, marker=">", ms=6, mfc="none")
     return handles
 
 
-def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np.ndarray, lo, hi) -> list:
+def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np.ndarray, lo, hi) -> dict:
     """Arrows from truth to estimate, coloured by position error, and the estimates' markers
     (a dot when right, an X when wrong); an arrow to an estimate outside the frame ends at the
-    frame's edge with the error written there. Returns the legend handles."""
+    frame's edge with the error written there. Returns the legend handles by label."""
     cmap, norm = colormaps[ERROR_CMAP], error_norm()
     idx = np.flatnonzero(outcomes.mask(RIGHT, WRONG))
     ends, clipped = clip_to_frame(true_xy[idx], est_xy[idx], lo, hi)
@@ -387,33 +390,31 @@ def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np
                         ha="right" if end[0] >= hi[0] - 1e-9 else "left",
                         va="top" if end[1] >= hi[1] - 1e-9 else "bottom",
                         bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "0.5", "lw": 0.5, "alpha": 0.85})
-    handles = []
-    for kind, marker, size, what in ((RIGHT, "o", 26, "right"), (WRONG, "X", 70, "wrong")):
-        shown = np.array([outcomes.kinds[i] == kind for i in idx], dtype=bool) & ~clipped
-        sel = idx[shown]
+    handles = {}
+    if len(idx):
+        handles["arrow: from the true position to the estimate"] = Line2D([], [], color="0.3", lw=1.3, marker=">",
+                                                                          ms=5)
+    within = threshold_label(*PRECISION_THRESHOLD)
+    for kind, marker, size, label in ((RIGHT, "o", 26, f"estimate, right: within {within}"),
+                                      (WRONG, "X", 70, f"estimate, wrong: beyond {within}")):
+        sel = idx[np.array([outcomes.kinds[i] == kind for i in idx], dtype=bool) & ~clipped]
         if len(sel):
             ax.scatter(est_xy[sel, 0], est_xy[sel, 1], c=outcomes.translation_errors_m[sel], cmap=cmap, norm=norm,
                        marker=marker, s=size, edgecolors="k", linewidths=0.6, zorder=4)
-        n = outcomes.count(kind)
-        if n:
-            beyond = "within" if kind == RIGHT else "beyond"
-            handles.append(Line2D([], [], ls="", marker=marker, ms=7 if kind == RIGHT else 9, mfc=cmap(0.5 if
-                                  kind == RIGHT else 0.95), mec="k",
-                                  label=f"estimate, {what}: {beyond} {threshold_label(*PRECISION_THRESHOLD)} ({n})"))
-    if len(idx):
-        handles.insert(0, Line2D([], [], color="0.3", lw=1.3, marker=">", ms=5,
-                                 label="arrow: from the true position to the estimate"))
+        if outcomes.count(kind):
+            handles[label] = Line2D([], [], ls="", marker=marker, ms=7 if kind == RIGHT else 9, mec="k",
+                                    mfc=cmap(0.5 if kind == RIGHT else 0.95))
     if clipped.any():
-        handles.append(Line2D([], [], color="0.3", lw=1.3, marker="$|$", ms=9,
-                              label=f"estimate outside the frame ({int(clipped.sum())}): arrow cut at the edge, "
-                                    "its error written there"))
+        handles["estimate outside the frame: the arrow ends at the edge, its error written there"] = Line2D(
+            [], [], color="0.3", lw=1.3, marker="$|$", ms=9)
     return handles
 
 
-def _draw_failures(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, refused_xy: np.ndarray, lo, hi) -> list:
+def _draw_failures(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, refused_xy: np.ndarray, lo, hi) -> dict:
     """Queries without a returned pose, at their true positions: refused by verification (a
-    purple square, dashed to where the refused pose was) or no pose at all (a black cross)."""
-    handles = []
+    purple square, dashed to where the refused pose was) or no pose at all (a black cross).
+    Returns the legend handles by label."""
+    handles = {}
     rej = np.flatnonzero(outcomes.mask(REJECTED))
     if len(rej):
         ends, _ = clip_to_frame(true_xy[rej], refused_xy[rej], lo, hi)
@@ -421,64 +422,81 @@ def _draw_failures(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, refused_xy:
         ax.add_collection(LineCollection(segs, colors=REJECTED_COLOR, linewidths=0.9, linestyles="--", zorder=2))
         ax.scatter(true_xy[rej, 0], true_xy[rej, 1], marker="s", s=70, facecolors="none",
                    edgecolors=REJECTED_COLOR, linewidths=1.5, zorder=4)
-        handles.append(Line2D([], [], color=REJECTED_COLOR, ls="--", lw=0.9, marker="s", ms=8, mfc="none", mew=1.5,
-                              label=f"refused by verification ({len(rej)}): dashed to the refused pose"))
+        handles["refused by verification: dashed to the refused pose"] = Line2D(
+            [], [], color=REJECTED_COLOR, ls="--", lw=0.9, marker="s", ms=8, mfc="none", mew=1.5)
     none = np.flatnonzero(outcomes.mask(NO_POSE))
     if len(none):
         ax.scatter(true_xy[none, 0], true_xy[none, 1], marker="x", s=50, c=NO_POSE_COLOR, linewidths=1.6, zorder=4)
-        handles.append(Line2D([], [], ls="", marker="x", ms=8, mew=1.6, color=NO_POSE_COLOR,
-                              label=f"no pose returned ({len(none)})"))
+        handles["no pose returned"] = Line2D([], [], ls="", marker="x", ms=8, mew=1.6, color=NO_POSE_COLOR)
     return handles
 
 
-def _error_colorbar(fig, ax) -> None:
-    cb = fig.colorbar(ScalarMappable(error_norm(), colormaps[ERROR_CMAP]), ax=ax, shrink=0.8, extend="both")
+def _error_colorbar(fig, axes) -> None:
+    cb = fig.colorbar(ScalarMappable(error_norm(), colormaps[ERROR_CMAP]), ax=axes, shrink=0.8, extend="both")
     cb.set_label("position error of the estimate (camera centre distance) [m]")
     for t in sorted({t for t, _ in DEFAULT_THRESHOLDS}):
         cb.ax.axhline(t, color="k", lw=0.8, ls="--")
 
 
-def query_map_figure(outcomes: QueryOutcomes, model: pycolmap.Reconstruction | None = None,
+def outcome_counts(outcomes: QueryOutcomes) -> str:
+    """'5 localized / 2 right / 8 queries (3 wrong, 1 refused by verification, 2 no pose)': the
+    counts a query map's panel title gives."""
+    n_right, n_wrong = outcomes.count(RIGHT), outcomes.count(WRONG)
+    parts = [f"{n_wrong} wrong"] if n_wrong else []
+    parts += [f"{outcomes.count(REJECTED)} refused by verification"] if outcomes.count(REJECTED) else []
+    parts += [f"{outcomes.count(NO_POSE)} no pose"] if outcomes.count(NO_POSE) else []
+    return (f"{n_right + n_wrong} localized / {n_right} right / {outcomes.num_queries} queries"
+            + (f" ({', '.join(parts)})" if parts else ""))
+
+
+def query_map_figure(panels: Mapping[str, QueryOutcomes] | QueryOutcomes, model: pycolmap.Reconstruction | None = None,
                      up: np.ndarray | None = None, title: str | None = None) -> Figure:
-    """Estimated against true query camera positions, seen from above (`QueryOutcomes` from
-    `pipeline.query_outcomes.query_outcomes`): an arrow from each true position (open circle)
-    to its estimate, coloured by the position error (`ERROR_RANGE_M`, log scale, a colour bar
-    in metres); right estimates as dots, wrong ones (beyond PRECISION_THRESHOLD) as X, queries
-    refused by verification or without a pose marked at their true positions. With `model`, its
-    points and database camera frusta in grey, and the up axis from its cameras (`up` `[3]`
-    overrides). The frame is the scene's (`scene_frame`), never widened by a far estimate.
-    `plot_query_map` saves it."""
-    if not outcomes.num_queries or not outcomes.has_ground_truth:
+    """Estimated against true query camera positions, seen from above, one panel per method
+    (`{label: QueryOutcomes}` from `pipeline.query_outcomes.query_outcomes`, or one QueryOutcomes):
+    an arrow from each true position (open circle) to its estimate, coloured by the position
+    error (`ERROR_RANGE_M`, log scale, one colour bar in metres); right estimates as dots, wrong
+    ones (beyond PRECISION_THRESHOLD) as X, queries refused by verification or without a pose
+    marked at their true positions; each panel's title counts them (`outcome_counts`). With
+    `model`, its points and database camera frusta in grey, and the up axis from its cameras
+    (`up` `[3]` overrides). All panels share the scene's frame (`scene_frame`), never widened
+    by a far estimate. `plot_query_map` saves it."""
+    if isinstance(panels, QueryOutcomes):
+        panels = {"": panels}
+    if not panels or any(not o.num_queries or not o.has_ground_truth for o in panels.values()):
         raise FuseLocError("plot_query_map: needs queries with ground-truth poses")
+    first = next(iter(panels.values()))
     images, xyz, _ = _model_arrays(model) if model is not None else ([], np.zeros((0, 3)), None)
     db_poses = [im.cam_from_world() for im, _ in images]
-    basis = topdown_axes(db_poses or list(outcomes.true_poses), up, points=xyz if len(xyz) else None)
+    basis = topdown_axes(db_poses or list(first.true_poses), up, points=xyz if len(xyz) else None)
     plane = basis[:2].T
-    true_xy, est_xy, refused_xy = (c @ plane for c in (outcomes.true_centres, outcomes.estimated_centres,
-                                                      outcomes.refused_centres))
     pts = _subsample(xyz, None, MAX_PLOT_POINTS)[0] @ plane
     db = np.array([camera_center(p) for p in db_poses]).reshape(-1, 3) @ plane
-    lo, hi = scene_frame(pts, np.vstack([true_xy, db]))
+    lo, hi = scene_frame(pts, np.vstack([db, *(o.true_centres @ plane for o in panels.values())]))
 
-    fig, ax = _map_figure(lo, hi)
-    handles = _draw_context(ax, images, pts, basis, float(np.max(hi - lo)))
-    ax.scatter(true_xy[:, 0], true_xy[:, 1], marker="o", s=30, facecolors="none", edgecolors="k", linewidths=0.9,
-               zorder=3)
-    handles.append(Line2D([], [], ls="", marker="o", ms=6, mfc="none", mec="k", label="true position (ground truth)"))
-    handles += _draw_estimates(ax, outcomes, true_xy, est_xy, lo, hi)
-    handles += _draw_failures(ax, outcomes, true_xy, refused_xy, lo, hi)
-    _error_colorbar(fig, ax)
-    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8, frameon=False)
-    ax.set_title(title or f"Query cameras seen from above: {outcomes.count(RIGHT, WRONG)} localized, "
-                          f"{outcomes.count(RIGHT)} right (within {threshold_label(*PRECISION_THRESHOLD)}), "
-                          f"{outcomes.num_queries} queries\narrows run from each true position to its estimate, "
-                          "coloured by the position error", fontsize=10)
+    fig, axes = _map_figure(lo, hi, len(panels))
+    handles: dict = {}
+    for ax, (label, o) in zip(axes, panels.items()):
+        true_xy, est_xy, refused_xy = (c @ plane for c in (o.true_centres, o.estimated_centres, o.refused_centres))
+        handles |= _draw_context(ax, images, pts, basis, float(np.max(hi - lo)))
+        ax.scatter(true_xy[:, 0], true_xy[:, 1], marker="o", s=30, facecolors="none", edgecolors="k",
+                   linewidths=0.9, zorder=3)
+        handles["true position (ground truth)"] = Line2D([], [], ls="", marker="o", ms=6, mfc="none", mec="k")
+        handles |= _draw_estimates(ax, o, true_xy, est_xy, lo, hi)
+        handles |= _draw_failures(ax, o, true_xy, refused_xy, lo, hi)
+        ax.set_title((f"{label}\n" if label else "") + outcome_counts(o), fontsize=9)
+    _error_colorbar(fig, axes)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=2, fontsize=8, frameon=False)
+    fig.suptitle(title or "Query cameras seen from above: arrows run from each true position to its estimate, "
+                          f"coloured by the position error; right: within {threshold_label(*PRECISION_THRESHOLD)}",
+                 fontsize=10)
     return fig
 
 
-def plot_query_map(outcomes: QueryOutcomes, path: str | Path, model: pycolmap.Reconstruction | None = None,
-                   up: np.ndarray | None = None, title: str | None = None) -> Path:
-    """`query_map_figure` (estimated against true query positions from above) as a PNG."""
+def plot_query_map(outcomes: Mapping[str, QueryOutcomes] | QueryOutcomes, path: str | Path,
+                   model: pycolmap.Reconstruction | None = None, up: np.ndarray | None = None,
+                   title: str | None = None) -> Path:
+    """`query_map_figure` (estimated against true query positions from above; one panel per
+    method when given `{label: QueryOutcomes}`) as a PNG."""
     return _save(query_map_figure(outcomes, model, up, title), path)
 
 

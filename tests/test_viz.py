@@ -280,13 +280,13 @@ def test_scene_frame_holds_the_cameras_not_stray_points():
     rng = np.random.default_rng(0)
     cameras = np.c_[np.linspace(0, 40, 9), np.zeros(9)]  # a street, 40 m long
     facades = np.c_[rng.uniform(-5, 45, 970), rng.choice([-6.0, 6.0], 970) + rng.normal(0, 0.3, 970)]
-    stray = rng.uniform(300, 600, size=(10, 2))  # 1 % of the points, far out (bad triangulations)
+    stray = rng.uniform(300, 600, size=(30, 2))  # 3 % of the points, far out (bad triangulations)
     lo, hi = viz.scene_frame(np.vstack([facades, stray]), cameras)
     assert (lo <= [0, -6]).all() and (hi >= [40, 6]).all()  # the cameras and the facades they see
     assert (hi - lo).max() < 60 and (hi - lo).min() >= 0.25 * (hi - lo).max()  # no stray point, street not a line
-    # More stray points than the percentile drops: at most half the cameras' extent beyond them.
-    lo, hi = viz.scene_frame(np.vstack([facades, rng.uniform(300, 600, size=(100, 2))]), cameras)
-    assert hi.max() < 40 + 20 + 0.06 * 80
+    # More stray points than the percentile drops: at most the cameras' extent beyond them.
+    lo, hi = viz.scene_frame(np.vstack([facades, rng.uniform(300, 600, size=(200, 2))]), cameras)
+    assert hi.max() < 40 + 40 + 0.06 * 100
     # In 3D the same rule; NaN rows (queries without ground truth) are ignored.
     lo3, hi3 = viz.scene_frame(np.c_[facades, rng.uniform(0, 10, 970)], np.vstack([np.c_[cameras, np.ones(9)],
                                                                                     np.full((1, 3), np.nan)]))
@@ -321,12 +321,22 @@ def test_query_map_draws_estimates_in_the_scene_frame(tmp_path, fountain):
     assert x0 - 1e-6 <= ex <= x1 + 1e-6 and y0 - 1e-6 <= ey <= y1 + 1e-6
     legend = _legend_texts(fig)
     for expected in ("true position (ground truth)", "arrow: from the true position to the estimate",
-                     "estimate, right: within 5m/10° (1)", "estimate, wrong: beyond 5m/10° (2)",
-                     "refused by verification (1): dashed to the refused pose", "no pose returned (1)",
-                     "database cameras (6; frusta seen from above)", "map points"):
+                     "estimate, right: within 5m/10°", "estimate, wrong: beyond 5m/10°",
+                     "refused by verification: dashed to the refused pose", "no pose returned",
+                     "database cameras (6; frusta seen from above)", "map points",
+                     "estimate outside the frame: the arrow ends at the edge, its error written there"):
         assert expected in legend, (expected, legend)
-    assert any(t.startswith("estimate outside the frame (1)") for t in legend)
-    assert ax.get_title().startswith("Query cameras seen from above: 3 localized, 1 right (within 5m/10°), 5 queries")
+    assert ax.get_title() == "3 localized / 1 right / 5 queries (2 wrong, 1 refused by verification, 1 no pose)"
+    assert fig.get_suptitle().startswith("Query cameras seen from above: arrows run from each true position")
     colorbar = fig.axes[1]
     assert "position error" in colorbar.get_ylabel() and "[m]" in colorbar.get_ylabel()
     assert _png_ok(viz.plot_query_map(o, tmp_path / "map.png", model=rec))
+    # Two methods side by side: one frame, one colour bar, each panel's own counts.
+    local_only = query_outcomes(gt, {right: est[right]})
+    fig = viz.query_map_figure({"local-only": local_only, "FuseLoc heavy": o}, model=rec)
+    left, right_ax, colorbar = fig.axes
+    assert left.get_xlim() == right_ax.get_xlim() == ax.get_xlim()
+    assert left.get_title() == "local-only\n1 localized / 1 right / 5 queries (4 no pose)"
+    assert right_ax.get_title().startswith("FuseLoc heavy\n3 localized")
+    assert "refused by verification: dashed to the refused pose" in _legend_texts(fig)  # from the second panel
+    assert _png_ok(viz.plot_query_map({"local-only": local_only, "FuseLoc heavy": o}, tmp_path / "two.png", model=rec))
