@@ -91,13 +91,13 @@ def evaluate_files(
         from ..pipeline import viz
 
         plot_paths["error_cdf"] = str(viz.plot_error_cdf({label: evaluation}, out / CDF_NAME))
-        plot_paths["query_map"] = str(viz.plot_query_map(outcomes, out / QUERY_MAP_NAME, model=model))
+        plot_paths["query_map"] = str(viz.plot_query_map({label: outcomes}, out / QUERY_MAP_NAME, model=model))
         if curve is not None:
             plot_paths["pr_curve"] = str(viz.plot_precision_recall({label: curve}, out / PR_CURVE_NAME))
     if view_3d:
         from ..pipeline.view_3d import write_view_3d
 
-        plot_paths["view_3d"] = str(write_view_3d(out / VIEW_3D_NAME, model=model, outcomes=outcomes))
+        plot_paths["view_3d"] = str(write_view_3d(out / VIEW_3D_NAME, model=model, outcomes=outcomes, label=label))
     summary = {
         "label": label,
         "results": str(results_path),

@@ -42,12 +42,8 @@ def write_view(model_path: str | Path, out: str | Path, results_path: str | Path
     ground_truth = read_poses(gt_path) if gt_path is not None else None
     outcomes = (query_outcomes(ground_truth, estimates, records)
                 if any(x is not None for x in (estimates, records, ground_truth)) else None)
-    title = None
-    if label is not None:
-        title = f"{label} — {model.num_points3D()} map points, {model.num_reg_images()} database cameras" + (
-            "" if outcomes is None else f", {outcomes.num_queries} queries")
     return write_view_3d(out, model=model, outcomes=outcomes,
-                         max_points=MAX_VIEW_POINTS if max_points is None else max_points, title=title)
+                         max_points=MAX_VIEW_POINTS if max_points is None else max_points, label=label)
 
 
 def _handler(args) -> int:
@@ -69,6 +65,6 @@ def register(subparsers) -> None:
                    help="ground-truth poses (of the queries: name qw qx qy qz tx ty tz, cam_from_world; default: none)")
     p.add_argument("--max-points", type=int, default=None, metavar="N",
                    help="map points drawn at most (a seeded random subset; default: 50000)")
-    p.add_argument("--label", help="results label (the view's title; default: counts only)")
+    p.add_argument("--label", help="results label (the view's title, before the counts; default: none)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.html", help="output HTML file")
     p.set_defaults(func=_handler)

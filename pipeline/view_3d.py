@@ -204,7 +204,8 @@ def _estimate_traces(go, outcomes: QueryOutcomes, est: list[int], camera, depth:
     return traces
 
 
-def _title(outcomes: QueryOutcomes | None, model) -> str:
+def view_title(outcomes: QueryOutcomes | None, model: pycolmap.Reconstruction | None, label: str | None = None) -> str:
+    """The view's default title: `label` (e.g. the method), the map's and the queries' counts."""
     parts = []
     if model is not None:
         parts.append(f"map: {model.num_points3D()} points, {model.num_reg_images()} database cameras")
@@ -214,16 +215,17 @@ def _title(outcomes: QueryOutcomes | None, model) -> str:
             parts.append(f"queries: {outcomes.count(RIGHT, WRONG)} localized / {outcomes.count(RIGHT)} right / {n}")
         else:
             parts.append(f"queries: {n - outcomes.count(NO_POSE, REJECTED)} localized / {n} (no ground truth)")
-    return "FuseLoc view — " + "; ".join(parts)
+    return f"{label or 'FuseLoc view'} — " + "; ".join(parts)
 
 
 def write_view_3d(path: str | Path, model: pycolmap.Reconstruction | None = None,
                   outcomes: QueryOutcomes | None = None, max_points: int = MAX_VIEW_POINTS, seed: int = 0,
-                  up: np.ndarray | None = None, title: str | None = None) -> Path:
+                  up: np.ndarray | None = None, title: str | None = None, label: str | None = None) -> Path:
     """Write the 3D view (module docstring) of `model` and/or the queries' `outcomes`
     (`pipeline.query_outcomes.query_outcomes`) to the HTML file `path`; returns it. `max_points`:
     map points drawn at most (a random subset drawn with `seed`); `up` `[3]`: the world's up
-    axis (default: `pipeline.viz.topdown_axes` of the cameras)."""
+    axis (default: `pipeline.viz.topdown_axes` of the cameras); `title`: replaces `view_title`'s,
+    which starts with `label`."""
     if model is None and outcomes is None:
         raise FuseLocError("write_view_3d: nothing to draw (no model, no queries)")
     go = require_plotly()
@@ -243,7 +245,7 @@ def write_view_3d(path: str | Path, model: pycolmap.Reconstruction | None = None
     if outcomes is not None:
         fig.add_traces(_query_traces(go, outcomes, camera, depth))
     views = np.array([p.rotation.matrix()[2] for p in db_poses or query_poses]).reshape(-1, 3)
-    fig.update_layout(title={"text": title or _title(outcomes, model), "font": {"size": 14}},
+    fig.update_layout(title={"text": title or view_title(outcomes, model, label), "font": {"size": 14}},
                       scene=_scene_layout(lo, hi, basis, views), template="plotly_white",
                       legend={"x": 0.01, "y": 0.98, "bgcolor": "rgba(255,255,255,0.7)"},
                       margin={"l": 0, "r": 0, "t": 40, "b": 0}, hoverlabel={"align": "left"})

@@ -15,9 +15,9 @@ import pytest
 from test_viz import outcome_fixture
 
 from fuseloc.core.errors import FuseLocError
-from fuseloc.jobs.cli import main
+from fuseloc.jobs.cli import build_parser, iter_parsers, main
 from fuseloc.pipeline.query_outcomes import query_outcomes
-from fuseloc.pipeline.view_3d import ROLES, write_view_3d
+from fuseloc.pipeline.view_3d import MAX_VIEW_POINTS, ROLES, write_view_3d
 from fuseloc.storage.colmap import write_model
 from fuseloc.storage.poses import write_poses
 from fuseloc.storage.records import write_records
@@ -130,7 +130,10 @@ def test_fuseloc_view(tmp_path, files, capsys):
     assert capsys.readouterr().out.strip() == str(out)
     traces, layout, _ = read_view(out)
     assert len(_xyz(traces["points"])) == 300 and set(traces) == set(ROLES)
-    assert layout["title"]["text"].startswith("fountain") and "5 queries" in layout["title"]["text"]
+    assert layout["title"]["text"].startswith("fountain — map: 1800 points, 6 database cameras; queries: 3 localized / 1 right / 5")
+    view = dict(iter_parsers(build_parser()))[("view",)]
+    (max_points,) = [a for a in view._actions if a.dest == "max_points"]
+    assert max_points.help.endswith(f"default: {MAX_VIEW_POINTS})")  # the help states the real default
     # The map alone.
     assert main(["view", str(files["model"]), "--out", str(tmp_path / "map.html")]) == 0
     assert set(read_view(tmp_path / "map.html")[0]) == {"points", "database"}
@@ -171,8 +174,8 @@ def test_fuseloc_evaluate_3d(tmp_path, files, scene, capsys):
     assert summary["plots"]["view_3d"] == str(out / "view_3d.html")
     assert {"error_cdf", "query_map", "pr_curve"} <= set(summary["plots"])
     assert (out / "query_map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    traces, _, _ = read_view(out / "view_3d.html")
-    assert set(traces) == set(ROLES)
+    traces, layout, _ = read_view(out / "view_3d.html")
+    assert set(traces) == set(ROLES) and layout["title"]["text"].startswith("results — map:")
     assert sorted(traces["true"]["customdata"][::FRUSTUM_VERTICES]) == sorted(gt)
     # --no-plots --3d: the view without the PNGs.
     assert main(["evaluate", str(files["results"]), str(files["gt"]), "--no-plots", "--3d",
