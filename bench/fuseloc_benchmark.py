@@ -44,6 +44,7 @@ from fuseloc.jobs.localize_set import (
     build_codebook_stage,
     extract_global,
     extract_local,
+    global_path,
     localize_queries,
     map_model,
     pipeline_preset,
@@ -64,7 +65,9 @@ from fuseloc.pipeline.pose import PoseConfig
 logger = logging.getLogger("fuseloc_benchmark")
 
 STRECHA_SCENES = ("fountain-P11", "entry-P10", "Herz-Jesus-P25")
-DATASETS = ("strecha", "strecha-hard", "city-small", "city-small-s1")
+#: benchmark scenes (issue 17): the `small-bench` preset, queries that see mapped structure
+BENCH_SCENES = {"small-bench": 0, "small-bench-s1": 1}
+DATASETS = ("strecha", "strecha-hard", "city-small", "city-small-s1", *BENCH_SCENES)
 #: rendered city datasets -> scene seed (the scene is rendered into outputs/<name> on first use)
 CITY_SEEDS = {"city-small": 0, "city-small-s1": 1}
 
@@ -148,7 +151,19 @@ def _city_subset(manifest: Path, folder: Path, conditions) -> Path:
     return save_manifest(subset, folder / "dataset.json")
 
 
+def bench_scene(name: str) -> Path:
+    """The rendered folder of a benchmark scene (rendered on first use: ~2 min on 2 cores)."""
+    scene = ROOT / "outputs" / "bench-scenes" / f"small-bench-s{BENCH_SCENES[name]}"
+    if not (scene / "dataset.json").is_file():
+        from fuseloc.pipeline.scene import make_scene
+
+        make_scene(scene, preset="small-bench", seed=BENCH_SCENES[name])
+    return scene
+
+
 def dataset_manifest(name: str, out: Path) -> Path:
+    if name in BENCH_SCENES:
+        return bench_scene(name) / "dataset.json"
     if name in ("strecha", "strecha-hard"):
         return _strecha(out, hard=name == "strecha-hard")
     if name in CITY_SEEDS:
@@ -297,6 +312,277 @@ def run_dataset(name: str, out_root: Path) -> list[Row]:
     return rows
 
 
+# ----------------------------------------------------------------------------- benchmark scenes
+#
+# The `small-bench` scenes (issue 17): every method with the project's defaults (aliked-n16
+# features, VLAD over them, the presets' fusion, localizer, verification and RANSAC), all four
+# conditions of 110 query poses, 95 % bootstrap intervals on every cell. Stages, each cached on
+# disk (an interrupted run resumes where it stopped): features (per image), map, globals,
+# codebooks, one localization per method, the oracle run, the LightGlue subset, the diagnosis.
+
+#: (label, pipeline preset) of the methods on the benchmark scenes
+BENCH_METHODS = (("local-only", "vanilla"), ("fuseloc-light", "fuseloc-light"),
+                 ("fuseloc-heavy", "fuseloc-heavy"), ("hloc", "hloc"))
+ORACLE = "heavy, oracle retrieval"
+LIGHTGLUE = "hloc, LightGlue"
+#: LightGlue matches ten pairs per query on the CPU (~1-2 s a pair on the shared machine): it runs
+#: on a fixed subset, the first LIGHTGLUE_POSES query poses under every condition
+LIGHTGLUE_POSES = 25
+#: methods whose lost queries are diagnosed (bench/query_diagnosis.py)
+DIAGNOSED = ("local-only", "fuseloc-light", "fuseloc-heavy", ORACLE)
+
+
+def pose_of(name: str) -> str:
+    """The query pose of a query image (`query/night/q0007.png` -> `q0007.png`): the conditions of
+    a pose share it, and the bootstrap resamples poses."""
+    return Path(name).name
+
+
+@dataclass
+class BenchResult:
+    method: str
+    evaluation: Evaluation
+    records: list
+    subset: bool = False  # run on the LightGlue subset only
+
+
+def _subset_manifest(manifest: Path, folder: Path, keep) -> Path:
+    """The dataset with the queries whose name passes `keep` (same images, map and poses)."""
+    from fuseloc.storage.manifest import load_manifest, save_manifest
+    from fuseloc.storage.poses import read_poses, write_poses
+    from fuseloc.storage.queries import read_query_list, write_query_list
+
+    if (folder / "dataset.json").is_file():
+        return folder / "dataset.json"
+    folder.mkdir(parents=True, exist_ok=True)
+    m = load_manifest(manifest).check().resolve()
+    queries = [q for q in read_query_list(m.queries) if keep(q.name)]
+    gt = read_poses(m.ground_truth)
+    subset = replace(m, name=m.name + "-subset",
+                     queries=write_query_list(queries, folder / "queries.txt").resolve(),
+                     ground_truth=write_poses({q.name: gt[q.name] for q in queries}, folder / "queries_gt.txt").resolve())
+    return save_manifest(subset, folder / "dataset.json")
+
+
+def lightglue_subset(name: str) -> bool:
+    return int(pose_of(name)[1:5]) < LIGHTGLUE_POSES
+
+
+def _evaluation(manifest: Path, results: Path) -> tuple[Evaluation, list]:
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses
+    from fuseloc.storage.records import read_records
+
+    records = read_records(records_path(results))
+    gt = read_poses(load_manifest(manifest).resolve().ground_truth)
+    return evaluate(read_poses(results), gt, records=records), records
+
+
+def _oracle_run(ds: BenchDataset, codebook_file: Path, config: LocalizerConfig, run_dir: Path) -> Path:
+    """Heavy with oracle retrieval (bench/oracle_retrieval.py): every query fused with the
+    global descriptor of its true nearest database view; records like localize_queries'."""
+    from bench.oracle_retrieval import centre_and_axis, database_poses, oracle_images
+    from fuseloc.jobs.localize_set import encode_queries, make_localizer
+    from fuseloc.pipeline.query_encoder import QueryEncoder
+    from fuseloc.storage.codebook_file import load_codebook
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses, write_poses
+    from fuseloc.storage.queries import read_query_list
+    from fuseloc.storage.records import write_records
+
+    results = run_dir / "results-heavy-oracle.txt"
+    if records_path(results).is_file():
+        return results
+    m = load_manifest(ds.manifest).resolve()
+    book = load_codebook(codebook_file)
+    queries = read_query_list(m.queries)
+    gt = read_poses(m.ground_truth)
+    qlocal, _ = encode_queries(QueryEncoder.from_codebook(book), m.images, [q.name for q in queries], ds.features, ds.out)
+    db_c, db_a = database_poses(book)
+    qc, qa = (np.array(x) for x in zip(*(centre_and_axis(gt[q.name]) for q in queries)))
+    oracle, fallbacks = oracle_images(qc, qa, db_c, db_a)
+    logger.info("%s oracle: %d fallback(s) to the nearest centre", ds.name, fallbacks)
+    localizer = make_localizer(book, "fuseloc", config.for_variant("light"))
+    out = []
+    for i, q in enumerate(queries):
+        t = time.perf_counter()
+        r = localizer.localize_features(qlocal[q.name], book.db_global[oracle[i]], q.camera, q.name)
+        r.timings["localize"] = time.perf_counter() - t
+        r.info["oracle"] = str(book.db_image_names[oracle[i]])
+        out.append(r)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_poses({r.name: r.cam_from_world for r in out}, results)
+    write_records(out, records_path(results))
+    return results
+
+
+def _db_digest(scene: Path) -> str:
+    """One hash of a scene's database images (names and bytes)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted((scene / "images" / "db").glob("*.png")):
+        h.update(p.name.encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+def small_scene(name: str) -> Path:
+    """The `small` scene of a benchmark scene's seed (rendered already: outputs/city-small*)."""
+    seed = BENCH_SCENES[name]
+    return ROOT / "outputs" / ("city-small" if seed == 0 else f"city-small-s{seed}")
+
+
+def _reuse_small(name: str, out: Path, base: PipelineConfig) -> None:
+    """`small-bench` renders the same database images as `small` for a seed (same layout and
+    database drive; checked by hash): the database features, VLAD and map the SIFT sweep left in
+    outputs/bench/<city-small>/ are copied in (read only there; the database entries only, the
+    old query names are other images) instead of recomputed, ~25 min of CPU per seed."""
+    import shutil
+
+    old = ROOT / "outputs" / "bench" / small_scene(name).name
+    tag = base.feature.tag
+    pieces = [(old / FEATURES_DIR / tag / "db", out / FEATURES_DIR / tag / "db"),
+              (old / f"map-{tag}-{base.matcher.name}", out / f"map-{tag}-{base.matcher.name}"),
+              (global_path(old, base.global_descriptor, "db"), global_path(out, base.global_descriptor, "db"))]
+    if all(dst.exists() for _, dst in pieces) or not all(src.exists() for src, _ in pieces):
+        return
+    if _db_digest(small_scene(name)) != _db_digest(bench_scene(name)):
+        logger.warning("%s: database images differ from %s: nothing reused", name, small_scene(name))
+        return
+    # the features must be today's extractor's: re-extract one database image and compare
+    from fuseloc.pipeline.features.registry import get_extractor
+    from fuseloc.storage.feature_store import FeatureStore
+    from fuseloc.storage.images import read_image
+
+    first = sorted((bench_scene(name) / "images" / "db").glob("*.png"))[0]
+    fresh = get_extractor(base.feature).extract(read_image(first))
+    cached = FeatureStore(old / FEATURES_DIR / tag).get(f"db/{first.name}")
+    if len(fresh) != len(cached) or not np.allclose(fresh.keypoints, cached.keypoints, atol=1e-3):
+        logger.warning("%s: the cached %s features differ from a fresh extraction: nothing reused", name, tag)
+        return
+    for src, dst in pieces:
+        if dst.exists():
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree if src.is_dir() else shutil.copy2)(src, dst)
+        logger.info("%s: reused %s (same database images as %s)", name, src, small_scene(name).name)
+
+
+def bench_out(name: str, out_root: Path, feature: dict | None) -> Path:
+    """OUT/<scene>/<feature tag>: one folder of stages per scene and local feature."""
+    return out_root / name / bench_config("vanilla", feature).feature.tag
+
+
+def bench_map(name: str, out_root: Path, feature: dict | None) -> Path:
+    base = bench_config("vanilla", feature)
+    return bench_out(name, out_root, feature) / f"map-{base.feature.tag}-{base.matcher.name}" / "model"
+
+
+def bench_config(preset: str, feature: dict | None) -> PipelineConfig:
+    """A pipeline preset, with `feature` overrides (None: the preset's own, the project default)."""
+    config = pipeline_preset(preset)
+    return config.with_feature(**feature) if feature else config
+
+
+def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
+                    lightglue: bool = True) -> tuple[list[BenchResult], dict]:
+    """Every method of BENCH_METHODS, the oracle and (`lightglue`: aliked-n16 only) the LightGlue
+    subset on one benchmark scene, with local features `feature` (None: the default); returns
+    the results and the diagnosis ({method: {query: cause}})."""
+    import json
+
+    out = bench_out(name, out_root, feature)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = dataset_manifest(name, out)
+    base = bench_config("vanilla", feature)
+    features = out / FEATURES_DIR
+    _reuse_small(name, out, base)
+    t = time.perf_counter()
+    extract_local(manifest, base.feature, features, "db")
+    extract_local(manifest, base.feature, features, "queries")  # resumable: one image at a time
+    model = map_model(manifest, base, out)
+    db_globals = extract_global(manifest, base.global_descriptor, out, "db", features)
+    logger.info("%s: features, map and globals ready in %.0f s", name, time.perf_counter() - t)
+    ds = BenchDataset(name, out, manifest, base, model, features, db_globals)
+
+    results, files = [], {}
+    for label, preset in BENCH_METHODS:
+        config = bench_config(preset, feature)
+        if (config.feature, config.global_descriptor) != (base.feature, base.global_descriptor):
+            raise SystemExit(f"preset {preset} uses other features than the benchmark's defaults")
+        codebook = build_codebook_stage(model, config.feature, features, db_globals, config.fusion, out)
+        files[label] = (codebook, config)
+        run_dir = out / label
+        res = run_dir / f"results-{label}.txt"
+        if not records_path(res).is_file():
+            localize_queries(manifest, codebook, config.localizer, run_dir, config.method, feature_dir=features,
+                             global_dir=out, hloc_config=config.hloc, matcher_config=config.matcher, label=label)
+        results.append(BenchResult(label, *_evaluation(manifest, res)))
+        logger.info("%s %s: recall %s", name, label, [f"{x:.1f}" for x in results[-1].evaluation.recall_percent])
+
+    codebook, config = files["fuseloc-heavy"]
+    res = _oracle_run(ds, codebook, config.localizer, out / "heavy-oracle")
+    results.append(BenchResult(ORACLE, *_evaluation(manifest, res)))
+
+    if lightglue:
+        subset = _subset_manifest(manifest, out / "data-lightglue", lightglue_subset)
+        hloc = bench_config("hloc", feature)
+        glue = replace(hloc.matcher, name="lightglue")
+        res = out / "hloc-lightglue" / "results-hloc-lightglue.txt"
+        if not records_path(res).is_file():
+            localize_queries(subset, files["hloc"][0], hloc.localizer, res.parent, "hloc", feature_dir=features,
+                             global_dir=out, hloc_config=hloc.hloc, matcher_config=glue, label="hloc-lightglue")
+        results.append(BenchResult(LIGHTGLUE, *_evaluation(subset, res), subset=True))
+
+    diag_file = out / "diagnosis.json"
+    diagnosis = json.loads(diag_file.read_text()) if diag_file.is_file() else {}
+    todo = [r for r in results if r.method in DIAGNOSED and r.method not in diagnosis]
+    if todo:
+        diagnosis.update(diagnose_bench(ds, todo, files))
+        diag_file.write_text(json.dumps(diagnosis, indent=1) + "\n")
+    return results, diagnosis
+
+
+def diagnose_bench(ds: BenchDataset, todo: list[BenchResult], files: dict) -> dict:
+    """{method: {query: cause}} (bench/query_diagnosis.py) for the direct methods in `todo`."""
+    from bench.oracle_retrieval import centre_and_axis, database_poses, pose_close
+    from bench.query_diagnosis import diagnose
+    from fuseloc.jobs.localize_set import encode_queries, make_localizer
+    from fuseloc.pipeline.query_encoder import QueryEncoder
+    from fuseloc.storage.codebook_file import load_codebook
+    from fuseloc.storage.manifest import load_manifest
+    from fuseloc.storage.poses import read_poses
+    from fuseloc.storage.queries import read_query_list
+
+    m = load_manifest(ds.manifest).resolve()
+    queries = read_query_list(m.queries)
+    gt = read_poses(m.ground_truth)
+    cameras = {q.name: q.camera for q in queries}
+    out = {}
+    for r in todo:
+        codebook, config = files["fuseloc-heavy" if r.method == ORACLE else r.method]
+        book = load_codebook(codebook)
+        local, globals_ = encode_queries(QueryEncoder.from_codebook(book), m.images, [q.name for q in queries],
+                                         ds.features, ds.out)
+        localizer_config = config.localizer
+        retrieval_ok = None
+        if r.method == ORACLE:
+            localizer_config = localizer_config.for_variant("light")
+            row = {str(n): j for j, n in enumerate(book.db_image_names)}
+            globals_ = {rec.name: book.db_global[row[rec.info["oracle"]]] for rec in r.records}
+        elif localizer_config.variant == "heavy":
+            db_c, db_a = database_poses(book)
+            row = {str(n): j for j, n in enumerate(book.db_image_names)}
+            retrieval_ok = {}
+            for rec in r.records:
+                j = row[rec.info["retrieved"]]
+                retrieval_ok[rec.name] = pose_close(*centre_and_axis(gt[rec.name]), db_c[j], db_a[j])
+        localizer = make_localizer(book, "fuseloc", localizer_config)
+        out[r.method] = diagnose(r.records, gt, localizer, local, globals_, cameras, retrieval_ok)
+        logger.info("%s %s diagnosed", ds.name, r.method)
+    return out
+
+
 # ----------------------------------------------------------------------------- tables
 
 
@@ -345,25 +631,241 @@ def section(name: str, rows: list[Row], seconds: float) -> str:
     return "\n".join(text) + "\n"
 
 
+def _cell(value: float, interval: tuple[float, float]) -> str:
+    """`45.2 [40.1, 50.3]` (percent); `n/a` when undefined."""
+    if np.isnan(value):
+        return "n/a"
+    return f"{100 * value:.1f} [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
+
+
+def query_flags(e: Evaluation, names=None) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """(names, within `[N x T]` for e.thresholds, within PRECISION_THRESHOLD `[N]`, localized `[N]`)
+    of the queries `names` (all by default)."""
+    from fuseloc.pipeline.evaluation import PRECISION_THRESHOLD
+
+    idx = np.arange(e.num_queries) if names is None else np.array([e.names.index(n) for n in names], int)
+    t, r = e.translation_errors_m[idx], e.rotation_errors_deg[idx]
+    within = np.stack([(t <= tt) & (r <= rr) for tt, rr in e.thresholds], axis=1)
+    ok = (t <= PRECISION_THRESHOLD[0]) & (r <= PRECISION_THRESHOLD[1])
+    return [e.names[i] for i in idx], within, ok, e.localized[idx]
+
+
+def interval_cells(groups: list[tuple[Evaluation, str, list[str] | None]]) -> list[str]:
+    """Recall at each threshold and precision, with 95 % bootstrap intervals, over the queries of
+    one or more evaluations pooled (`groups`: (evaluation, cluster prefix, names or None); the
+    prefix keeps two seeds' poses apart). Clusters are query poses (`pose_of`)."""
+    from bench.common import bootstrap_interval
+
+    names, within, ok, loc = [], [], [], []
+    for e, prefix, subset in groups:
+        n, w, o, l = query_flags(e, subset)
+        names += [prefix + pose_of(x) for x in n]
+        within.append(w), ok.append(o), loc.append(l)
+    within, ok, loc = np.concatenate(within), np.concatenate(ok), np.concatenate(loc)
+    cells = [_cell(within[:, k].mean(), bootstrap_interval(within[:, k], clusters=names))
+             for k in range(within.shape[1])]
+    numer, denom = (ok & loc).astype(float), loc.astype(float)
+    precision = numer.sum() / denom.sum() if denom.sum() else float("nan")
+    cells.append(_cell(precision, bootstrap_interval(numer, denom, clusters=names)))
+    return cells
+
+
+def bench_table(results_by_seed: dict[str, list[BenchResult]], condition: str | None = None,
+                subset_only: bool = False) -> str:
+    """Rows: methods; cells pooled over the seeds in `results_by_seed` (one seed: that seed),
+    for the queries of `condition` (None: all), on the LightGlue subset when `subset_only`."""
+    from bench.common import markdown_table
+
+    first = next(iter(results_by_seed.values()))
+    th = first[0].evaluation.thresholds
+    head = ["method", "queries", *[threshold_label(t, r) for t, r in th], "precision (5m/10°)"]
+    rows = []
+    for i, r0 in enumerate(first):
+        groups = []
+        for seed, results in results_by_seed.items():
+            e = results[i].evaluation
+            names = [n for n in e.names if (condition is None or condition_of(n) == condition)
+                     and (not subset_only or lightglue_subset(n))]
+            groups.append((e, seed + "/", names))
+        n = sum(len(g[2]) for g in groups)
+        label = r0.method + (f" (first {LIGHTGLUE_POSES} poses)" if r0.subset and not subset_only else "")
+        rows.append([label, str(n), *interval_cells(groups)])
+    return markdown_table(head, rows)
+
+
+def difference_table(results_by_seed: dict[str, list[BenchResult]], pairs) -> str:
+    """Paired differences in recall (points) at each threshold, pooled over the seeds, with 95 %
+    bootstrap intervals over query poses: (a, b) -> recall(a) - recall(b)."""
+    from bench.common import bootstrap_interval, markdown_table
+
+    first = next(iter(results_by_seed.values()))
+    th = first[0].evaluation.thresholds
+    rows = []
+    for a, b in pairs:
+        diffs, clusters = [], []
+        for seed, results in results_by_seed.items():
+            by = {r.method: r.evaluation for r in results}
+            _, wa, _, _ = query_flags(by[a])
+            _, wb, _, _ = query_flags(by[b], list(by[a].names))
+            diffs.append(wa.astype(float) - wb.astype(float))
+            clusters += [seed + "/" + pose_of(n) for n in by[a].names]
+        d = np.concatenate(diffs)
+        cells = []
+        for k in range(d.shape[1]):
+            lo, hi = bootstrap_interval(d[:, k], clusters=clusters)
+            cells.append(f"{100 * d[:, k].mean():+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]")
+        rows.append([f"{a} - {b}", *cells])
+    return markdown_table(["difference", *[threshold_label(t, r) for t, r in th]], rows)
+
+
+def diagnosis_table(diagnoses: dict[str, dict]) -> str:
+    """Lost queries at (0.25 m, 2 deg) by cause, per method, pooled over seeds, per condition."""
+    from bench.common import markdown_table
+    from bench.query_diagnosis import CAUSES, tally
+
+    rows = []
+    methods = [m for m in DIAGNOSED if all(m in d for d in diagnoses.values())]
+    for method in methods:
+        causes = {f"{seed}/{q}": c for seed, d in diagnoses.items() for q, c in d[method].items()}
+        t = tally(causes, lambda n: condition_of(n.split("/", 1)[1]))
+        for cond in ["all", *CITY_CONDITIONS]:
+            c = t.get(cond)
+            if not c:
+                continue
+            total = sum(c.values())
+            rows.append([method, cond, str(total), str(c["ok"]),
+                         *[f"{c[k]} ({100 * c[k] / total:.0f}%)" for k in CAUSES]])
+    return markdown_table(["method", "condition", "queries", "within 0.25m/2°", *CAUSES], rows)
+
+
+def localizability_table(names: list[str], out_root: Path, feature: dict | None) -> str:
+    """Share of query poses with at least MIN_POINTS depth-consistent points of the benchmark's
+    map, on the benchmark scenes and on `small` (whose database images are the same as
+    `small-bench`'s for a seed, so the same map serves both; checked by hash)."""
+    from bench.common import markdown_table
+    from fuseloc.pipeline.localizability import MIN_POINTS, localizable_share, scene_query_localizability
+    from fuseloc.storage.colmap import read_model
+
+    rows = []
+    for name in names:
+        seed = BENCH_SCENES[name]
+        model = read_model(bench_map(name, out_root, feature))
+        bench_dir, old = bench_scene(name), small_scene(name)
+        scenes = [("small-bench", bench_dir)]
+        if (old / "dataset.json").is_file():
+            same = _db_digest(old) == _db_digest(bench_dir)
+            scenes.insert(0, ("small" + ("" if same else " (other database images!)"), old))
+        for preset, folder in scenes:
+            counts = scene_query_localizability(folder, model)
+            v = np.array(list(counts.values()))
+            rows.append([preset, str(seed), str(len(v)), f"{100 * localizable_share(counts):.1f} %",
+                         f"{int(np.sum(v <= 1))}", f"{int(np.sum(v < 20))}", f"{np.median(v):.0f}"])
+    head = ["preset", "seed", "query poses", f"localizable (>= {MIN_POINTS} map points)", "<= 1 point",
+            "< 20 points", "median map points in view"]
+    return markdown_table(head, rows)
+
+
+def bench_sections(names: list[str], out_root: Path, feature: dict | None, lightglue: bool) -> str:
+    from fuseloc.pipeline.localizability import MIN_POINTS, localizable_share, scene_query_localizability
+    from fuseloc.storage.colmap import read_model
+
+    by_seed, diagnoses, localizable = {}, {}, {}
+    for name in names:
+        results, diagnosis = run_bench_scene(name, out_root, feature, lightglue)
+        by_seed[name], diagnoses[name] = results, diagnosis
+        counts = scene_query_localizability(bench_scene(name), read_model(bench_map(name, out_root, feature)))
+        localizable[name] = {p for p, c in counts.items() if c >= MIN_POINTS}
+    tag = bench_config("vanilla", feature).feature.tag
+    text = [f"## Localizable queries ({tag} map)", "", localizability_table(names, out_root, feature), ""]
+    pooled = " + ".join(names) + f", {tag}"
+    text += [f"## {pooled}: all conditions" + (" (the seeds pooled)" if len(names) > 1 else ""), "",
+             bench_table(by_seed), ""]
+    text += ["Paired differences (points), pooled over the seeds:", "",
+             difference_table(by_seed, [("fuseloc-heavy", "local-only"), ("fuseloc-light", "local-only"),
+                                        ("fuseloc-heavy", "hloc"), (ORACLE, "fuseloc-heavy")]), ""]
+    for cond in CITY_CONDITIONS:
+        text += [f"### {pooled}: {cond}", "", bench_table(by_seed, cond), ""]
+    if lightglue:
+        text += [f"### {pooled}: the LightGlue subset (first {LIGHTGLUE_POSES} query poses, every condition)", "",
+                 bench_table(by_seed, subset_only=True), ""]
+    if len(names) > 1:
+        for name in names:
+            text += [f"### {name} alone: all conditions", "", bench_table({name: by_seed[name]}), ""]
+    text += ["## Where the queries are lost (at 0.25m/2°; bench/query_diagnosis.py)", "",
+             diagnosis_table(diagnoses), ""]
+    share = {n: len(localizable[n]) / max(1, len({pose_of(x) for x in by_seed[n][0].evaluation.names})) for n in names}
+    text += [f"Localizable share of the benchmark's query poses (>= {MIN_POINTS} map points): "
+             + ", ".join(f"{n} {100 * v:.1f} %" for n, v in share.items()), ""]
+    return "\n".join(text) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", default=["strecha", "strecha-hard"], choices=DATASETS)
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
     ap.add_argument("--docs", type=Path, default=None, help="write the tables into this markdown file")
+    ap.add_argument("--bench-feature", choices=("default", "sift"), default="default",
+                    help="local features on the benchmark scenes: the default (aliked-n16, with the LightGlue "
+                         "reference) or SIFT (the database features and map of the SIFT sweep on `small` reused)")
+    ap.add_argument("--threads", type=int, default=None, help="FAISS, torch and BLAS threads (default: all)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if args.threads:
+        from bench.common import set_threads
+
+        set_threads(args.threads)
+    from bench.common import load_average
+
+    start_load = load_average()
+    logger.info("start: %s", start_load)
     sections = []
-    for name in args.datasets:
+    bench = [n for n in args.datasets if n in BENCH_SCENES]
+    if bench:
+        t = time.perf_counter()
+        sift = args.bench_feature == "sift"
+        sections.append(bench_sections(bench, args.out, FEATURE if sift else None, lightglue=not sift))
+        logger.info("benchmark scenes: %.0f s in this invocation; %s", time.perf_counter() - t, load_average())
+        print(sections[-1], flush=True)
+    for name in [n for n in args.datasets if n not in BENCH_SCENES]:
         t = time.perf_counter()
         rows = run_dataset(name, args.out)
         sections.append(section(name, rows, time.perf_counter() - t))
         print(sections[-1], flush=True)
     if args.docs is not None:
-        command = "bench/fuseloc_benchmark.py --datasets " + " ".join(args.datasets) + f" --out {args.out}"
-        write_with_notes(args.docs, DOC_HEAD.format(command=command) + "\n".join(sections))
+        command = "-m bench.fuseloc_benchmark --datasets " + " ".join(args.datasets) + f" --out {args.out}"
+        if bench:
+            command += f" --bench-feature {args.bench_feature}" + (f" --threads {args.threads}" if args.threads else "")
+        head = (BENCH_HEAD if bench else DOC_HEAD).format(command=command, start=start_load, end=load_average())
+        write_with_notes(args.docs, head + "\n".join(sections))
         print(f"wrote {args.docs}")
     return 0
 
+
+BENCH_HEAD = """# Benchmark: FUSELOC vs local-only vs hierarchical localization
+
+Produced by `.venv/bin/python {command}` (see the script's docstring and "benchmark scenes" in
+it for what is measured) on the shared 2-core CPU machine, no GPU ({start} at the start, {end} at
+the end; every stage is cached, so these are the loads of the last, resuming invocation).
+
+Scenes: `fuseloc scene make --preset small-bench --seed S` (outputs/bench-scenes/small-bench-sS):
+`small`'s city and database drive (304 database images, the same bytes as `small`'s), 110 query
+poses placed where the database drove and kept only when their true view holds at least 4500
+database-seen surface points (pipeline/scene/coverage.py), each under day, underexposed, blur
+and night: 440 query images per seed. Methods: the pipeline presets as a user gets them
+(`vanilla` = local-only, `fuseloc-light`, `fuseloc-heavy`, `hloc`: fusion, localizer,
+covisibility, verification and RANSAC of the presets), with the local features named in the
+section titles; `heavy, oracle retrieval` = fuseloc-heavy fused with the global descriptor of the
+query's true nearest database view (bench/oracle_retrieval.py's oracle); `hloc, LightGlue` =
+the hloc preset with LightGlue (aliked-n16) instead of mutual NN, on the first 25 query poses.
+
+Every cell: the value and its 95 % bootstrap interval (2000 resamples, seeded;
+`bench.common.bootstrap_interval`). The bootstrap resamples query poses, not query images: the
+four conditions of a pose share its place and view, so their outcomes go together, and treating
+them as four independent draws would make the intervals too narrow. Recall: share of all
+queries within the threshold; precision: share of the returned poses within (5 m, 10°). Seeds
+pooled: the queries of both seeds, poses of either seed resampled.
+
+"""
 
 NOTES_MARKER = "<!-- findings: hand-written, kept when the tables are regenerated -->"
 DOC_HEAD = """# Benchmark: FUSELOC vs local-only vs hierarchical localization

@@ -7,6 +7,7 @@
     OUT/queries.txt                   hloc query list with intrinsics
     OUT/queries_gt.txt                ground-truth cam_from_world of every query image
     OUT/scene.json                    layout: buildings, quads, facade design per quad, landmarks
+    OUT/seen_points.npy               benchmark presets only: database-seen points `[N x 3]` (coverage.py)
     OUT/dataset.json                  the dataset manifest (returned)
 
 Deterministic: the same preset and seed give the same bytes, whatever the number of workers
@@ -42,6 +43,7 @@ from .render import (
     render_view,
 )
 from .textures import MipTexture
+from .coverage import database_seen_points, localizable_query_poses
 from .trajectories import database_poses, query_poses
 
 log = logging.getLogger(__name__)
@@ -158,7 +160,14 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
     layout = build_city(p, seed)
     intr = Intrinsics.from_fov(p.width, p.height, p.fov_deg)
     db = database_poses(layout, p)
-    queries = query_poses(layout, p, seed)
+    seen = seen_counts = None
+    if p.query_placement == "near-database":  # a benchmark preset: queries that see mapped structure
+        assets = SceneAssets(layout)  # geometry only: no texture is built
+        seen = database_seen_points(layout, p, db, assets=assets)
+        queries, seen_counts = localizable_query_poses(layout, p, seed, db, seen, assets=assets)
+        del assets
+    else:
+        queries = query_poses(layout, p, seed)
     log.info("scene %s seed %d: %d quads, %d designs, %d database and %d x %d query images",
              p.name, seed, layout.num_quads, len(layout.designs), len(db), len(queries), len(conditions))
 
@@ -211,7 +220,13 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
             gt[name] = rigid(pose.R, pose.t)
     write_query_list(entries, out / "queries.txt")
     write_poses(gt, out / "queries_gt.txt")
-    (out / "scene.json").write_text(json.dumps(scene_description(layout, p, intr, conditions, len(db), len(queries)), indent=1) + "\n")
+    js = scene_description(layout, p, intr, conditions, len(db), len(queries))
+    if seen is not None:  # what the benchmark preset's queries were kept for
+        np.save(out / SEEN_POINTS, seen.astype(np.float32))
+        js["query_placement"] = {"rule": p.query_placement, "min_seen_points": p.min_seen_points,
+                                 "seen_points": SEEN_POINTS, "num_seen_points": len(seen),
+                                 "seen_counts": {q.name: n for q, n in zip(queries, seen_counts)}}
+    (out / "scene.json").write_text(json.dumps(js, indent=1) + "\n")
     manifest = DatasetManifest(
         name=f"scene-{p.name}-seed{seed}", images=(out / "images").resolve(), model=(out / "model").resolve(),
         queries=(out / "queries.txt").resolve(), ground_truth=(out / "queries_gt.txt").resolve(),
@@ -221,7 +236,9 @@ def make_scene(out_dir: str | Path, preset: str | ScenePreset = "tiny", seed: in
     return path
 
 
-OUTPUTS = ("images", "depth", "model", "queries.txt", "queries_gt.txt", "scene.json", "dataset.json")
+#: benchmark presets: the database-seen points `[N x 3]` float32 their queries were chosen by
+SEEN_POINTS = "seen_points.npy"
+OUTPUTS = ("images", "depth", "model", "queries.txt", "queries_gt.txt", "scene.json", "dataset.json", SEEN_POINTS)
 
 
 def _prepare_output(out: Path) -> Path:

@@ -1,7 +1,7 @@
 """Named sizes of the embedded scene: `tiny` for tests, `small` for experiments, `city` for scale."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ...core.errors import UnknownNameError
 
@@ -19,6 +19,10 @@ class ScenePreset:
     centre), one image every `db_step` m per camera in `db_yaws` (degrees from the driving
     direction, positive to the left), at `db_height` m. Queries: `num_query_poses` poses off the
     database path, each rendered under every condition in `conditions`.
+    Query placement: "off-path" (random places along the streets, whatever they see) or
+    "near-database" (a benchmark preset: candidates near the database drive, kept only when
+    their true view holds at least `min_seen_points` points of the surface two database cameras
+    see, `coverage.database_seen_points`: queries a map of the database can localize).
     """
 
     name: str
@@ -41,7 +45,27 @@ class ScenePreset:
     num_query_poses: int = 24
     conditions: tuple[str, ...] = ("day", "overexposed", "underexposed", "warm", "cool", "noise", "blur", "night")
     far: float = 400.0
+    query_placement: str = "off-path"
+    min_seen_points: int = 0
 
+    def __post_init__(self):
+        if self.query_placement not in QUERY_PLACEMENTS:
+            raise UnknownNameError("query placement", self.query_placement, QUERY_PLACEMENTS)
+
+
+QUERY_PLACEMENTS = ("off-path", "near-database")
+#: the benchmark's query conditions: one of each kind of change (photometric, optical, night)
+BENCH_CONDITIONS = ("day", "underexposed", "blur", "night")
+
+
+_SMALL = ScenePreset(
+    name="small", width=640, height=480, fov_deg=65.0, blocks=(4, 4), num_designs=24, num_landmarks=4,
+    db_step=10.0, num_query_poses=24,
+)
+#: database-seen points (one per 0.25 m cell, within 20 m) a benchmark query must see. On
+#: `small`'s 48 query poses (seeds 0, 1) against the triangulated SIFT map: of the 19 with fewer
+#: than 50 map points in view one has more than 4500 seen points; 24 of the 29 with 50 or more do.
+MIN_SEEN_POINTS = 4500
 
 PRESETS: dict[str, ScenePreset] = {
     p.name: p
@@ -51,10 +75,12 @@ PRESETS: dict[str, ScenePreset] = {
             texels_per_m=24.0, db_streets="middle", db_step=8.0, db_yaws=(45.0, -45.0),
             num_query_poses=4, conditions=("day", "night"), far=250.0,
         ),
-        ScenePreset(
-            name="small", width=640, height=480, fov_deg=65.0, blocks=(4, 4), num_designs=24, num_landmarks=4,
-            db_step=10.0, num_query_poses=24,
-        ),
+        _SMALL,
+        # `small`'s city and database (the same layout and database images for a seed), queries
+        # placed where the database saw the scene and kept only if they see mapped structure
+        # (issue 17: a third of `small`'s query poses see almost no map point)
+        replace(_SMALL, name="small-bench", num_query_poses=110, conditions=BENCH_CONDITIONS,
+                query_placement="near-database", min_seen_points=MIN_SEEN_POINTS),
         ScenePreset(
             name="city", width=640, height=480, fov_deg=65.0, blocks=(10, 10), num_designs=48, num_landmarks=12, side_designs_per_height=4,
             db_step=6.0, num_query_poses=200,

@@ -117,3 +117,29 @@ def query_poses(layout: CityLayout, preset: ScenePreset, seed: int) -> list[Pose
         R, t = look(c, yaw, pitch, roll)
         poses.append(Pose(f"q{len(poses):04d}.png", R, t))
     return poses
+
+
+def near_database_pose(layout: CityLayout, preset: ScenePreset, rng: np.random.Generator, name: str) -> Pose | None:
+    """One candidate query pose where the database drove: a random place along the driven
+    streets (every place lies within db_step / 2 of a database position), within 2.5 m of the
+    database lane sideways (kept on the street), pedestrian height 1.4-1.8 m, heading within 20
+    degrees of a database camera's, pitch and roll jitter. None when it looks out of the city.
+    The benchmark presets keep only candidates that see mapped structure (`coverage`)."""
+    lines = street_lines(layout, preset.db_streets)
+    lengths = np.array([np.linalg.norm(b - a) for a, b in lines])
+    lane = (layout.street_width - 2 * layout.sidewalk_width) / 4
+    half = layout.street_width / 2 - 0.5
+    li = int(rng.choice(len(lines), p=lengths / lengths.sum()))
+    a, b = lines[li]
+    fwd = (b - a) / lengths[li]
+    right = np.array([fwd[1], -fwd[0]])
+    along = rng.uniform(0.05, 0.95) * lengths[li]
+    lateral = np.clip(lane + rng.uniform(-2.5, 2.5), -half, half)
+    p = a + fwd * along + right * lateral
+    c = np.array([p[0], p[1], rng.uniform(1.4, 1.8)])
+    yaw = np.arctan2(fwd[1], fwd[0]) + np.radians(float(rng.choice(preset.db_yaws)) + rng.uniform(-20, 20))
+    pitch, roll = np.radians(rng.uniform(-3, 8)), np.radians(rng.uniform(-3, 3))
+    if not faces_city(layout, c, yaw):
+        return None
+    R, t = look(c, yaw, pitch, roll)
+    return Pose(name, R, t)
