@@ -10,13 +10,21 @@ import numpy as np
 from .shapes import check_shape
 
 
+#: Every shipped feature stays under 2.5 GB resident at 1024 px within it (docs/extraction.md).
+DEFAULT_MEMORY_BUDGET_MB = 2048
+
+
 @dataclass(frozen=True)
 class FeatureConfig:
     """How to extract local features. Shared by the CLI, the jobs and the service.
 
     `resize_max`: longest image side fed to the network (None: full size); keypoints are
     always returned in original-image pixels. `weights`: a user-supplied weights file that
-    replaces the shipped one.
+    replaces the shipped one. `memory_budget_mb`: the peak resident memory of an extraction
+    worker (None: unbounded, the extractors' own batch sizes); batch sizes, tiles or a resolution
+    cap follow from it (pipeline/features/budget.py). It says how features are computed, not
+    which, so it is not part of the config's identity (`==`, `tag`): within the budget the
+    features are the unbounded ones, and tiles agree with them (docs/extraction.md).
     """
 
     name: str = "aliked-n16"
@@ -25,6 +33,7 @@ class FeatureConfig:
     detection_threshold: float | None = None
     weights: str | None = None
     device: str = "cpu"
+    memory_budget_mb: int | None = field(default=DEFAULT_MEMORY_BUDGET_MB, compare=False)
 
     @property
     def tag(self) -> str:

@@ -6,7 +6,7 @@ are in jobs/cli.py's docstring):
     add_local_feature_args(parser)                  # map triangulate / attach: the project default
     feature = local_feature_config(args)            # FeatureConfig (ConfigError on bad values)
     add_local_feature_args(parser, feature=None, resize_max=None)   # overrides of a preset only
-    overrides = feature_overrides(args)             # {"name"?, "max_keypoints"?, "resize_max"?}
+    overrides = feature_overrides(args)             # {"name"?, "max_keypoints"?, "resize_max"?, "memory_budget_mb"?}
     add_feature_dir_arg(parser, "default: ...")     # --feature-dir
     add_version_arg(parser)                         # --version (a codebook store version)
     add_ray_args(parser)                            # --address [--num-cpus --ray-temp-dir]
@@ -57,6 +57,11 @@ def add_local_feature_args(p: argparse.ArgumentParser, feature: str | None = PRO
                    help=f"keypoint budget per image (default: {text(max_keypoints)})")
     p.add_argument("--resize-max", type=int, default=resize_max, metavar="PX",
                    help=f"longest image side for detection (0: full size; default: {text(resize_max)})")
+    from ..core.features import DEFAULT_MEMORY_BUDGET_MB
+
+    p.add_argument("--memory-budget", type=int, default=None, metavar="MB",
+                   help="peak resident memory of a feature extraction worker; batch sizes, tiles or a resolution "
+                        f"cap follow from it (0: unbounded; default: {DEFAULT_MEMORY_BUDGET_MB})")
 
 
 def add_feature_dir_arg(p: argparse.ArgumentParser, detail: str) -> None:
@@ -121,6 +126,10 @@ def feature_overrides(args: argparse.Namespace) -> dict:
         if args.resize_max < 0:
             raise ConfigError(f"--resize-max must be >= 0, got {args.resize_max}")
         out["resize_max"] = args.resize_max or None
+    if getattr(args, "memory_budget", None) is not None:
+        if args.memory_budget < 0:
+            raise ConfigError(f"--memory-budget must be >= 0, got {args.memory_budget}")
+        out["memory_budget_mb"] = args.memory_budget or None
     return out
 
 

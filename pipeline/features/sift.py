@@ -9,7 +9,7 @@ from PIL import Image
 from ...core.features import FeatureConfig, LocalFeatures
 from ...core.shapes import check_shape
 from .base import LocalFeatureExtractor
-from .resize import resize_max_side, to_original_pixels
+from .resize import to_original_pixels
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class SiftExtractor(LocalFeatureExtractor):
     def extract(self, image: np.ndarray) -> LocalFeatures:
         check_shape("image", image, (None, None, 3))
         h, w = image.shape[:2]
-        small, scale_xy = resize_max_side(image, self.config.resize_max)
+        small, scale_xy = self.resize(image)
         gray = np.ascontiguousarray(np.asarray(Image.fromarray(small).convert("L")))
         keypoints, descriptors = self._extractor.extract_from_uint8_array(gray)
         kp = self._pycolmap.keypoints_to_matrix(keypoints).reshape(-1, 4)
