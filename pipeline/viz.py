@@ -379,9 +379,10 @@ def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np
     idx = np.flatnonzero(outcomes.mask(RIGHT, WRONG))
     ends, clipped = clip_to_frame(true_xy[idx], est_xy[idx], lo, hi)
     min_arrow = 0.01 * float(np.max(hi - lo))  # shorter ones: the marker alone
-    for i, start, end, cut in zip(idx, true_xy[idx], ends, clipped):
+    drawn = np.linalg.norm(ends - true_xy[idx], axis=1) >= min_arrow
+    for i, start, end, cut, arrow in zip(idx, true_xy[idx], ends, clipped, drawn):
         err = outcomes.translation_errors_m[i]
-        if np.linalg.norm(end - start) >= min_arrow:
+        if arrow:
             ax.annotate("", xy=end, xytext=start, zorder=3,
                         arrowprops={"arrowstyle": "-|>", "color": cmap(norm(err)), "lw": 1.3, "shrinkA": 0,
                                     "shrinkB": 0, "mutation_scale": 11, "path_effects": _OUTLINE})
@@ -391,7 +392,7 @@ def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np
                         va="top" if end[1] >= hi[1] - 1e-9 else "bottom",
                         bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "0.5", "lw": 0.5, "alpha": 0.85})
     handles = {}
-    if len(idx):
+    if drawn.any():
         handles["arrow: from the true position to the estimate"] = Line2D([], [], color="0.3", lw=1.3, marker=">",
                                                                           ms=5)
     within = threshold_label(*PRECISION_THRESHOLD)
@@ -402,8 +403,9 @@ def _draw_estimates(ax, outcomes: QueryOutcomes, true_xy: np.ndarray, est_xy: np
             ax.scatter(est_xy[sel, 0], est_xy[sel, 1], c=outcomes.translation_errors_m[sel], cmap=cmap, norm=norm,
                        marker=marker, s=size, edgecolors="k", linewidths=0.6, zorder=4)
         if outcomes.count(kind):
+            typical = np.median(outcomes.translation_errors_m[outcomes.mask(kind)])
             handles[label] = Line2D([], [], ls="", marker=marker, ms=7 if kind == RIGHT else 9, mec="k",
-                                    mfc=cmap(0.5 if kind == RIGHT else 0.95))
+                                    mfc=cmap(norm(typical)))
     if clipped.any():
         handles["estimate outside the frame: the arrow ends at the edge, its error written there"] = Line2D(
             [], [], color="0.3", lw=1.3, marker="$|$", ms=9)

@@ -339,4 +339,6 @@ def test_query_map_draws_estimates_in_the_scene_frame(tmp_path, fountain):
     assert left.get_title() == "local-only\n1 localized / 1 right / 5 queries (4 no pose)"
     assert right_ax.get_title().startswith("FuseLoc heavy\n3 localized")
     assert "refused by verification: dashed to the refused pose" in _legend_texts(fig)  # from the second panel
+    # A 1 cm error draws no arrow (the estimate's dot covers it), so the legend names none.
+    assert "arrow: from the true position to the estimate" not in _legend_texts(viz.query_map_figure(local_only))
     assert _png_ok(viz.plot_query_map({"local-only": local_only, "FuseLoc heavy": o}, tmp_path / "two.png", model=rec))
