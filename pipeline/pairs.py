@@ -92,6 +92,7 @@ def estimate_depth_range(reconstruction: pycolmap.Reconstruction) -> tuple[float
 
     centers = np.array([camera_center(im.cam_from_world()) for im in images])
     axes = np.array([im.cam_from_world().rotation.matrix()[2] for im in images])  # optical axes
+    spread = float(np.ptp(centers, axis=0).max()) or 1.0
     conv = []
     for i, j in itertools.combinations(range(len(images)), 2):
         # closest points of the lines c_i + s a_i and c_j + u a_j
@@ -99,6 +100,8 @@ def estimate_depth_range(reconstruction: pycolmap.Reconstruction) -> tuple[float
         if 1 - b * b < 1e-4:  # (near) parallel axes: no convergence point
             continue
         w = centers[i] - centers[j]
+        if np.linalg.norm(w) < 1e-6 * spread:  # one centre (a rig's cameras): their axes meet there, at depth 0
+            continue
         s = (b * (axes[j] @ w) - (axes[i] @ w)) / (1 - b * b)
         u = ((axes[j] @ w) - b * (axes[i] @ w)) / (1 - b * b)
         if s > 0 and u > 0:
@@ -106,7 +109,10 @@ def estimate_depth_range(reconstruction: pycolmap.Reconstruction) -> tuple[float
     if conv:
         med = float(np.median(conv))
         return med / 3, med * 3
-    nn = cKDTree(centers).query(centers, k=2)[0][:, 1]
+    sites = np.unique(np.round(centers / (1e-6 * spread)), axis=0) * (1e-6 * spread)  # a rig's cameras: one site
+    if len(sites) < 2:
+        raise FuseLocError("every posed image has the same centre: no depth range can be estimated")
+    nn = cKDTree(sites).query(sites, k=2)[0][:, 1]
     base = float(np.median(nn)) or 1.0
     return base, 20 * base
 
