@@ -59,14 +59,14 @@ class FeatureSpec:
         return getattr(importlib.import_module(module, __package__), cls)
 
 
-# Measured peaks (docs/extraction.md; conservative fits over 512, 1024 and 1536 px, one torch
+# Measured peaks (docs/extraction.md; conservative fits over 512, 1024, 1536 px and full size, one torch
 # thread): ALIKED and DISK keep full-resolution maps, ~2 GB per megapixel, and tile; SIFT and
 # XFeat need far less and are capped in the rare case one image does not fit.
 _ALIKED_COST = MemoryCost(fixed_mb=340, mb_per_megapixel=2200, over_budget="tiles")
 _ALIKED_TINY_COST = MemoryCost(fixed_mb=340, mb_per_megapixel=1150, over_budget="tiles")
 _DISK_COST = MemoryCost(fixed_mb=330, mb_per_megapixel=2150, over_budget="tiles")
 _XFEAT_COST = MemoryCost(fixed_mb=300, mb_per_megapixel=110, over_budget="cap")
-_SIFT_COST = MemoryCost(fixed_mb=300, mb_per_megapixel=400, over_budget="cap")
+_SIFT_COST = MemoryCost(fixed_mb=300, mb_per_megapixel=300, over_budget="cap")
 
 FEATURES: dict[str, FeatureSpec] = {
     spec.name: spec
