@@ -200,7 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(getattr(args, "verbose", 0) - getattr(args, "quiet", 0))
     try:
         for module in getattr(args, "third_party", ()):  # e.g. ray: imported now, so its logging is routed
-            importlib.import_module(module)
+            try:
+                importlib.import_module(module)
+            except ModuleNotFoundError:  # the command may not need it (map triangulate in process);
+                pass                     # one that does fails below, naming the extra
         route_third_party_logging()
         return int(args.func(args) or 0)
     except FuseLocError as e:  # MissingDependencyError included: it names the weights wheel to install
