@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal, NamedTuple
 
 from ...core.errors import ConfigError
@@ -103,36 +104,40 @@ def _cuts(length: int, parts: int, align: int) -> list[int]:
     return [0, *inner, length]
 
 
+def _crop_sizes(length: int, align: int, margin: int) -> dict[int, int]:
+    """{parts: the longest crop} over the ways of cutting `length` into aligned cores."""
+    out = {}
+    for parts in range(1, max(1, length // align) + 1):
+        cuts = _cuts(length, parts, align)
+        if min(b - a for a, b in zip(cuts, cuts[1:])) > 0:
+            out[parts] = max(min(length, b + margin) - max(0, a - margin) for a, b in zip(cuts, cuts[1:]))
+    return out
+
+
+@lru_cache(maxsize=64)
 def plan_tiles(cost: MemoryCost, budget_mb: float, height: int, width: int) -> list[Tile]:
     """The fewest tiles (then the smallest largest tile) of a `height x width` image whose crops
-    each fit the budget; BudgetError when no grid fits."""
+    each fit the budget; BudgetError when no grid fits. Cached: every image of a size has one plan."""
     max_px = cost.max_pixels(budget_mb)
     m, a = cost.margin, cost.align
-    best = None
-    for ny in range(1, max(1, height // a) + 1):
-        if best is not None and ny > best[0]:
-            break
-        for nx in range(1, max(1, width // a) + 1):
-            if best is not None and ny * nx > best[0]:
-                break
-            ys, xs = _cuts(height, ny, a), _cuts(width, nx, a)
-            if min(b - t for t, b in zip(ys, ys[1:])) <= 0 or min(r - l for l, r in zip(xs, xs[1:])) <= 0:
-                break  # more cuts than aligned positions
-            tiles = [Tile(max(0, l - m), max(0, t - m), min(width, r + m), min(height, b + m), l, t, r, b)
-                     for t, b in zip(ys, ys[1:]) for l, r in zip(xs, xs[1:])]
-            largest = max((t.x1 - t.x0) * (t.y1 - t.y0) for t in tiles)
-            if largest <= max_px and (best is None or (ny * nx, largest) < best[:2]):
-                best = (ny * nx, largest, tiles)
-    if best is None:
+    rows, cols = _crop_sizes(height, a, m), _crop_sizes(width, a, m)
+    # the largest crop of a grid is its tallest row's by its widest column's
+    fits = [(ny * nx, rows[ny] * cols[nx], ny, nx) for ny in rows for nx in cols if rows[ny] * cols[nx] <= max_px]
+    if not fits:
         raise BudgetError(f"memory budget {budget_mb:g} MB holds no tile grid of a {width} x {height} image "
                           f"(tiles of at most {max_px} px, {m} px margins)")
-    return best[2]
+    _, _, ny, nx = min(fits)
+    ys, xs = _cuts(height, ny, a), _cuts(width, nx, a)
+    return [Tile(max(0, l - m), max(0, t - m), min(width, r + m), min(height, b + m), l, t, r, b)
+            for t, b in zip(ys, ys[1:]) for l, r in zip(xs, xs[1:])]
 
 
 def capped_size(cost: MemoryCost, budget_mb: float, height: int, width: int) -> int:
     """Longest side to shrink a `height x width` image to so that it fits the budget."""
     scale = math.sqrt(cost.max_pixels(budget_mb) / (height * width))
-    side = int(max(height, width) * min(1.0, scale))
+    if scale >= 1.0:
+        return max(height, width)
+    side = int(max(height, width) * scale)
     if side < MIN_SIDE:
         raise BudgetError(f"memory budget {budget_mb:g} MB leaves under {MIN_SIDE} px of a {width} x {height} image")
     return side

@@ -130,7 +130,7 @@ class KorniaExtractor(LocalFeatureExtractor):
             keep &= (px[:, 0] >= e) & (px[:, 0] < w - e) & (px[:, 1] >= e) & (px[:, 1] < h - e)
             kps.append(kp[keep] - torch.tensor([left, top], dtype=torch.float32, device=kp.device))
             scores.append(sc.reshape(-1)[keep])
-            descs.append(desc.reshape(len(keep), -1)[keep])
+            descs.append(desc.reshape(len(keep), desc.shape[-1])[keep])
         return torch.cat(kps), torch.cat(scores), torch.cat(descs)
 
     def _finish(self, kp, scores, desc, scale_xy, image_size) -> LocalFeatures:
