@@ -671,9 +671,10 @@ def interval_cells(groups: list[tuple[Evaluation, str, list[str] | None]]) -> li
 
 
 def bench_table(results_by_seed: dict[str, list[BenchResult]], condition: str | None = None,
-                subset_only: bool = False) -> str:
+                subset_only: bool = False, poses: dict[str, set] | None = None) -> str:
     """Rows: methods; cells pooled over the seeds in `results_by_seed` (one seed: that seed),
-    for the queries of `condition` (None: all), on the LightGlue subset when `subset_only`."""
+    for the queries of `condition` (None: all), on the LightGlue subset when `subset_only`, of
+    the query poses `poses[seed]` when given."""
     from bench.common import markdown_table
 
     first = next(iter(results_by_seed.values()))
@@ -685,7 +686,7 @@ def bench_table(results_by_seed: dict[str, list[BenchResult]], condition: str | 
         for seed, results in results_by_seed.items():
             e = results[i].evaluation
             names = [n for n in e.names if (condition is None or condition_of(n) == condition)
-                     and (not subset_only or lightglue_subset(n))]
+                     and (not subset_only or lightglue_subset(n)) and (poses is None or pose_of(n) in poses[seed])]
             groups.append((e, seed + "/", names))
         n = sum(len(g[2]) for g in groups)
         label = r0.method + (f" (first {LIGHTGLUE_POSES} poses)" if r0.subset and not subset_only else "")
@@ -784,7 +785,8 @@ def bench_sections(names: list[str], out_root: Path, feature: dict | None, light
              difference_table(by_seed, [("fuseloc-heavy", "local-only"), ("fuseloc-light", "local-only"),
                                         ("fuseloc-heavy", "hloc"), (ORACLE, "fuseloc-heavy")]), ""]
     for cond in CITY_CONDITIONS:
-        text += [f"### {pooled}: {cond}", "", bench_table(by_seed, cond), ""]
+        if any(condition_of(n) == cond for r in by_seed.values() for n in r[0].evaluation.names):
+            text += [f"### {pooled}: {cond}", "", bench_table(by_seed, cond), ""]
     if lightglue:
         text += [f"### {pooled}: the LightGlue subset (first {LIGHTGLUE_POSES} query poses, every condition)", "",
                  bench_table(by_seed, subset_only=True), ""]
@@ -796,6 +798,9 @@ def bench_sections(names: list[str], out_root: Path, feature: dict | None, light
     share = {n: len(localizable[n]) / max(1, len({pose_of(x) for x in by_seed[n][0].evaluation.names})) for n in names}
     text += [f"Localizable share of the benchmark's query poses (>= {MIN_POINTS} map points): "
              + ", ".join(f"{n} {100 * v:.1f} %" for n, v in share.items()), ""]
+    if min(share.values()) < 1.0:
+        text += [f"### {pooled}: the localizable query poses only (>= {MIN_POINTS} map points), all conditions", "",
+                 bench_table(by_seed, poses=localizable), ""]
     return "\n".join(text) + "\n"
 
 
