@@ -29,8 +29,10 @@ def extract_features(
     """Extract features of `images_root / name` for each name; returns the store folder.
 
     Images already in the store are skipped unless `overwrite`, so a killed run resumes where it
-    stopped (stored files are complete: the store writes atomically). Raises ImageReadError for
-    an unreadable image and UnknownNameError / MissingDependencyError before any work starts.
+    stopped (stored files are complete: the store writes atomically). Peak memory stays within
+    `config.memory_budget_mb` (pipeline/features/budget.py). Raises ImageReadError for an
+    unreadable image and UnknownNameError / MissingDependencyError / BudgetError before any work
+    starts.
     """
     store = FeatureStore(feature_store_path(feature_dir, config))
     todo = [n for n in image_names if overwrite or n not in store]
@@ -38,8 +40,10 @@ def extract_features(
     if not todo:
         return store.root
     extractor = get_extractor(config)  # the model loads once for the whole list
-    # Networks take a few images per call (an accelerator gains, a CPU barely cares); every image
-    # is stored as soon as its batch is done, so an interruption loses one batch at most.
+    # Networks take a few images per call (an accelerator gains, a CPU barely cares), fewer where
+    # config.memory_budget_mb says so (the extractor splits, tiles or caps within it); every image
+    # is stored as soon as its batch is done, so an interruption loses one batch at most and the
+    # caller never holds more than one batch of images and features.
     step = max(1, getattr(extractor, "batch_size", 1))
     with tqdm(total=len(todo), desc=f"features {config.name}", unit="img", disable=len(todo) < 2) as progress:
         for start in range(0, len(todo), step):
