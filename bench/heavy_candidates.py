@@ -18,6 +18,47 @@ every query), per query condition, and the time per query (matching + PnP: retri
 search, vote, PnP, verification; extraction excluded) as mean / p50 / p90 and the ratio of the
 mean to k = 1's. Records go to `--out`/<dataset>/<config>.parquet, the summary beside them
 (<config>.json).
+
+Measured 2026-12-17, `--datasets city-small` and `--datasets city-small-s1` (one process each,
+`--threads 1`, at the same time), all 96 queries per seed, `--pose benchmark` (uniform
+sampling, at most 10^4 iterations), heavy's index as shipped (IVF fp16, nprobe 32), default
+verification; shared machine at load average 15-27, so times are ratios within a seed:
+
+| seed | config | localized | (0.25 m, 2°) | (5 m, 10°) | precision | unverified (0.25 m, 2°) / (5 m, 10°) | mean ms | p50 ms | p90 ms | mean / k1 |
+|---|---|---|---|---|---|---|---|---|---|---|
+| 0 | k1 | 37/96 | 32.3 | 33.3 | 86.5 | 32.3 / 36.5 | 822 | 758 | 1437 | 1.00x |
+| 0 | k2-best | 38/96 | 31.2 | 32.3 | 81.6 | 31.2 / 35.4 | 1619 | 1507 | 2862 | 1.97x |
+| 0 | k3-best | 42/96 | 34.4 | 35.4 | 81.0 | 34.4 / 36.5 | 2561 | 2325 | 5064 | 3.12x |
+| 0 | k5-best | 42/96 | 35.4 | 36.5 | 83.3 | 35.4 / 37.5 | 4143 | 3964 | 8001 | 5.04x |
+| 0 | k2-merged | 37/96 | 30.2 | 31.2 | 81.1 | 30.2 / 32.3 | 1510 | 1413 | 2971 | 1.84x |
+| 0 | k3-merged | 37/96 | 28.1 | 29.2 | 75.7 | 28.1 / 31.2 | 2225 | 2137 | 4452 | 2.71x |
+| 0 | k5-merged | 34/96 | 22.9 | 25.0 | 70.6 | 22.9 / 26.0 | 3332 | 3280 | 6617 | 4.05x |
+| 1 | k1 | 42/96 | 34.4 | 34.4 | 78.6 | 35.4 / 36.5 | 776 | 665 | 1273 | 1.00x |
+| 1 | k2-best | 44/96 | 33.3 | 33.3 | 72.7 | 33.3 / 34.4 | 1512 | 1425 | 2718 | 1.95x |
+| 1 | k3-best | 45/96 | 33.3 | 33.3 | 71.1 | 33.3 / 34.4 | 2370 | 2102 | 4376 | 3.05x |
+| 1 | k5-best | 45/96 | 33.3 | 33.3 | 71.1 | 33.3 / 34.4 | 3847 | 3688 | 6624 | 4.96x |
+| 1 | k2-merged | 44/96 | 33.3 | 33.3 | 72.7 | 33.3 / 33.3 | 1495 | 1422 | 2499 | 1.93x |
+| 1 | k3-merged | 39/96 | 27.1 | 27.1 | 66.7 | 27.1 / 28.1 | 2088 | 1988 | 3621 | 2.69x |
+| 1 | k5-merged | 32/96 | 19.8 | 19.8 | 59.4 | 19.8 / 21.9 | 3259 | 3172 | 5991 | 4.20x |
+
+Per condition, (0.25 m, 2°) / (5 m, 10°) / precision, % (night: 0 for every row, no pose):
+
+| seed | config | blur | day | underexposed |
+|---|---|---|---|---|
+| 0 | k1 | 50 / 54 / 93 | 50 / 50 / 92 | 29 / 29 / 70 |
+| 0 | k2-best | 46 / 50 / 86 | 50 / 50 / 92 | 29 / 29 / 64 |
+| 0 | k3-best | 50 / 54 / 93 | 54 / 54 / 87 | 33 / 33 / 62 |
+| 0 | k5-best | 50 / 54 / 93 | 54 / 54 / 87 | 38 / 38 / 69 |
+| 0 | k2-merged | 42 / 46 / 92 | 46 / 46 / 79 | 33 / 33 / 73 |
+| 0 | k3-merged | 42 / 42 / 83 | 38 / 38 / 64 | 33 / 38 / 82 |
+| 0 | k5-merged | 29 / 33 / 80 | 33 / 33 / 57 | 29 / 33 / 80 |
+| 1 | k1 | 50 / 50 / 80 | 50 / 50 / 80 | 38 / 38 / 75 |
+| 1 | k2-best | 46 / 46 / 73 | 46 / 46 / 73 | 42 / 42 / 71 |
+| 1 | k3-best | 46 / 46 / 73 | 50 / 50 / 75 | 38 / 38 / 64 |
+| 1 | k5-best | 46 / 46 / 73 | 50 / 50 / 75 | 38 / 38 / 64 |
+| 1 | k2-merged | 42 / 42 / 67 | 54 / 54 / 81 | 38 / 38 / 69 |
+| 1 | k3-merged | 33 / 33 / 62 | 50 / 50 / 75 | 25 / 25 / 60 |
+| 1 | k5-merged | 25 / 25 / 50 | 38 / 38 / 69 | 17 / 17 / 57 |
 """
 from __future__ import annotations
 

@@ -48,8 +48,12 @@ CANDIDATE_MODES = ("best", "merged")
 
 
 #: RANSAC-PnP of the direct matcher: 8 px in original pixels, calibrated on the Strecha scenes
-#: (docs/benchmark.md); PoseLib's own 12 px default lets more wrong poses through.
-LOCALIZER_POSE = PoseConfig(max_reproj_error=8.0)
+#: (docs/benchmark.md); PoseLib's own 12 px default lets more wrong poses through. Samples
+#: drawn best descriptor distance first (PROSAC) and at most 10^4 iterations: on the rendered
+#: city's 1-NN matches (a few per cent inliers) this keeps every query that 10^5 uniform
+#: iterations localize, at a fraction of the time of the queries that cannot be localized
+#: (bench/pnp_tail.py).
+LOCALIZER_POSE = PoseConfig(max_reproj_error=8.0, max_iterations=10_000, progressive_sampling=True)
 
 
 @dataclass(frozen=True)
@@ -111,10 +115,9 @@ def _presets() -> dict[str, LocalizerConfig]:
         # the fastest point measured at unchanged recall (bench/query_speed.py): vote on the top
         # 3 images, IVF visiting 4 cells (maps above 10k points; smaller ones are searched exactly)
         "-fast": {"covisibility": CovisibilityFilterConfig(top_images=3), "index": IndexConfig(nprobe=4)},
-        # city-scale serving (10^4+ points, ~10 % inliers): IVF visiting 12 cells, RANSAC capped
-        # at 10^4 iterations (bounds the p99 latency), the vote on the top 10 views
-        "-city": {"covisibility": covis10, "index": IndexConfig(kind="ivf-flat", nprobe=12),
-                  "pose": replace(LOCALIZER_POSE, max_iterations=10_000)},
+        # city-scale serving (10^4+ points, ~10 % inliers): IVF visiting 12 cells, the vote on
+        # the top 10 views (RANSAC capped at 10^4 iterations, as every preset's since PROSAC)
+        "-city": {"covisibility": covis10, "index": IndexConfig(kind="ivf-flat", nprobe=12)},
     }
     return {f"{v}{suffix}": LocalizerConfig(variant=v, **kw) for suffix, kw in settings.items() for v in VARIANTS}
 
@@ -137,8 +140,10 @@ def localizer_preset_name(config: LocalizerConfig) -> str | None:
     return next((n for n, c in LOCALIZER_PRESETS.items() if c == plain), None)
 
 
-def match_to_codebook(index: DescriptorIndex, descriptors: np.ndarray, ratio: float | None):
-    """Nearest codebook point per descriptor `[N x D]` -> (query rows `[K]`, codebook rows `[K]`).
+def match_to_codebook(index: DescriptorIndex, descriptors: np.ndarray, ratio: float | None,
+                      with_distances: bool = False):
+    """Nearest codebook point per descriptor `[N x D]` -> (query rows `[K]`, codebook rows `[K]`),
+    and with `with_distances` their squared distances `[K]` too (RANSAC's sampling priority).
 
     With `ratio`, a match is kept only if its distance is below `ratio` times the distance to
     the second nearest point (squared distances compared against ratio^2).
@@ -149,6 +154,8 @@ def match_to_codebook(index: DescriptorIndex, descriptors: np.ndarray, ratio: fl
     if ratio is not None:
         keep &= dist[:, 0] < (ratio * ratio) * dist[:, 1]  # no second neighbour: inf, kept
     rows = np.flatnonzero(keep)
+    if with_distances:
+        return rows, ids[rows, 0], dist[rows, 0]
     return rows, ids[rows, 0]
 
 
@@ -299,38 +306,47 @@ class Localizer:
         if q.fused is None:
             return np.zeros((0, 2), np.float32), np.zeros((0, 3))
         (matches,) = self.search_fused([q])
-        sets = self.candidate_matches(q, matches.rows, matches.points, {})
-        rows = np.concatenate([r for r, _ in sets])
-        points = np.concatenate([p for _, p in sets])
-        return q.keypoints[rows], self.codebook.xyz[points]
+        selected = np.concatenate(self.candidate_matches(q, matches.rows, matches.points, {}))
+        return q.keypoints[matches.rows[selected] % len(q.keypoints)], self.codebook.xyz[matches.points[selected]]
 
     def candidate_matches(self, query: "FusedQuery", rows: np.ndarray, points: np.ndarray,
-                          info: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+                          info: dict) -> list[np.ndarray]:
         """The RANSAC inputs of one query from its searched rows `[K]` (into the stacked fused
-        sets of `fuse_query`) and codebook rows `[K]`: one (keypoint rows, codebook rows) pair
-        per candidate ("best"), or one for the union of them ("merged"), each after the
-        covisibility vote. With one candidate: `[filter_matches(rows, points)]`."""
+        sets of `fuse_query`: keypoint = row % N) and codebook rows `[K]`, as positions into
+        them: one selection per candidate ("best"), or one of the union of them ("merged"),
+        each after the covisibility vote. With one candidate: what `filter_matches` keeps."""
         n, k = len(query.keypoints), query.candidates
         if k == 1:
-            return [self.filter_matches(rows, points, info)]
-        if self.config.candidate_mode == "merged":
+            selections = [np.arange(len(rows))]
+        elif self.config.candidate_mode == "merged":
             # a keypoint matched to the same point through several candidates counts once
-            pairs = np.unique(np.stack([rows % n, points], axis=1), axis=0)
-            return [self.filter_matches(pairs[:, 0], pairs[:, 1], info)]
-        which = rows // n
-        return [self.filter_matches(rows[which == c] - c * n, points[which == c], {}) for c in range(k)]
+            _, first = np.unique(np.stack([rows % n, points], axis=1), axis=0, return_index=True)
+            selections = [np.sort(first)]
+        else:
+            which = rows // n
+            selections = [np.flatnonzero(which == c) for c in range(k)]
+        out = []
+        for sel in selections:
+            keep = self._vote(points[sel], info if len(selections) == 1 else {})
+            out.append(sel if keep is None else sel[keep])
+        return out
 
     def filter_matches(self, rows: np.ndarray, points: np.ndarray, info: dict) -> tuple[np.ndarray, np.ndarray]:
         """Query rows `[K]` and codebook rows `[K]` after the covisibility vote (unchanged
         without one); records how many were kept in `info`."""
+        keep = self._vote(points, info)
+        return (rows, points) if keep is None else (rows[keep], points[keep])
+
+    def _vote(self, points: np.ndarray, info: dict) -> np.ndarray | None:
+        """The covisibility vote's keep mask `[K]` over codebook rows `[K]` (None: all kept)."""
         cov = self.config.covisibility
         if cov is None:
-            return rows, points
+            return None
         keep = self.visibility.filter(points, cov.top_images)
         if keep.sum() < cov.min_matches:
-            return rows, points
+            return None
         info["covisibility_kept"] = int(keep.sum())
-        return rows[keep], points[keep]
+        return keep
 
     def localize_fused(self, queries: "list[FusedQuery]") -> list[LocalizationResult]:
         """Queries from `fuse_query` -> one LocalizationResult each: `search_fused` (ONE index
@@ -349,12 +365,12 @@ class Localizer:
             return out
         t = time.perf_counter()
         fused = [queries[k].fused for k in todo]
-        rows, points = match_to_codebook(self.index, np.concatenate(fused), self.config.ratio)
+        rows, points, dist = match_to_codebook(self.index, np.concatenate(fused), self.config.ratio, True)
         t_search = time.perf_counter() - t
         bounds = np.cumsum([0] + [len(f) for f in fused])
         for j, k in enumerate(todo):  # split the concatenated matches back per query
             lo, hi = np.searchsorted(rows, bounds[j]), np.searchsorted(rows, bounds[j + 1])
-            out[k] = FusedMatches(rows[lo:hi] - bounds[j], points[lo:hi], t_search, len(queries))
+            out[k] = FusedMatches(rows[lo:hi] - bounds[j], points[lo:hi], t_search, len(queries), dist[lo:hi])
         return out
 
     def estimate_fused(self, query: "FusedQuery", matches: "FusedMatches | None") -> LocalizationResult:
@@ -367,19 +383,20 @@ class Localizer:
         timings["search"] = matches.search_time
         if matches.batch_size > 1:
             info["batch_size"] = matches.batch_size
-        num_matches = len(rows)
+        num_matches, n = len(rows), len(query.keypoints)
         t = time.perf_counter()
         sets = self.candidate_matches(query, rows, points, info)
         if self.visibility is not None:
             timings["covisibility"] = time.perf_counter() - t
         # each candidate's 2D-3D matches before the vote (what num_matches counts)
-        searched = np.bincount(rows // len(query.keypoints), minlength=len(sets)) if len(sets) > 1 else [num_matches]
+        searched = np.bincount(rows // n, minlength=len(sets)) if len(sets) > 1 else [num_matches]
         timings["pose"] = timings["verify"] = 0.0
         outcomes = []  # (estimate, verdict, matches) per candidate
-        for c, (cand_rows, cand_points) in enumerate(sets):
+        for c, sel in enumerate(sets):
             t = time.perf_counter()
-            points2D, points3D = query.keypoints[cand_rows], self.codebook.xyz[cand_points]
-            estimate = estimate_pose(points2D, points3D, query.camera, self.config.pose)
+            points2D, points3D = query.keypoints[rows[sel] % n], self.codebook.xyz[points[sel]]
+            priority = matches.distances[sel] if matches.distances is not None else None
+            estimate = estimate_pose(points2D, points3D, query.camera, self.config.pose, priority)
             timings["pose"] += time.perf_counter() - t
             t = time.perf_counter()
             verdict = verify_pose(estimate, points2D, points3D, query.camera, self.config.pose.max_reproj_error,
@@ -389,13 +406,13 @@ class Localizer:
         if len(outcomes) == 1:
             estimate, verdict, _ = outcomes[0]
             if query.candidates > 1:  # merged: the union of the candidates' matches went to RANSAC
-                info["merged_matches"] = len(sets[0][0])
+                info["merged_matches"] = len(sets[0])
             return pose_result(query.name, variant, estimate, num_matches, self.config.pose, timings, info, verdict)
         best = max(range(len(outcomes)), key=lambda c: candidate_rank(*outcomes[c][:2], -c))
         estimate, verdict, best_matches = outcomes[best]
         names = info.get("candidates", [None] * len(outcomes))
         info["candidate_poses"] = [
-            {"image": names[c], "matches": m, "kept": len(sets[c][0]), "inliers": e.num_inliers if e is not None else 0,
+            {"image": names[c], "matches": m, "kept": len(sets[c]), "inliers": e.num_inliers if e is not None else 0,
              "score": v.score if v is not None else None, "pose": pose_to_info(e.cam_from_world) if e else None}
             for c, (e, v, m) in enumerate(outcomes)]
         info["winner"] = names[best]
@@ -414,12 +431,14 @@ def candidate_rank(estimate: PoseEstimate | None, verdict: Verdict | None, tie: 
 @dataclass
 class FusedMatches:
     """One query's 2D-3D matches from `Localizer.search_fused`: query rows `[K]`, codebook rows
-    `[K]`, the time of the (batched) search and how many queries shared it."""
+    `[K]`, the time of the (batched) search and how many queries shared it, and the matches'
+    squared descriptor distances `[K]` (RANSAC's sampling priority; None: unranked)."""
 
     rows: np.ndarray
     points: np.ndarray
     search_time: float
     batch_size: int
+    distances: np.ndarray | None = None
 
 
 @dataclass

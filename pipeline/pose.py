@@ -55,6 +55,13 @@ class PoseConfig:
         rule, once it has a model, runs 3x its bound (`dyn_num_trials_mult`) as a margin for
         the estimated inlier ratio; the cap has no such margin because its ratio is not
         estimated (measured: every recall of docs/benchmark.md and docs/ablation.md unchanged).
+    progressive_sampling: PROSAC: where `estimate_pose` is given each match's priority (the
+        localizer gives the descriptor distance), RANSAC draws its samples from the best-ranked
+        matches first, widening to all of them within max_iterations. Nearest-neighbour matches
+        with a small distance are more often right, so on 1-NN matches with a few per cent of
+        inliers the pose is found in far fewer iterations, and a capped RANSAC keeps the
+        queries a 10x longer uniform one localizes (bench/pnp_tail.py). Without priorities
+        (hloc's 2D-2D matches) sampling stays uniform.
     """
 
     max_reproj_error: float = 12.0
@@ -67,6 +74,7 @@ class PoseConfig:
     loss_scale: float | None = None
     seed: int = 0
     bound_by_min_inliers: bool = True
+    progressive_sampling: bool = False
 
     def __post_init__(self):
         if not self.max_reproj_error > 0:
@@ -93,6 +101,10 @@ class PoseConfig:
             "min_iterations": int(self.min_iterations),
             "success_prob": float(self.success_prob),
             "seed": int(self.seed),
+            # PoseLib's PROSAC widens its sampling set over max_prosac_iterations, then samples
+            # uniformly: over all of RANSAC's iterations here
+            "progressive_sampling": bool(self.progressive_sampling),
+            "max_prosac_iterations": int(max_iterations),
         }
 
     def bundle_options(self) -> dict:
@@ -158,8 +170,11 @@ def estimate_pose(
     points3D: np.ndarray,
     camera: pycolmap.Camera,
     config: PoseConfig = PoseConfig(),
+    priority: np.ndarray | None = None,
 ) -> PoseEstimate | None:
     """RANSAC-PnP. points2D `[N x 2]` pixels (COLMAP convention), points3D `[N x 3]` world.
+    priority `[N]`: lower is better (a descriptor distance); with config.progressive_sampling
+    RANSAC samples the best-ranked matches first (PROSAC). The inlier mask is in input order.
 
     Returns None (never a guessed pose) when there are fewer than max(4, min_inliers)
     correspondences or RANSAC keeps fewer than `min_inliers` inliers.
@@ -173,14 +188,22 @@ def estimate_pose(
     if n < max(MIN_CORRESPONDENCES, config.min_inliers):
         logger.debug("only %d correspondences (< %d): no pose", n, config.min_inliers)
         return None
-    pose, info = poselib.estimate_absolute_pose(
-        points2D, points3D, camera_dict, config.ransac_options(n), config.bundle_options()
-    )
+    order = None
+    options = config.ransac_options(n)
+    if config.progressive_sampling and priority is not None:
+        priority = check_shape("priority", np.asarray(priority, dtype=np.float64), (n,))
+        order = np.argsort(check_finite("priority", priority), kind="stable")
+        points2D, points3D = points2D[order], points3D[order]
+    else:
+        options["progressive_sampling"] = False  # PROSAC on unranked matches would favour their input order
+    pose, info = poselib.estimate_absolute_pose(points2D, points3D, camera_dict, options, config.bundle_options())
     num_inliers = int(info["num_inliers"])
     if num_inliers < config.min_inliers:
         logger.debug("%d inliers (< %d): no pose", num_inliers, config.min_inliers)
         return None
     mask = np.asarray(info["inliers"], dtype=bool)
+    if order is not None:  # back to the caller's order
+        mask = mask[np.argsort(order, kind="stable")]
     stats = {k: info[k] for k in ("iterations", "refinements", "inlier_ratio", "model_score") if k in info}
     # PoseLib's CameraPose maps world to camera (x_cam = R X + t), like cam_from_world.
     return PoseEstimate(rigid(pose.R, pose.t), mask, num_inliers, stats)

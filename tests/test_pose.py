@@ -173,3 +173,39 @@ def test_bad_input():
         PoseConfig(max_reproj_error=0)
     with pytest.raises(ConfigError):
         PoseConfig(min_inliers=2)
+
+
+def test_progressive_sampling_draws_the_best_ranked_first():
+    """40 true correspondences among 1,000 (the rest random pixels: 4 % inliers, as 1-NN matches
+    on the rendered city), ranked by a priority that puts most true ones early (as descriptor
+    distance does): PROSAC finds the pose within 2,000 iterations for every seed, where uniform
+    sampling at the same cap misses it for most; the inlier mask comes back in input order;
+    without a priority the sampling is uniform, whatever the config says."""
+    camera = make_camera("PINHOLE")
+    prosac = PoseConfig(max_reproj_error=4.0, min_iterations=0, max_iterations=2_000, progressive_sampling=True)
+    uniform = replace(prosac, progressive_sampling=False)
+    assert prosac.ransac_options(1000)["progressive_sampling"] and prosac.ransac_options(1000)["max_prosac_iterations"] \
+        == prosac.ransac_options(1000)["max_iterations"] == 2_000
+    found = {"prosac": 0, "uniform": 0}
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        truth, X = scene(camera, 1000, rng)
+        x, _ = project(camera, truth, X)
+        true = rng.permutation(1000)[:40]
+        wrong = np.setdiff1d(np.arange(1000), true)
+        x[wrong] = rng.uniform(0, [W, H], (len(wrong), 2))
+        priority = rng.uniform(0.0, 1.0, 1000)
+        priority[true] *= 0.05  # right matches mostly rank first, a few wrong ones among them
+        est = estimate_pose(x, X, camera, replace(prosac, seed=seed), priority)
+        assert est is not None and est.num_inliers >= 40, seed
+        assert set(np.flatnonzero(est.inlier_mask)) >= set(true.tolist())  # mask in the caller's order
+        dt, dr = pose_error(est.cam_from_world, truth)
+        assert dt < 1e-3 and dr < 1e-2, (seed, dt, dr)
+        found["prosac"] += 1
+        plain = estimate_pose(x, X, camera, replace(uniform, seed=seed), priority)
+        unranked = estimate_pose(x, X, camera, replace(prosac, seed=seed))  # no priority: uniform
+        assert (plain is None) == (unranked is None)
+        found["uniform"] += plain is not None and plain.num_inliers >= 40
+    assert found["prosac"] == 10 and found["uniform"] <= 5, found
+    with pytest.raises(ShapeError):
+        estimate_pose(x, X, camera, prosac, priority[:10])

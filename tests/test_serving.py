@@ -398,7 +398,7 @@ def test_random_keypoints_are_capped_and_answered_within_the_pnp_budget(fountain
     """16,384 random keypoints (the request that held a replica for 42 s) are refused at once:
     the map was built with 1,024 per image, so a request may carry 2,048. At that cap, random
     keypoints (2,048 matches at ~0 inliers, RANSAC's worst case) are answered within the PnP
-    budget, its iteration cap reported."""
+    budget, its iteration cap (RANSAC's own or the budget's) held."""
     from fuseloc.serving.app import pnp_iteration_cap
 
     http, config = service["http"], service["config"]
@@ -420,7 +420,9 @@ def test_random_keypoints_are_capped_and_answered_within_the_pnp_budget(fountain
     print(f"2,048 random keypoints: HTTP {response.status_code} in {elapsed:.3f} s, PnP {result['timings']['pose']:.3f} s "
           f"({result['info'].get('pnp_max_iterations')} iterations at most, budget {config.pnp_budget_s} s)")
     assert response.status_code == 200 and not result["localized"] and result["num_matches"] == 2048
-    assert result["info"]["pnp_max_iterations"] == pnp_iteration_cap(2048, config.pnp_budget_s) < 100_000
+    # RANSAC's own cap or the budget's, whichever is lower (info reports the budget's)
+    own = config.localizer.pose.max_iterations
+    assert result["info"].get("pnp_max_iterations", own) == min(pnp_iteration_cap(2048, config.pnp_budget_s), own)
     assert result["timings"]["pose"] < config.pnp_budget_s + 0.1
     assert elapsed < config.pnp_budget_s + 5.0
 

@@ -185,7 +185,7 @@ def test_camera_text_forms():
 
 def test_the_pnp_iteration_cap_follows_the_budget():
     """RANSAC iterations x matches x 20 ns fit the budget; a query with at most 1,000 matches keeps
-    PoseLib's own 100,000 at the default 2 s; the served localizer itself is never changed. (The
+    the localizer's own cap (10,000) at the default 2 s; the served localizer itself is never changed. (The
     16,384-keypoint request against a real map: tests/test_serving.py.)"""
     from fuseloc.serving.app import budgeted_localizer, pnp_iteration_cap
     from fuseloc.serving.config import ServeConfig
@@ -196,7 +196,7 @@ def test_the_pnp_iteration_cap_follows_the_budget():
     localizer = types.SimpleNamespace(config=LocalizerConfig())
     capped, cap = budgeted_localizer(localizer, 16384, budget)
     assert cap == 6103 and capped.config.pose.max_iterations == cap and capped.config.pose.min_iterations == 1000
-    assert localizer.config.pose.max_iterations == 100_000
+    assert localizer.config.pose.max_iterations == 10_000  # the localizer's own cap (LOCALIZER_POSE)
     assert budgeted_localizer(localizer, 1000, budget) == (localizer, None)
     tiny = budgeted_localizer(localizer, 16384, 0.01)[0].config.pose
     assert tiny.max_iterations == 30 and tiny.min_iterations == 30
