@@ -14,6 +14,13 @@ correctness is by pose alone (same 3 nearest / 45 degree rule).
     .venv/bin/python -m bench.retrieval --dataset /path/to/scene-small --condition day night
 
     .venv/bin/python -m bench.retrieval --presets gem-aliked vlad-aliked-64 --image-max 1024
+
+With --dataset the table also gives, per condition, R@1 by pose as issue 17 counts it: the
+top-1 database image is correct when its camera is within 10 m and 45 deg of the query's
+(`bench.oracle_retrieval.pose_close`), and an "oracle" row, the share of queries for which some
+database image is correct (the most any retrieval can reach). Presets whose model trains on the
+database poses (`place-*`, docs/place-descriptor.md) are fitted on the database images and
+their poses only, never on queries; their training seconds are reported with the load average.
 """
 from __future__ import annotations
 
@@ -27,7 +34,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from bench.common import STRECHA
+from bench.common import STRECHA, load_average
+from bench.oracle_retrieval import pose_close
 from fuseloc.pipeline.global_features.registry import (
     get_global_extractor,
     global_config,
@@ -101,12 +109,21 @@ def parse_preset(spec: str, resize_max: int | None):
     return global_config(name, **overrides)
 
 
-def evaluate(preset: str, images, db, resize_max: int | None, local_cache: dict):
+def evaluate(preset: str, images, db, resize_max: int | None, local_cache: dict, centres=None, axes=None):
     """Fit on the database, describe every image -> (descriptors [N x G], dim, load+fit s,
-    extract s/img). Local features for VLAD are cached across presets."""
+    extract s/img). Local features for VLAD are cached across presets. A model that trains on
+    the database poses (`needs_poses`) gets those of `db` (centres, axes [N x 3])."""
     t0 = time.perf_counter()
     cfg = parse_preset(preset, resize_max)
     ex = get_global_extractor(cfg)
+    if getattr(ex, "needs_poses", False):
+        from fuseloc.pipeline.global_features.place_training import DatabaseViews
+
+        ex.fit([images[j] for j in db], views=DatabaseViews(centres[db], axes[db]))
+        t_fit = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        descs = np.stack([ex.extract(im) for im in images])
+        return descs, ex.dim, t_fit, (time.perf_counter() - t0) / len(images)
     local, t_local, t_spent = None, 0.0, 0.0
     if cfg.name == "vlad":
         key = (cfg.local, cfg.local_max_keypoints, cfg.resize_max)
@@ -156,18 +173,37 @@ def main(argv=None) -> int:
     print(f"{what}: {len(db)} database images; queries: " + ", ".join(f"{g} {len(q)}" for g, q in qsets.items()) +
           f"; image max side {args.image_max}, network resize_max {args.resize_max or 'preset'}, "
           f"{args.threads} torch thread(s). Cells: R@1 / R@5 (strict: R@1 / R@5)")
+    print(load_average(), flush=True)
     print("| preset | dim | " + " | ".join(groups) + " | load+fit s | extract s/img (VLAD: + local features) |")
     print("|---" * (len(groups) + 4) + "|")
     cache: dict = {}
+    by_pose = {}  # preset -> {condition: R@1 by pose}
     for p in args.presets:
-        descs, dim, tf, te = evaluate(p, images, db, args.resize_max, cache)
-        cells = []
+        descs, dim, tf, te = evaluate(p, images, db, args.resize_max, cache, centres, axes)
+        cells, by_pose[p] = [], {}
         for g, q in qsets.items():
             idx, _ = nearest_database_images(descs[q], descs[db], k=5)
             ranked = np.asarray(db)[idx]
             r, rs = recall_at_k(ranked, correct[g][0]), recall_at_k(ranked, correct[g][1])
             cells.append(f"{r[1]:.2f} / {r[5]:.2f} ({rs[1]:.2f} / {rs[5]:.2f})")
+            by_pose[p][g] = float(np.mean([pose_close(centres[i], axes[i], centres[r[0]], axes[r[0]])
+                                           for i, r in zip(q, ranked)]))
         print(f"| {p} | {dim} | " + " | ".join(cells) + f" | {tf:.1f} | {te:.2f} |", flush=True)
+        print(f"  ({load_average()} after {p})", flush=True)
+    if args.dataset:
+        print(f"\nR@1 by pose (top-1 camera within 10 m and 45 deg of the query's); oracle: some database image is\n")
+        oracle = {g: float(np.mean([any(pose_close(centres[i], axes[i], centres[j], axes[j]) for j in db) for i in q]))
+                  for g, q in qsets.items()}
+        print("| preset | " + " | ".join(groups) + " | all |")
+        print("|---" * (len(groups) + 2) + "|")
+        n = {g: len(q) for g, q in qsets.items()}
+
+        def row(label, r):
+            total = sum(r[g] * n[g] for g in groups) / sum(n.values())
+            print(f"| {label} | " + " | ".join(f"{r[g]:.2f}" for g in groups) + f" | {total:.2f} |")
+        row("oracle", oracle)
+        for p, r in by_pose.items():
+            row(p, r)
     return 0
 
 

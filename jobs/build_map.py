@@ -291,11 +291,13 @@ def _sample(names: list[str], n: int | None) -> list[str]:
 
 
 def fit_database_models(names: list[str], config: BuildConfig, images_root: str | Path,
-                        feature_dir: str | Path | None) -> tuple[dict, dict, int]:
+                        feature_dir: str | Path | None, reconstruction=None) -> tuple[dict, dict, int]:
     """Fit the global model and the truncation on a sample of database images, in this process.
 
     Returns (global_state, truncation_state, global dimension G). The sample is
-    `config.fit_sample_images` names spread evenly over `names` (image-id order).
+    `config.fit_sample_images` names spread evenly over `names` (image-id order). A global
+    model that trains on the database poses (`needs_poses`, e.g. the map-trained place
+    descriptor) trains on all of `names` with their poses in `reconstruction`.
     """
     from ..pipeline.features.registry import feature_spec
     from ..pipeline.fusion import make_truncation
@@ -305,7 +307,14 @@ def fit_database_models(names: list[str], config: BuildConfig, images_root: str 
     encoder = ImageEncoder(feature, global_, images_root, feature_dir)
     sample = _sample(names, config.fit_sample_images)
     extractor = encoder.global_extractor
-    if extractor.needs_fit:
+    if getattr(extractor, "needs_poses", False):
+        from ..pipeline.global_features.place_training import DatabaseViews
+
+        if reconstruction is None:
+            raise ConfigError(f"the global descriptor {global_.name} trains on the database poses: pass the model")
+        logger.info("training %s on the %d database images and their poses", global_.name, len(names))
+        extractor.fit(images=(encoder.image(n) for n in names), views=DatabaseViews.from_reconstruction(reconstruction, names))
+    elif extractor.needs_fit:
         logger.info("fitting %s on %d of %d database images", global_.name, len(sample), len(names))
         if encoder.share_local:
             extractor.fit(local=[encoder.local(n) for n in sample])
@@ -390,7 +399,7 @@ def plan_image_build(model_path: str | Path, images_root: str | Path, store_url:
 
     fitted = _load_fit(spill)
     if fitted is None:  # fitted once; a resumed build reuses it (k-means need not be reproducible)
-        fitted = fit_database_models(names, config, images_root, feature_dir)
+        fitted = fit_database_models(names, config, images_root, feature_dir, rec)
         _save_fit(spill, *fitted)
     global_state, truncation_state, global_dim = fitted
 

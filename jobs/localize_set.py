@@ -160,6 +160,8 @@ def global_tag(config: GlobalConfig) -> str:
         return tag + size
     if c.name == "hub":
         return f"hub-{Path(str(c.hub_repo)).name}-{c.hub_entry}" + size
+    if c.name == "place":  # trained on the database poses with `seed`
+        return f"place{c.num_clusters}-{c.backbone}-{c.layer}" + (f"-pca{c.pca_dim}" if c.pca_dim else "") + f"-s{c.seed}" + size
     return f"{c.name}-{c.backbone}-{c.num_clusters}-{Path(str(c.weights)).stem}" + size
 
 
@@ -244,7 +246,13 @@ def extract_global(manifest, global_config: GlobalConfig, out_dir: str | Path, n
     def local_of(name):
         return None if local_store is None else local_store.get(name)
 
-    if names == "db" and extractor.needs_fit:
+    if names == "db" and getattr(extractor, "needs_poses", False):  # trained on the database poses
+        from ..pipeline.global_features.place_training import DatabaseViews
+        from ..storage.colmap import read_model
+
+        views = DatabaseViews.from_reconstruction(read_model(m.model), todo)
+        extractor.fit(images=(read_image(m.images / n) for n in todo), views=views)
+    elif names == "db" and extractor.needs_fit:
         if local_store is not None:  # the vocabulary needs the descriptors only, not the pixels
             extractor.fit(local=[local_store.get(n) for n in todo])
         else:

@@ -17,12 +17,14 @@ def _builders() -> dict[str, type[GlobalExtractor]]:
     from .checkpoint import NetVLADCheckpointExtractor
     from .gem import GeMExtractor
     from .hub import HubExtractor
+    from .place import PlaceExtractor
     from .vlad import VLADExtractor
 
-    return {"vlad": VLADExtractor, "gem": GeMExtractor, "hub": HubExtractor, "netvlad": NetVLADCheckpointExtractor}
+    return {"vlad": VLADExtractor, "gem": GeMExtractor, "hub": HubExtractor, "netvlad": NetVLADCheckpointExtractor,
+            "place": PlaceExtractor}
 
 
-METHODS = ("vlad", "gem", "hub", "netvlad")
+METHODS = ("vlad", "gem", "hub", "netvlad", "place")
 
 def vlad_for(feature: FeatureConfig, num_clusters: int = 64, **changes) -> GlobalConfig:
     """VLAD over exactly `feature`'s local descriptors (same extractor, budget and size), so the
@@ -52,6 +54,8 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     "salad": GlobalConfig(name="hub", hub_repo="serizba/salad", hub_entry="dinov2_salad", resize=(322, 322)),
     # NetVLAD head on the ALIKED trunk, from a user's state-dict file (set `weights`)
     "netvlad-aliked": GlobalConfig(name="netvlad", backbone="aliked-n16", layer="block4", num_clusters=64),
+    # trained on the map's database images with their poses (place.py, docs/place-descriptor.md)
+    "place-xfeat": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=32),
 }
 
 #: the offline default, chosen by retrieval recall (bench/retrieval.py): on Strecha every offline
