@@ -88,7 +88,14 @@ def table(results: dict[int, dict]) -> str:
                                    else "-" for a in order])
     rows.append(["**total**"] + [f"**{results[a]['stages_wall_s']:.1f}** / {results[a]['stages_cpu_s']:.1f}"
                                  for a in order])
+    rows.append(["cores used by extract + match (CPU s / wall s)"] + [f"{_cores(results[a]):.2f}" for a in order])
     return markdown_table(head, rows)
+
+
+def _cores(result: dict) -> float:
+    """CPU seconds per wall second over the sharded stages: how much of the machine the run got."""
+    stages = [v for k, v in result["stages"].items() if k in ("extract", "match", "match+database")]
+    return sum(v["cpu_s"] for v in stages) / max(sum(v["wall_s"] for v in stages), 1e-9)
 
 
 def section(args, results: dict[int, dict], ray_start_s: float, command: str, small_n: int, small: dict) -> str:
@@ -114,8 +121,19 @@ def section(args, results: dict[int, dict], ray_start_s: float, command: str, sm
     if 0 in results and 2 in results:
         lines += [f"2 Ray workers vs the single process: "
                   f"{results[0]['stages_wall_s'] / results[2]['stages_wall_s']:.2f}x.", ""]
-    lines += ["Load average at each configuration's end: " + "; ".join(
-        f"{_label(a)}: {r['load'].removeprefix('load average ')}" for a, r in results.items()) + ".", ""]
+    autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    autogroup = autogroup.read_text().strip() == "1" if autogroup.is_file() else False
+    lines += ["Reading the figures: 2 workers can only be faster than 1 when they get more of the machine; the "
+              "last row says how many cores each configuration had. "
+              + ("The kernel's autogroup scheduling is on here (/proc/sys/kernel/sched_autogroup_enabled): on a "
+                 "busy machine the cores are shared between sessions rather than processes, so a second worker in "
+                 "the same session need not get more CPU, and only a quiet machine shows the scaling." if autogroup
+                 else ""), ""]
+    loads = {a: r["load"].removeprefix("load average ") for a, r in results.items()}
+    busy = max(float(v.split()[0]) for v in loads.values()) > (os.cpu_count() or 1)
+    lines += ["Load average at each configuration's end: " + "; ".join(f"{_label(a)}: {v}" for a, v in loads.items())
+              + "." + (" The machine was shared and loaded beyond its cores: these figures are ratios under load, "
+                       "not the scaling of an idle machine; rerun the command on a quiet one." if busy else ""), ""]
     if small:
         lines += [f"Small maps (the first {small_n} images, {small[2]['pairs']} pairs): 2 Ray workers "
                   f"{small[2]['stages_wall_s']:.1f} s, single process {small[0]['stages_wall_s']:.1f} s "
@@ -126,8 +144,9 @@ def section(args, results: dict[int, dict], ray_start_s: float, command: str, sm
     from fuseloc.jobs.map_geometry import AUTO_ACTORS, GeometryConfig
 
     lines += [f"The default (`--actors` unset, `GeometryConfig(actors=None)`): {AUTO_ACTORS} Ray workers for a map "
-              f"of `ray_min_images` ({GeometryConfig().ray_min_images}) images or more, the single process below; "
-              "`--actors N` forces N workers (0: the single process).", ""]
+              f"of `ray_min_images` ({GeometryConfig().ray_min_images}) images or more, the single process below "
+              "(jobs/map_geometry.py says which measurement set them); `--actors N` forces N workers (0: the single "
+              "process).", ""]
     return "\n".join(lines)
 
 
@@ -141,7 +160,6 @@ def write_section(doc: Path, text: str) -> None:
 
 def measure(args) -> dict:
     """Run every configuration; the raw results (also written to `--json` after each one)."""
-    from fuseloc.jobs.map_geometry import GeometryConfig
     from fuseloc.jobs.ray_runtime import init_ray
     from fuseloc.pipeline.features.registry import default_config
     from fuseloc.storage.manifest import load_manifest
@@ -151,8 +169,8 @@ def measure(args) -> dict:
     work = Path(args.work)
     t = time.perf_counter()
     init_ray(num_cpus=args.num_cpus, temp_dir=work / "ray")
-    small_n = GeometryConfig().ray_min_images if args.small is None else args.small
-    data = {"args": {**vars(args), "small": small_n}, "ray_start_s": time.perf_counter() - t, "runs": {}, "small": {}}
+    small_n = args.small
+    data = {"args": vars(args), "ray_start_s": time.perf_counter() - t, "runs": {}, "small": {}}
 
     def save():
         if args.json:  # after every configuration: an interrupted run keeps what it measured
@@ -202,9 +220,8 @@ def main(argv=None) -> int:
     p.add_argument("--actors", type=int, nargs="+", default=[1, 2, 0], help="configurations (0: single process)")
     p.add_argument("--rounds", type=int, default=1)
     p.add_argument("--images", type=int, default=None, help="only the first N database images (default: all)")
-    p.add_argument("--small", type=int, default=None, metavar="N",
-                   help="also time 2 workers vs the single process on the first N images (the default's "
-                        "threshold, GeometryConfig.ray_min_images; 0: skip; default: that threshold)")
+    p.add_argument("--small", type=int, default=64, metavar="N",
+                   help="also time 2 workers vs the single process on the first N images, a small map (0: skip)")
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray cluster")
     p.add_argument("--work", default="/tmp/geometry-scaling", help="scratch folder (deleted per configuration)")
     p.add_argument("--doc", default=None, help="markdown file to write the section into (e.g. docs/scale.md)")

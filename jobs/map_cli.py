@@ -127,8 +127,9 @@ def register(subparsers) -> None:
 
     tri = sub.add_parser("triangulate", help="triangulate 3D points for a model of known poses",
                          description="Extract features, match covisible pairs, verify matches against the "
-                                     "known poses and triangulate with COLMAP (poses fixed). Pixel thresholds "
-                                     "are at the detection resolution (--resize-max).")
+                                     "known poses and triangulate with COLMAP (poses fixed). Extraction and "
+                                     "matching run on Ray workers (--actors) and resume where a killed run "
+                                     "stopped. Pixel thresholds are at the detection resolution (--resize-max).")
     _add_feature_args(tri)
     tri.add_argument("--matcher", default="mnn", help="2D-2D matcher (database pairs): mnn or lightglue (default: mnn)")
     tri.add_argument("--ratio", type=float, default=0.8,

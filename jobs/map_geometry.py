@@ -56,8 +56,8 @@ from ..pipeline.triangulation import MapPaths, MapPlan, PairMatches, Triangulati
 logger = logging.getLogger(__name__)
 
 GEOMETRY_DIR = "geometry"
-#: workers of `GeometryConfig(actors=None)` on a large map: the fastest measured on 2 cores
-#: (bench/geometry_scaling.py, docs/scale.md "Map geometry on Ray")
+#: workers of `GeometryConfig(actors=None)` on a large map: of 1 and 2, the faster measured on
+#: 2 cores (bench/geometry_scaling.py, docs/scale.md "Map geometry on Ray")
 AUTO_ACTORS = 2
 
 
@@ -69,8 +69,10 @@ class GeometryConfig:
         0 runs every stage in this process, without Ray (`pipeline.triangulation.triangulate_map`);
         None (default): `AUTO_ACTORS` workers for a map of at least `ray_min_images` images,
         else in this process (`actors_for`).
-    ray_min_images: the smallest map `actors=None` sends to Ray: below it, starting the actor
-        pools costs more than two workers save (bench/geometry_scaling.py, docs/scale.md).
+    ray_min_images: the smallest map `actors=None` sends to Ray. Measured on the shared 2-core
+        machine (bench/geometry_scaling.py, docs/scale.md): 64 images took 1.4x longer on 2 Ray
+        workers than in process (the actor pools' start-up), city-small's 304 the same time; so
+        Ray from 300 images, where it costs nothing and its shards resume and spread over a cluster.
     shard_images / shard_pairs: images per extraction shard, consecutive pairs per matching
         shard (the units of work and of resumption).
     worker_retries: how often a shard whose worker died is started again (then it fails).
@@ -78,7 +80,7 @@ class GeometryConfig:
     """
 
     actors: int | None = None
-    ray_min_images: int = 64
+    ray_min_images: int = 300
     shard_images: int = 16
     shard_pairs: int = 128
     cpus_per_actor: float = 1.0
@@ -125,10 +127,12 @@ class _Work:
 
 
 def _match_key(plan: MapPlan, pairs: list[tuple[str, str]]) -> str:
-    """What a match shard was computed for: features, matcher, threshold and its pairs."""
+    """What a match shard was computed for: the features (their tag, as the store's folder names
+    them), the matcher (but where it runs), the verification threshold and the shard's pairs."""
     matcher = plan.matcher_config
-    text = json.dumps({"feature": asdict(plan.feature_config),
-                       "matcher": asdict(matcher) if hasattr(matcher, "__dataclass_fields__") else str(matcher),
+    matcher = asdict(matcher) if hasattr(matcher, "__dataclass_fields__") else {"name": str(matcher)}
+    matcher.pop("device", None)
+    text = json.dumps({"feature": plan.feature_config.tag, "matcher": matcher,
                        "max_epipolar_px": plan.max_epipolar_px, "pairs": pairs}, sort_keys=True, default=str)
     return hashlib.sha1(text.encode()).hexdigest()
 

@@ -135,10 +135,10 @@ def test_a_failed_shard_is_a_clear_error(scene, ray_session, tmp_path, capsys):
     for name in scene["names"]:
         (images / name).parent.mkdir(parents=True, exist_ok=True)
         (images / name).symlink_to(scene["images"] / name)
-    bad = scene["names"][2]  # extraction shard 1
+    bad = scene["names"][0]  # extraction shard 0 (and the first image the single process reads)
     (images / bad).unlink()
     (images / bad).write_bytes(b"not a jpeg")
-    with pytest.raises(ShardFailed, match=rf"extract shard 1 \(2 images from .*\): .*cannot read image .*{bad}"):
+    with pytest.raises(ShardFailed, match=rf"extract shard 0 \(2 images from {bad}\): .*cannot read image .*{bad}"):
         triangulate_map_on_ray(images, scene["reference"], FEATURE, MATCHER, tmp_path / "maps",
                                geometry=GEOMETRY, progress=False)
     assert not MapPaths(tmp_path / "maps" / "map-sift-k1024-r640-mnn").complete
