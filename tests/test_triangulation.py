@@ -25,7 +25,7 @@ from fuseloc.pipeline.triangulation import (
 from fuseloc.storage.colmap import add_posed_image, model_stats, read_model
 from fuseloc.storage.feature_store import FeatureStore
 from fuseloc.storage.manifest import load_manifest
-from fuseloc.storage.pairs import read_pairs, write_pairs
+from fuseloc.storage.pairs import read_pair_matches, read_pairs, write_pair_matches, write_pairs
 from fuseloc.storage.strecha import import_strecha
 
 FEATURE = default_config("sift", max_keypoints=1024, resize_max=800)
@@ -263,3 +263,25 @@ def test_pair_file_round_trip_and_errors(tmp_path):
         read_pairs(tmp_path / "missing.txt")
     with pytest.raises(FuseLocError, match="whitespace"):
         write_pairs([("a b.jpg", "c.jpg")], tmp_path / "x.txt")
+
+
+def test_pair_match_file_round_trip_and_errors(tmp_path):
+    """The geometry job's per-shard file: rows back as written (int64), its key, torn files refused."""
+    rows = [("a/0.jpg", "a/1.jpg", np.array([[0, 5], [3, 1], [7, 7]]), np.array([[0, 5], [7, 7]])),
+            ("a/0.jpg", "b/2.jpg", np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64))]
+    path = write_pair_matches(tmp_path / "shard-000000.npz", rows, key="k1")
+    back, key = read_pair_matches(path)
+    assert key == "k1" and [(a, b) for a, b, *_ in back] == [(a, b) for a, b, *_ in rows]
+    for (*_, m, i), (*_, m2, i2) in zip(rows, back):
+        assert m2.dtype == np.int64 and i2.dtype == np.int64
+        np.testing.assert_array_equal(m2, m.reshape(-1, 2))
+        np.testing.assert_array_equal(i2, i.reshape(-1, 2))
+    assert [p.name for p in tmp_path.iterdir()] == ["shard-000000.npz"]  # no temporary left behind
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(FormatError, match="unreadable pair-match file"):
+        read_pair_matches(path)
+    np.savez(path, names0=np.array(["a"]), names1=np.array(["b"]), match_offsets=np.array([0, 3]),
+             inlier_offsets=np.array([0, 0]), matches=np.zeros((2, 2), np.int32), inliers=np.zeros((0, 2), np.int32),
+             key=np.asarray(""))
+    with pytest.raises(FormatError, match="rows and offsets disagree"):
+        read_pair_matches(path)
