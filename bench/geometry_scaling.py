@@ -15,7 +15,10 @@ for the Ray stages extract and match; the single-process path matches and writes
 one pass; `reference` is the Ray path's copy of the posed model for the workers). The bar (issue 16): 2 workers at least 1.7x faster than 1, end to end (stages summed,
 Ray start-up excluded). Configurations run in the order given, `--rounds` times (the median is
 reported); the load average is printed beside the figures, since on a shared machine only
-ratios taken in the same run compare. `--doc FILE` writes the table into FILE's section
+ratios taken in the same run compare, and a share probe first times two busy processes against
+one: on a machine that shares its cores between sessions (autogroup scheduling, loaded) it
+gives about 1x, and no worker count can be faster than that. `--small N` also times 2 workers
+against the single process on the first N images (what the default's size threshold rests on). `--doc FILE` writes the table into FILE's section
 "Map geometry on Ray" (created when missing; other sections are kept).
 """
 from __future__ import annotations
@@ -47,6 +50,32 @@ def _reference(manifest, images: int | None):
     for image in sorted(rec.images.values(), key=lambda im: im.name)[:images]:
         add_posed_image(subset, image.name, image.camera, image.cam_from_world())
     return subset
+
+
+def _spin(seconds: float, out) -> None:
+    t, c = time.perf_counter(), time.process_time()
+    while time.perf_counter() - t < seconds:
+        pass
+    out.put(time.process_time() - c)
+
+
+def share_probe(seconds: float = 4.0) -> dict:
+    """How much more CPU two busy processes of this session get than one, in `seconds` each: 2.0
+    on an idle machine of >= 2 cores; about 1.0 on a loaded one that shares its cores between
+    sessions (the kernel's autogroup scheduling), where no multi-process speed-up can show."""
+    import multiprocessing as mp
+
+    cores = {}
+    for n in (1, 2):
+        q = mp.Queue()
+        procs = [mp.Process(target=_spin, args=(seconds, q)) for _ in range(n)]
+        for proc in procs:
+            proc.start()
+        for proc in procs:
+            proc.join()
+        cores[n] = sum(q.get() for _ in procs) / seconds
+    return {"cores_1": round(cores[1], 2), "cores_2": round(cores[2], 2),
+            "gain": round(cores[2] / max(cores[1], 1e-9), 2), "load": load_average()}
 
 
 def run_one(manifest, reference, feature, actors: int, work: Path) -> dict:
@@ -98,11 +127,12 @@ def _cores(result: dict) -> float:
     return sum(v["cpu_s"] for v in stages) / max(sum(v["wall_s"] for v in stages), 1e-9)
 
 
-def section(args, results: dict[int, dict], ray_start_s: float, command: str, small_n: int, small: dict) -> str:
+def section(args, results: dict[int, dict], ray_start_s: float, command: str, small_n: int, small: dict,
+            probe: dict | None, measured_at: str) -> str:
     any_run = next(iter(results.values()))
     stats = any_run["stats"]
     lines = [f"## {SECTION}", "",
-             f"Command: `{command}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores, "
+             f"Command: `{command}` (measured {measured_at}, {os.cpu_count()} cores, "
              f"a local Ray cluster of {args.num_cpus} CPUs started once in {ray_start_s:.1f} s, not counted below).", "",
              f"Scene `{args.scene}`: {stats['registered_images']} database images with known poses"
              f"{f' (the first {args.images} by name)' if args.images else ''}, "
@@ -121,6 +151,10 @@ def section(args, results: dict[int, dict], ray_start_s: float, command: str, sm
     if 0 in results and 2 in results:
         lines += [f"2 Ray workers vs the single process: "
                   f"{results[0]['stages_wall_s'] / results[2]['stages_wall_s']:.2f}x.", ""]
+    if probe:
+        lines += [f"Share probe (`share_probe`, {probe.get('when', 'before the runs')}, {probe['load']}): two busy processes of the benchmark's session got "
+                  f"{probe['gain']:.2f}x the CPU of one ({probe['cores_2']:.2f} vs {probe['cores_1']:.2f} cores); "
+                  "2.0x is what an idle machine gives, and the most 2 workers can gain over 1.", ""]
     autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
     autogroup = autogroup.read_text().strip() == "1" if autogroup.is_file() else False
     lines += ["Reading the figures: 2 workers can only be faster than 1 when they get more of the machine; the "
@@ -170,7 +204,10 @@ def measure(args) -> dict:
     t = time.perf_counter()
     init_ray(num_cpus=args.num_cpus, temp_dir=work / "ray")
     small_n = args.small
-    data = {"args": vars(args), "ray_start_s": time.perf_counter() - t, "runs": {}, "small": {}}
+    data = {"args": vars(args), "measured_at": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "ray_start_s": time.perf_counter() - t, "runs": {}, "small": {},
+            "share_probe": share_probe()}
+    print(f"share probe: {data['share_probe']}", flush=True)
 
     def save():
         if args.json:  # after every configuration: an interrupted run keeps what it measured
@@ -204,7 +241,8 @@ def render(data: dict) -> str:
         ["--scene", args.scene, "--feature", args.feature, "--actors", *map(str, args.actors),
          "--rounds", str(args.rounds), "--num-cpus", str(args.num_cpus), "--small", str(args.small)]
         + (["--images", str(args.images)] if args.images else []) + (["--doc", args.doc] if args.doc else []))
-    return section(args, results, data["ray_start_s"], command, args.small, small)
+    return section(args, results, data["ray_start_s"], command, args.small, small, data.get("share_probe"),
+                   data.get("measured_at", time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())))
 
 
 def write_doc(doc: str, text: str) -> None:
