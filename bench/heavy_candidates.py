@@ -19,7 +19,49 @@ search, vote, PnP, verification; extraction excluded) as mean / p50 / p90 and th
 mean to k = 1's. Records go to `--out`/<dataset>/<config>.parquet, the summary beside them
 (<config>.json).
 
-Measured 2026-12-17, `--datasets city-small` and `--datasets city-small-s1` (one process each,
+Measured 2026-12-17, the presets as shipped: `--datasets city-small --pose preset --modes best
+--out outputs/topk/prosac` and the same for city-small-s1 (one process each, `--threads 1`, at
+the same time; RANSAC-PnP `LOCALIZER_POSE`: PROSAC, at most 10^4 iterations), all 96 queries
+per seed, shared machine at load average 18-27 (times: ratios within a seed):
+
+| seed | config | localized | (0.25 m, 2°) | (5 m, 10°) | precision | unverified (0.25 m, 2°) / (5 m, 10°) | mean ms | p50 ms | p90 ms | mean / k1 |
+|---|---|---|---|---|---|---|---|---|---|---|
+| 0 | k1 | 40/96 | 36.5 | 36.5 | 87.5 | 36.5 / 38.5 | 694 | 586 | 1537 | 1.00x |
+| 0 | k2-best | 40/96 | 35.4 | 35.4 | 85.0 | 36.5 / 38.5 | 1360 | 967 | 2659 | 1.96x |
+| 0 | k3-best | 44/96 | 37.5 | 37.5 | 81.8 | 37.5 / 38.5 | 2094 | 1590 | 4701 | 3.02x |
+| 0 | k5-best | 44/96 | 37.5 | 37.5 | 81.8 | 37.5 / 39.6 | 3579 | 2922 | 7286 | 5.16x |
+| 1 | k1 | 44/96 | 36.5 | 36.5 | 79.5 | 38.5 / 40.6 | 675 | 554 | 1360 | 1.00x |
+| 1 | k2-best | 46/96 | 35.4 | 35.4 | 73.9 | 36.5 / 37.5 | 1370 | 1135 | 2887 | 2.03x |
+| 1 | k3-best | 46/96 | 34.4 | 34.4 | 71.7 | 35.4 / 37.5 | 2033 | 1820 | 3993 | 3.01x |
+| 1 | k5-best | 47/96 | 34.4 | 34.4 | 70.2 | 35.4 / 36.5 | 3533 | 3021 | 7384 | 5.24x |
+
+Per condition, (0.25 m, 2°) / (5 m, 10°) / precision, % (night: 0 for every row, no pose):
+
+| seed | config | blur | day | underexposed |
+|---|---|---|---|---|
+| 0 | k1 | 54 / 54 / 93 | 54 / 54 / 87 | 38 / 38 / 82 |
+| 0 | k2-best | 50 / 50 / 86 | 58 / 58 / 93 | 33 / 33 / 73 |
+| 0 | k3-best | 50 / 50 / 86 | 58 / 58 / 88 | 42 / 42 / 71 |
+| 0 | k5-best | 50 / 50 / 86 | 58 / 58 / 88 | 42 / 42 / 71 |
+| 1 | k1 | 50 / 50 / 80 | 54 / 54 / 81 | 42 / 42 / 77 |
+| 1 | k2-best | 46 / 46 / 73 | 50 / 50 / 75 | 46 / 46 / 73 |
+| 1 | k3-best | 46 / 46 / 73 | 50 / 50 / 75 | 42 / 42 / 67 |
+| 1 | k5-best | 46 / 46 / 69 | 50 / 50 / 75 | 42 / 42 / 67 |
+
+What k buys: nothing both seeds agree on. Averaged over the seeds, (0.25 m, 2°) is 36.5 at
+k = 1, 35.4 at k = 2, 35.9 at k = 3 and 5 (seed 0 +1.0 point, seed 1 -2.1), while precision
+falls 6-9 points and the time grows with k (2x, 3x, 5x). The candidates beyond the first add
+poses that pass verification, mostly wrong ones (seed 0 at k = 3: 4 more localized, 1 more
+right; seed 1: 2 more localized, 2 fewer right, a later candidate's facade twin out-scoring
+the first one's right pose: twins have right-looking coverage and reprojection,
+docs/verification.md). Merged (one RANSAC over every candidate's
+matches, measured at the benchmark's RANSAC below) is worse at every k > 1: the wrong places'
+matches dilute the inliers (seed 1 at k = 5: 19.8 against 34.4). So no preset takes k > 1,
+and the default heavy stays the paper's k = 1; `--candidates` is there to try it on maps where
+retrieval's top 1 is more often wrong than here (night: 0 at every k; with SIFT the local
+features fail there even with oracle retrieval, docs/benchmark.md).
+
+The earlier run, `--datasets city-small` and `--datasets city-small-s1` (one process each,
 `--threads 1`, at the same time), all 96 queries per seed, `--pose benchmark` (uniform
 sampling, at most 10^4 iterations), heavy's index as shipped (IVF fp16, nprobe 32), default
 verification; shared machine at load average 15-27, so times are ratios within a seed:

@@ -1,24 +1,64 @@
-"""Time per query of matching + PnP for light, heavy and hierarchical localization, in one run on
-the same queries (feature extraction excluded, as in the paper).
+"""Time per query of matching + PnP for FUSELOC's localizer presets and hierarchical
+localization, in one run on the same queries (feature extraction excluded, as in the paper).
 
-    .venv/bin/python -m bench.query_speed --dataset city-small --threads 1 [--index auto|exact|ivf|hnsw]
+    .venv/bin/python -m bench.query_speed --dataset city-small-s1 --threads 1
+    .venv/bin/python -m bench.query_speed --dataset city-small --methods light-fast heavy hloc --pose preset
 
 Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset> (precomputed query
-local features and global descriptors, codebooks, the map). light and heavy use the codebook
-`--fusion` (default the benchmark's best heavy, unit l0.7) with the index preset `--index`
-(default `auto`, the pipeline default for the map's size); hloc uses the vanilla codebook's
-database global descriptors and the map and database features that codebook records (top-10
-retrieval, mutual-NN 2D-2D matching with ratio 0.8, lifting, PnP). All three share one PoseConfig (the benchmark's: 8 px, at most 10k
-iterations). What is timed per query (wall clock around `localize_features`):
-light = fusion + codebook search + PnP; heavy = retrieval of the nearest database image +
-fusion + search + PnP; hloc = retrieval + matching to the k images + lifting to 3D + PnP.
+local features and global descriptors, codebooks, the map). `--methods` are localizer presets
+(`pipeline.localize.LOCALIZER_PRESETS`, as shipped: index, covisibility vote, RANSAC,
+verification) and `hloc`; the default is the issue's pair, the default fast light preset
+`light-fast` against hloc (top-10 retrieval, mutual-NN 2D-2D matching with ratio 0.8, lifting,
+PnP), plus `heavy`. The FUSELOC methods use the codebook `--fusion` (default: the default
+fusion's, unit l0.7); hloc the vanilla codebook's database global descriptors and the map and
+database features that codebook records. `--pose`: `preset` (each FUSELOC preset's own
+RANSAC, hloc the pipeline's, `LOCALIZER_POSE`) or a `pipeline.pose.POSE_PRESETS` name for every
+method. Index and vote flags (`--index`, `--nprobe`, `--nlist`, `--covisibility`) override the
+FUSELOC presets when given. What is timed per query (wall clock around
+`localize_features`): light = fusion + codebook search + vote + PnP + verification; heavy =
+retrieval of the nearest database image(s) + the same; hloc = retrieval + matching to the k
+images + lifting to 3D + PnP + verification.
 
 For hloc the database features are preloaded into memory and the per-image 2D->3D lifting
 tables are built before timing (steady state of a service; favourable to hloc: otherwise it
 would also read ~k feature files per query). Methods run interleaved per query, in a rotating
-order, so load changes on the shared machine hit all three alike; FAISS and torch get
-`--threads` threads. Reported: median and mean ms per query, the breakdown of the medians
-(search/match vs pose), localized counts, and the ratios to hloc.
+order, so load changes on the shared machine hit all alike; FAISS, torch and numpy's BLAS get
+`--threads` threads. Reported: p50 / p90 / p99 and mean ms per query, the breakdown of the
+medians (search/match vs vote + pose), the PnP iterations (median, max), localized counts,
+recall at (0.25 m, 2 deg) and (5 m, 10 deg), precision, and hloc's time over each method's
+(median and mean).
+
+The issue-17 bar (the default fast light preset's mean matching + PnP time at least 3x below
+hloc's, in one run), measured 2026-12-17 with the SIFT caches, all 96 queries per seed, one
+thread, on the shared machine under other engineers' work (load average 18-28: hloc's torch
+matching is slowed by load more than FUSELOC's numpy/FAISS work, see below, so the ratios are
+indicative). Before: `--methods light-fast hloc --pose strict` (every method at the RANSAC the
+presets had, 8 px, uniform, at most 10^5 iterations); after: `--methods light-fast heavy hloc`
+(the presets as shipped: PROSAC, at most 10^4 iterations; hloc the same cap, uniform):
+
+| seed | run | method | localized | (0.25 m, 2°) | (5 m, 10°) | precision | p50 ms | p90 ms | p99 ms | mean ms | hloc / method (median, mean) |
+|---|---|---|---|---|---|---|---|---|---|---|---|
+| 0 | before (load 25-28) | light-fast | 34/96 | 26 | 26 | 76.5 | 250.7 | 667.6 | 2653.3 | 376.7 | 5.82x, 3.77x |
+| 0 | before | hloc | 42/96 | 29 | 29 | 69.0 | 1459.1 | 2832.2 | 3355.8 | 1421.7 | |
+| 0 | after (load 18-24) | light-fast | 34/96 | 26 | 26 | 76.5 | 149.1 | 254.8 | 312.5 | 145.9 | 4.97x, 5.39x |
+| 0 | after | heavy | 40/96 | 35 | 35 | 87.5 | 746.0 | 1118.3 | 2555.0 | 712.1 | 0.99x, 1.10x |
+| 0 | after | hloc | 42/96 | 29 | 29 | 69.0 | 740.5 | 1586.9 | 2452.1 | 786.6 | |
+| 1 | before (load 25-28) | light-fast | 38/96 | 26 | 26 | 68.4 | 236.7 | 689.4 | 1716.6 | 321.1 | 5.93x, 4.46x |
+| 1 | before | hloc | 42/96 | 28 | 28 | 66.7 | 1404.6 | 2843.5 | 3359.1 | 1433.2 | |
+| 1 | after (load 22-27) | light-fast | 38/96 | 26 | 26 | 68.4 | 128.7 | 336.6 | 656.0 | 158.9 | 5.56x, 5.53x |
+| 1 | after | heavy | 44/96 | 35 | 35 | 79.5 | 754.1 | 1403.2 | 2886.4 | 815.4 | 0.95x, 1.08x |
+| 1 | after | hloc | 42/96 | 28 | 28 | 66.7 | 715.8 | 2132.6 | 2887.8 | 878.3 | |
+
+Recall is unchanged for light-fast and hloc on both seeds. Before, light-fast's mean was pulled
+up by its tail (p99 7-11x its median: RANSAC running to the min_inliers bound, ~3 x 10^4
+iterations on ~200 voted matches, on the queries that cannot be localized); after, the tail
+is cut (p99 2-5x the median) and the mean ratio is 5.4-5.5x, above the bar on both seeds,
+with the median ratio near where it was. heavy (no vote, nprobe 32, 1,024 1-NN matches) is
+about hloc's cost. The figures are from this loaded machine: on the quiet one (2026-12-14
+rows below) the same preset ran 9.9 ms against hloc's 41.3 ms.
+
+Older measurements (before the presets were timed as shipped; `--index`/`--nprobe` variants of
+light and heavy at the benchmark's RANSAC, 8 px and at most 10^4 iterations):
 
 Measured 2026-12-14, all 96 city-small queries, 1 thread, codebook unit l0.7 (25,405 points).
 Earlier, on the shared machine (load 7-13, 24 queries): `--index auto` (then flat) light 2550 ms
@@ -78,11 +118,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.fuseloc_benchmark import POSE  # noqa: E402  (one pose setup for the whole benchmark)
-from bench.index_localization import BENCH, CODEBOOK, load_average, load_queries, set_threads  # noqa: E402
+from bench.common import load_average, set_threads
+from bench.index_localization import BENCH, CODEBOOK, load_queries
 from fuseloc.core.geometry import pose_error
+from fuseloc.pipeline.evaluation import PRECISION_THRESHOLD
 
-METHODS = ("light", "heavy", "light-covis", "heavy-covis", "hloc")
+DEFAULT_METHODS = ("light-fast", "heavy", "hloc")
+FINE = (0.25, 2.0)
 
 
 class InMemoryStore:
@@ -95,105 +137,132 @@ class InMemoryStore:
         return self._features[name]
 
 
-def build_localizers(dataset: str, fusion_tag: str, index_preset: str, ratio: float | None = None,
-                     covisibility: int = 10, nprobe: int | None = None, hloc_features: str = "memory",
-                     pose=POSE, nlist: int | None = None):
+def build_localizers(dataset: str, methods, fusion_tag: str, pose_name: str = "preset", index: str | None = None,
+                     nprobe: int | None = None, nlist: int | None = None, covisibility: int | None = None,
+                     hloc_features: str = "memory", min_iterations: int | None = None):
+    """{method: localizer} over the benchmark caches of `dataset` (see the module docstring)."""
     from fuseloc.jobs.localize_set import _localizer
     from fuseloc.pipeline.covisibility import CovisibilityFilterConfig, PointVisibility
     from fuseloc.pipeline.hloc_baseline import HierarchicalConfig
     from fuseloc.pipeline.index import INDEX_PRESETS, build_index
-    from fuseloc.pipeline.localize import Localizer, LocalizerConfig
+    from fuseloc.pipeline.localize import LOCALIZER_POSE, Localizer, localizer_preset
     from fuseloc.pipeline.matchers import MatcherConfig
+    from fuseloc.pipeline.pose import POSE_PRESETS
     from fuseloc.storage.codebook_file import load_codebook
     from fuseloc.storage.feature_store import FeatureStore
 
+    def pose_of(preset_pose):
+        pose = preset_pose if pose_name == "preset" else POSE_PRESETS[pose_name]
+        return pose if min_iterations is None else replace(pose, min_iterations=min_iterations)
+
     fused = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion_tag))
-    vanilla = load_codebook(BENCH / dataset / CODEBOOK.format(tag="fuse-l1-random-0"))
-    meta = vanilla.meta["local_features"]
-    hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=pose), MatcherConfig(),
-                      meta["model"], meta["store"])
-    if hloc_features == "memory":
-        hloc.feature_store = InMemoryStore(FeatureStore(meta["store"]), hloc.db_names)
-    for image_id in hloc.image_ids:
-        hloc.lift(image_id)
-    index_config = INDEX_PRESETS[index_preset]
-    if nprobe is not None:
-        index_config = replace(index_config, nprobe=nprobe)
-    if nlist is not None:
-        index_config = replace(index_config, nlist=nlist)
-    index = build_index(fused.descriptors, index_config)  # one index, shared by the FUSELOC variants
-    visibility = PointVisibility.from_codebook(fused)
-    covis = CovisibilityFilterConfig(top_images=covisibility)
-    localizers = {"hloc": hloc}
-    for variant in ("light", "heavy"):
-        config = LocalizerConfig(variant=variant, ratio=ratio, index=index_config, pose=pose)
-        localizers[variant] = Localizer(fused, config=config, index=index)
-        localizers[f"{variant}-covis"] = Localizer(fused, config=replace(config, covisibility=covis), index=index,
-                                                   visibility=visibility)
-    return localizers, visibility.nbytes
+    localizers, indexes, visibility = {}, {}, None
+    for m in methods:
+        if m == "hloc":
+            vanilla = load_codebook(BENCH / dataset / CODEBOOK.format(tag="fuse-l1-random-0"))
+            meta = vanilla.meta["local_features"]
+            hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=pose_of(LOCALIZER_POSE)),
+                              MatcherConfig(), meta["model"], meta["store"])
+            if hloc_features == "memory":
+                hloc.feature_store = InMemoryStore(FeatureStore(meta["store"]), hloc.db_names)
+            for image_id in hloc.image_ids:
+                hloc.lift(image_id)
+            localizers[m] = hloc
+            continue
+        config = localizer_preset(m)
+        index_config = INDEX_PRESETS[index] if index is not None else config.index
+        index_config = replace(index_config, **{k: v for k, v in (("nprobe", nprobe), ("nlist", nlist)) if v is not None})
+        changes = {"index": index_config, "pose": pose_of(config.pose)}
+        if covisibility is not None:
+            changes["covisibility"] = CovisibilityFilterConfig(top_images=covisibility) if covisibility else None
+        config = config.replace(**changes)
+        if index_config not in indexes:  # one index per setting, shared by the presets
+            indexes[index_config] = build_index(fused.descriptors, index_config)
+        if config.covisibility is not None and visibility is None:
+            visibility = PointVisibility.from_codebook(fused)
+        localizers[m] = Localizer(fused, config=config, index=indexes[index_config],
+                                  visibility=visibility if config.covisibility is not None else None)
+    return localizers
+
+
+def percentiles(ms: np.ndarray) -> tuple[float, float, float]:
+    return tuple(float(np.percentile(ms, q)) for q in (50, 90, 99))
 
 
 def main(argv=None) -> int:
+    from fuseloc.pipeline.fusion import DEFAULT_FUSION
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="city-small", choices=["city-small", "strecha", "strecha-hard"])
-    ap.add_argument("--fusion", default="fuse-l0.7-random-0-gunit", help="codebook tag for light and heavy")
-    ap.add_argument("--index", default="auto", help="index preset (pipeline.index.INDEX_PRESETS) for light/heavy")
-    ap.add_argument("--ratio", type=float, default=None, help="ratio test for light/heavy (default off, the paper's)")
-    ap.add_argument("--nprobe", type=int, default=None, help="IVF cells visited (default: the index preset's)")
+    ap.add_argument("--dataset", default="city-small-s1",
+                    choices=["city-small", "city-small-s1", "strecha", "strecha-hard"])
+    ap.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
+                    help="localizer presets and/or hloc (default: light-fast heavy hloc)")
+    ap.add_argument("--fusion", default=DEFAULT_FUSION.tag, help="codebook tag of the FUSELOC methods")
+    ap.add_argument("--pose", default="preset",
+                    help="RANSAC-PnP of every method: preset (each one's own) or a POSE_PRESETS name")
+    ap.add_argument("--index", default=None, help="index preset for the FUSELOC methods (default: each preset's)")
+    ap.add_argument("--nprobe", type=int, default=None, help="IVF cells visited (default: each preset's)")
     ap.add_argument("--nlist", type=int, default=None, help="IVF cells (default: the index's rule, 4 sqrt(points))")
-    ap.add_argument("--covisibility", type=int, default=10, help="top images of the *-covis variants (default: 10)")
+    ap.add_argument("--covisibility", type=int, default=None, help="vote's top images (0: off; default: each preset's)")
     ap.add_argument("--hloc-features", default="memory", choices=["memory", "disk"],
                     help="hloc's database features preloaded (default) or read from the feature store per query")
-    ap.add_argument("--min-iterations", type=int, default=None,
-                    help="RANSAC minimum iterations for every method (default: the benchmark's, PoseLib's 1000)")
+    ap.add_argument("--min-iterations", type=int, default=None, help="RANSAC minimum iterations for every method")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-queries", type=int, default=None)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     set_threads(args.threads)
+    methods = list(args.methods)
     qs = load_queries(args.dataset)
-    pose = POSE if args.min_iterations is None else replace(POSE, min_iterations=args.min_iterations)
     queries = qs.queries
     if args.max_queries and args.max_queries < len(queries):  # evenly spaced: every condition
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, args.max_queries).round().astype(int)]
-    localizers, visibility_bytes = build_localizers(args.dataset, args.fusion, args.index, args.ratio,
-                                                    args.covisibility, args.nprobe, args.hloc_features,
-                                                    pose, args.nlist)
-    index = localizers["light"].index
-    print(f"{args.dataset}: {len(queries)} queries, light/heavy codebook {args.fusion} "
-          f"({localizers['light'].codebook.num_points} points, {index}), *-covis: top {args.covisibility} "
-          f"images ({visibility_bytes / 1e6:.2f} MB of point visibility); hloc features in {args.hloc_features}; "
-          f"{args.threads} thread(s)")
+    localizers = build_localizers(args.dataset, methods, args.fusion, args.pose, args.index, args.nprobe, args.nlist,
+                                  args.covisibility, args.hloc_features, args.min_iterations)
+    print(f"{args.dataset}: {len(queries)} queries, FUSELOC codebook {args.fusion}; pose {args.pose}; hloc features "
+          f"in {args.hloc_features}; {args.threads} thread(s)")
+    for m in methods:
+        c = localizers[m].config
+        print(f"  {m}: " + (f"index {localizers[m].index}, covisibility {c.covisibility}, " if m != "hloc" else "")
+              + f"pose {c.pose}")
     print(f"before: {load_average()}", flush=True)
     warm = queries[0]  # untimed: first-call costs (BLAS/OpenMP start-up, allocations)
-    for m in METHODS:
+    for m in methods:
         localizers[m].localize_features(qs.store.get(warm.name), qs.globals[warm.name], warm.camera, warm.name)
-    times = {m: [] for m in METHODS}
-    parts = {m: {"search": [], "pose": []} for m in METHODS}
-    localized = {m: 0 for m in METHODS}
-    accurate = {m: 0 for m in METHODS}  # within (0.25 m, 2 deg) of the ground truth
+    times = {m: [] for m in methods}
+    parts = {m: {"search": [], "pose": [], "iterations": []} for m in methods}
+    counts = {m: {"localized": 0, "fine": 0, "coarse": 0} for m in methods}
     for k, q in enumerate(queries):
         local, g = qs.store.get(q.name), qs.globals[q.name]
-        j = k % len(METHODS)
-        for m in METHODS[j:] + METHODS[:j]:  # rotating order
+        j = k % len(methods)
+        for m in methods[j:] + methods[:j]:  # rotating order
             t = time.perf_counter()
             r = localizers[m].localize_features(local, g, q.camera, q.name)
             times[m].append(time.perf_counter() - t)
-            localized[m] += r.localized
+            counts[m]["localized"] += r.localized
             if r.localized:
                 dt, dr = pose_error(r.cam_from_world, qs.ground_truth[q.name])
-                accurate[m] += dt < 0.25 and dr < 2.0
+                counts[m]["fine"] += dt <= FINE[0] and dr <= FINE[1]
+                counts[m]["coarse"] += dt <= PRECISION_THRESHOLD[0] and dr <= PRECISION_THRESHOLD[1]
             parts[m]["search"].append(r.timings.get("search", r.timings.get("match", 0.0)))
             parts[m]["pose"].append(r.timings.get("pose", 0.0) + r.timings.get("covisibility", 0.0))
+            parts[m]["iterations"].append(r.info.get("pose", {}).get("iterations", 0))
     print(f"after: {load_average()}\n")
-    ms = {m: 1000 * np.asarray(times[m]) for m in METHODS}
-    print("| method | localized | (0.25 m, 2 deg) | median ms | mean ms | median search/match ms | median PnP ms | "
-          "hloc / method (median) | hloc / method (mean) |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for m in METHODS:
-        print(f"| {m} | {localized[m]}/{len(queries)} | {accurate[m]} | {np.median(ms[m]):.1f} | {ms[m].mean():.1f} | "
-              f"{1000 * np.median(parts[m]['search']):.1f} | {1000 * np.median(parts[m]['pose']):.1f} | "
-              f"{np.median(ms['hloc']) / np.median(ms[m]):.2f}x | {ms['hloc'].mean() / ms[m].mean():.2f}x |")
+    ms = {m: 1000 * np.asarray(times[m]) for m in methods}
+    ref = ms.get("hloc")
+    print("| method | localized | (0.25 m, 2 deg) | (5 m, 10 deg) | precision | p50 ms | p90 ms | p99 ms | mean ms | "
+          "median search/match ms | median vote + PnP ms | PnP iterations (median, max) | hloc / method (median) | "
+          "hloc / method (mean) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for m in methods:
+        c, n = counts[m], len(queries)
+        p50, p90, p99 = percentiles(ms[m])
+        it = np.asarray(parts[m]["iterations"])
+        ratios = (f"{np.median(ref) / p50:.2f}x | {ref.mean() / ms[m].mean():.2f}x" if ref is not None else "- | -")
+        print(f"| {m} | {c['localized']}/{n} | {c['fine']} | {c['coarse']} | "
+              f"{100 * c['coarse'] / max(c['localized'], 1):.1f} | {p50:.1f} | {p90:.1f} | {p99:.1f} | "
+              f"{ms[m].mean():.1f} | {1000 * np.median(parts[m]['search']):.1f} | "
+              f"{1000 * np.median(parts[m]['pose']):.1f} | {int(np.median(it))}, {int(it.max())} | {ratios} |")
     return 0
 
 
