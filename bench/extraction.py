@@ -152,7 +152,8 @@ def main() -> None:
             f"(`extract_features` into a scratch store). Load average before: {before.split(' ', 2)[2]}, "
             f"after: {after.split(' ', 2)[2]} (a shared 2-core machine: wall times are not comparable, CPU "
             f"seconds much more so). The last column is CPU-s per image x {args.city_images} / {args.cores} "
-            f"cores.\n\n{table}\n")
+            f"cores. Unbounded runs the images in the extractor's own batches (4 images, DISK 2; here "
+            f"at most {len(args.image_names)}).\n\n{table}\n")
     if args.agreement:
         agree = []
         for feature in args.features:
@@ -164,7 +165,8 @@ def main() -> None:
             print("  ".join(agree[-1]), flush=True)
         text += (f"\nTiles vs the whole image ({args.image_names[0]} at {args.resize_max} px, budget "
                  f"{args.agreement_budget} MB, 1024 keypoints): share of tiled keypoints within one resized "
-                 f"pixel of a whole-image keypoint, and the cosine of their descriptors.\n\n"
+                 f"pixel of a whole-image keypoint, and the cosine of their descriptors (1 tile: the image fits "
+                 f"the budget whole).\n\n"
                  + markdown_table(["feature", "tiles", "within 1 px", "cosine median", "cosine 5th pct"], agree)
                  + "\n")
     print(table)
