@@ -134,6 +134,25 @@ def test_wrong_place_candidates_do_not_win(two_sites, site, mode):
     assert result.num_matches == poses[result.info["winner"]]["matches"] == len(local)
 
 
+@pytest.mark.parametrize("site", list(SITES))
+def test_right_place_wins_when_retrieval_ranks_a_wrong_place_first(two_sites, site):
+    """The query's own local features with the other site's query's global descriptor: the
+    nearest database images, the first candidates, are the wrong place's. The paper's heavy
+    (k = 1) then has no right pose to give; over every candidate the right place's wins."""
+    local, _, camera, name, truth, right = two_sites["queries"][site]
+    other = next(s for s in SITES if s != site)
+    wrong_global = two_sites["queries"][other][1]
+    k = len(two_sites["codebook"].db_image_names)
+    first = _localizer(two_sites).localize_features(local, wrong_global, camera, name)
+    assert first.info["retrieved"] not in right
+    if first.localized:
+        dt, dr = pose_error(first.cam_from_world, truth)
+        assert dt > WRONG[0] or dr > WRONG[1], (dt, dr)
+    result = _localizer(two_sites, candidates=k).localize_features(local, wrong_global, camera, name)
+    assert result.info["candidates"][0] not in right and result.info["winner"] in right
+    assert_accurate(result, truth)
+
+
 def test_candidates_one_query_or_a_batch_and_light_ignores_them(two_sites):
     """The batch path (one index call for several queries, as the service and batch jobs run
     it) gives each query what it gets alone; light has one candidate, its own global."""
