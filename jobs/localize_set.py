@@ -105,10 +105,14 @@ class PipelineConfig:
 def localization_label(method: str, localizer: LocalizerConfig, hloc: HierarchicalConfig,
                        matcher: MatcherConfig) -> str:
     """Short name of a localization for output files: `light`, `heavy-ratio0.9`, `heavy-covis10`,
-    `light-covis3-nprobe4`, `light-flat`, `hloc-top10-mnn`."""
+    `light-covis3-nprobe4`, `light-flat`, `heavy-k3`, `heavy-k3merged`, `hloc-top10-mnn`."""
     if method == "hloc":
         return f"hloc-top{hloc.num_retrieved}-{matcher.name}"
-    return (localizer.variant + (f"-ratio{localizer.ratio:g}" if localizer.ratio is not None else "")
+    candidates = ""
+    if localizer.variant == "heavy" and localizer.candidates > 1:
+        mode = localizer.candidate_mode
+        candidates = f"-k{localizer.candidates}" + ("" if mode == LocalizerConfig().candidate_mode else mode)
+    return (localizer.variant + candidates + (f"-ratio{localizer.ratio:g}" if localizer.ratio is not None else "")
             + (f"-covis{localizer.covisibility.top_images}" if localizer.covisibility is not None else "")
             + index_label(localizer.index))
 

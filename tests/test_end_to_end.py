@@ -126,14 +126,22 @@ def test_index_flags_override_the_default():
 
 
 def test_localization_labels_record_the_index():
-    from fuseloc.jobs.localize_set import PIPELINE_PRESETS, index_label
+    from dataclasses import replace
+
+    from fuseloc.jobs.localize_set import PIPELINE_PRESETS, index_label, localization_label
+    from fuseloc.pipeline.hloc_baseline import HierarchicalConfig
     from fuseloc.pipeline.index import IndexConfig
+    from fuseloc.pipeline.matchers import MatcherConfig
 
     assert index_label(IndexConfig()) == index_label(IndexConfig(num_threads=1, device="cpu")) == ""
     assert index_label(IndexConfig(kind="hnsw")) == "-hnsw"
     assert index_label(IndexConfig(kind="ivf-fp16", nlist=256, nprobe=2)) == "-ivf-fp16-nlist256-nprobe2"
     assert PIPELINE_PRESETS["fuseloc-light-covis"].label == "light-covis10"
     assert PIPELINE_PRESETS["fuseloc-heavy-fast"].label == "heavy-covis3-nprobe4"
+    heavy = PIPELINE_PRESETS["fuseloc-heavy"].localizer
+    labels = [localization_label("fuseloc", replace(heavy, candidates=k, candidate_mode=mode), HierarchicalConfig(),
+                                 MatcherConfig()) for k, mode in ((1, "best"), (3, "best"), (3, "merged"))]
+    assert labels == ["heavy", "heavy-k3", "heavy-k3merged"]  # runs with other candidates sit side by side
 
 
 def test_unknown_preset_exits_2(manifest, tmp_path, capsys):
