@@ -123,25 +123,30 @@ def test_same_features_where_the_budget_does_not_bind(image):
         _assert_same(got, want)
 
 
-def test_tiles_agree_with_the_whole_image(image):
-    """Where one image exceeds the budget, overlapping tiles give (nearly) the untiled features.
-    ALIKED's upsampling (bilinear, align_corners=True) depends on the input's size, so a crop's
-    maps are not exactly the whole image's; measured on this image with two tiles: 95 % of the
-    keypoints within one resized pixel (1024 keypoints), descriptor cosine median 0.976 (512
-    keypoints); DISK's tiles agree more closely (docs/extraction.md)."""
-    config = dict(max_keypoints=512, resize_max=512)
-    whole = get_extractor(FeatureConfig("aliked-t16", **config, memory_budget_mb=None)).extract(image)
-    tiled_extractor = get_extractor(FeatureConfig("aliked-t16", **config, memory_budget_mb=480))
-    assert len(plan_tiles(tiled_extractor.memory, 480, 352, 512)) == 2
+@pytest.mark.parametrize("name, resize, budget, near_share, cos_median", [
+    ("aliked-t16", 512, 480, 0.85, 0.95),  # measured 0.95 within one pixel (1024 keypoints), cosine 0.976
+    ("disk", 384, 480, 0.8, 0.97),         # measured 0.88 (and as many bit-identical), cosine 0.983
+])
+def test_tiles_agree_with_the_whole_image(image, name, resize, budget, near_share, cos_median):
+    """Where one image exceeds the budget, two overlapping tiles give (nearly) the untiled
+    features. DISK's are the whole image's away from the seam; ALIKED's upsampling (bilinear,
+    align_corners=True) depends on the input's size, so its crops' maps differ slightly
+    everywhere (docs/extraction.md has the same at 1024 px)."""
+    config = dict(max_keypoints=512, resize_max=resize)
+    whole = get_extractor(FeatureConfig(name, **config, memory_budget_mb=None)).extract(image)
+    tiled_extractor = get_extractor(FeatureConfig(name, **config, memory_budget_mb=budget))
+    h = round(image.shape[0] * resize / image.shape[1])
+    padded = h + -h % tiled_extractor.pad_multiple
+    assert len(plan_tiles(tiled_extractor.memory, budget, padded, resize)) == 2
     tiled = tiled_extractor.extract(image)
     assert tiled.image_size == whole.image_size and len(tiled) == len(whole) == 512
     assert np.all(np.diff(tiled.scores) <= 0)
+    assert tiled.keypoints.min() >= 0 and np.all(tiled.keypoints.max(0) <= whole.image_size)
     dist, idx = cKDTree(whole.keypoints).query(tiled.keypoints)
-    one_px = image.shape[1] / 512  # one resized pixel in original pixels
-    near = dist < one_px
-    assert near.mean() > 0.85
+    near = dist < image.shape[1] / resize  # one resized pixel in original pixels
+    assert near.mean() > near_share
     cos = np.sum(tiled.descriptors[near] * whole.descriptors[idx[near]], axis=1)
-    assert np.median(cos) > 0.95
+    assert np.median(cos) > cos_median
 
 
 def test_sift_is_capped_where_one_image_does_not_fit(image, caplog):
