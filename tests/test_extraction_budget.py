@@ -89,6 +89,14 @@ def test_budget_is_how_not_which():
     assert config_from_dict(FeatureConfig, d).memory_budget_mb == 900
     d.pop("memory_budget_mb")  # a record written before the budget existed
     assert config_from_dict(FeatureConfig, d).memory_budget_mb == DEFAULT_MEMORY_BUDGET_MB
+    # a killed build resumes under another budget (the shards' content does not depend on it)
+    from dataclasses import replace
+
+    from fuseloc.jobs.build import BuildConfig
+
+    build = BuildConfig(feature=FeatureConfig("disk"))
+    assert replace(build, feature=FeatureConfig("disk", memory_budget_mb=900)).fingerprint() == build.fingerprint()
+    assert replace(build, feature=FeatureConfig("disk", max_keypoints=512)).fingerprint() != build.fingerprint()
 
 
 def test_memory_budget_flag():

@@ -92,6 +92,7 @@ class BuildConfig:
                 if k in ("feature", "global_", "fusion", "chunk_points", "shard_images", "fit_sample_images",
                          "keypoint_tolerance_px", "skip_bad_images")}
         keys["feature"].pop("device", None)
+        keys["feature"].pop("memory_budget_mb", None)  # how features are computed, not which ones
         keys["global_"].pop("device", None)
         return hashlib.sha1(json.dumps(keys, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
