@@ -484,11 +484,37 @@ def bench_config(preset: str, feature: dict | None) -> PipelineConfig:
     return config.with_feature(**feature) if feature else config
 
 
+def _merge_parts(run_dir: Path, label: str) -> None:
+    """One results/records pair from the parts `--part K/N` left in run_dir/partKofN/ (when all
+    N are there and the whole run is not)."""
+    from fuseloc.storage.poses import read_poses, write_poses
+    from fuseloc.storage.records import read_records, write_records
+
+    res = run_dir / f"results-{label}.txt"
+    parts = sorted(run_dir.glob("part*of*"))
+    if records_path(res).is_file() or not parts:
+        return
+    n = int(parts[0].name.split("of")[1])
+    files = [run_dir / f"part{k}of{n}" / f"results-{label}.txt" for k in range(n)]
+    if not all(records_path(f).is_file() for f in files):
+        return
+    poses, records = {}, []
+    for f in files:
+        poses.update(read_poses(f))
+        records += read_records(records_path(f))
+    write_poses(poses, res)
+    write_records(sorted(records, key=lambda r: r.name), records_path(res))
+    logger.info("%s: merged %d parts", run_dir, n)
+
+
 def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
-                    lightglue: bool = True) -> tuple[list[BenchResult], dict]:
+                    lightglue: bool = True, only: str | None = None,
+                    part: tuple[int, int] | None = None) -> tuple[list[BenchResult], dict]:
     """Every method of BENCH_METHODS, the oracle and (`lightglue`: aliked-n16 only) the LightGlue
     subset on one benchmark scene, with local features `feature` (None: the default); returns
-    the results and the diagnosis ({method: {query: cause}})."""
+    the results and the diagnosis ({method: {query: cause}}). `only`: run that one method's
+    stage and stop (the stages are files: methods run side by side in separate processes, a
+    last invocation without `only` reads them all)."""
     import json
 
     out = bench_out(name, out_root, feature)
@@ -514,14 +540,29 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
         files[label] = (codebook, config)
         run_dir = out / label
         res = run_dir / f"results-{label}.txt"
+        if only is not None and only != label:
+            continue
+        if part is not None and not records_path(res).is_file():  # one share of the query poses
+            k, n = part
+            sub = _subset_manifest(manifest, run_dir / f"part{k}of{n}" / "data",
+                                   lambda q: int(pose_of(q)[1:5]) % n == k)
+            localize_queries(sub, codebook, config.localizer, run_dir / f"part{k}of{n}", config.method,
+                             feature_dir=features, global_dir=out, hloc_config=config.hloc,
+                             matcher_config=config.matcher, label=label)
+            return results, {}
+        _merge_parts(run_dir, label)
         if not records_path(res).is_file():
             localize_queries(manifest, codebook, config.localizer, run_dir, config.method, feature_dir=features,
                              global_dir=out, hloc_config=config.hloc, matcher_config=config.matcher, label=label)
         results.append(BenchResult(label, *_evaluation(manifest, res)))
         logger.info("%s %s: recall %s", name, label, [f"{x:.1f}" for x in results[-1].evaluation.recall_percent])
 
+    if only is not None and only != ORACLE:
+        return results, {}
     codebook, config = files["fuseloc-heavy"]
     res = _oracle_run(ds, codebook, config.localizer, out / "heavy-oracle")
+    if only is not None:
+        return results, {}
     results.append(BenchResult(ORACLE, *_evaluation(manifest, res)))
 
     if lightglue:
@@ -812,6 +853,10 @@ def main(argv=None) -> int:
     ap.add_argument("--bench-feature", choices=("default", "sift"), default="default",
                     help="local features on the benchmark scenes: the default (aliked-n16, with the LightGlue "
                          "reference) or SIFT (the database features and map of the SIFT sweep on `small` reused)")
+    ap.add_argument("--only", default=None, help="benchmark scenes: run this one method's stage and stop "
+                    "(methods side by side in separate processes; a last run without it makes the tables)")
+    ap.add_argument("--part", default=None, help="with --only: K/N, the query poses whose index is K mod N "
+                    "(a method in N processes; the last run merges the parts)")
     ap.add_argument("--threads", type=int, default=None, help="FAISS, torch and BLAS threads (default: all)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
@@ -828,6 +873,11 @@ def main(argv=None) -> int:
     if bench:
         t = time.perf_counter()
         sift = args.bench_feature == "sift"
+        if args.only is not None:
+            for name in bench:
+                part = tuple(int(x) for x in args.part.split("/")) if args.part else None
+                run_bench_scene(name, args.out, FEATURE if sift else None, not sift, only=args.only, part=part)
+            return 0
         sections.append(bench_sections(bench, args.out, FEATURE if sift else None, lightglue=not sift))
         logger.info("benchmark scenes: %.0f s in this invocation; %s", time.perf_counter() - t, load_average())
         print(sections[-1], flush=True)
