@@ -73,7 +73,11 @@ def test_every_entry_point_localizes_with_a_registered_preset():
         assert preset is not None and f"fuseloc-{preset}" in PIPELINE_PRESETS, name
     from fuseloc.jobs.batch_localize import BATCH_PRESETS
 
-    assert {n: b.localizer for n, b in BATCH_PRESETS.items()} == LOCALIZER_PRESETS
+    direct = {n: b for n, b in BATCH_PRESETS.items() if b.method == "fuseloc"}
+    assert {n: b.localizer for n, b in direct.items()} == LOCALIZER_PRESETS
+    # the one other batch preset: the hierarchical baseline, at the presets' RANSAC
+    assert set(BATCH_PRESETS) - set(direct) == {"hloc"}
+    assert BATCH_PRESETS["hloc"].hloc.pose == LOCALIZER_PRESETS["light"].pose
     assert localizer_preset_name(SERVE_PRESETS["city"].localizer) == "light-city"
 
 
