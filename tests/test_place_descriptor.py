@@ -18,21 +18,21 @@ from fuseloc.pipeline.query_encoder import QueryEncoder
 from fuseloc.storage.strecha import scene_cameras
 
 SCENES = ("fountain-P11", "entry-P10", "Herz-Jesus-P25")
-TINY = PlaceTrainingConfig(views=2, steps=25, batch_size=16, threads=1)
-CONFIG = global_config("place-xfeat", resize_max=256, num_clusters=8)
+TINY = PlaceTrainingConfig(views=2, steps=20, batch_size=16, threads=1)
+CONFIG = global_config("place-xfeat", resize_max=192, num_clusters=8)
 
 
 @pytest.fixture(scope="module")
 def strecha_views(strecha_root, one_torch_thread):
     """(images, centres [N x 3], axes [N x 3], scene [N], is_query [N]): every image downscaled
-    to 256 px; scene s's cameras moved s km along x so that the scenes are far-apart places."""
+    to 192 px; scene s's cameras moved s km along x so that the scenes are far-apart places."""
     images, centres, axes, scene, query = [], [], [], [], []
     for s, name in enumerate(SCENES):
         for i, (image_name, cam) in enumerate(scene_cameras(strecha_root / name)):
             im = Image.open(strecha_root / name / "images" / image_name)
-            im.draft("RGB", (256, 256))
+            im.draft("RGB", (192, 192))
             im = im.convert("RGB")
-            im.thumbnail((256, 256), Image.Resampling.BILINEAR)
+            im.thumbnail((192, 192), Image.Resampling.BILINEAR)
             images.append(np.asarray(im))
             centres.append(cam.C + np.array([1000.0 * s, 0.0, 0.0]))
             axes.append(cam.R[:, 2])

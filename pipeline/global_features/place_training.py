@@ -78,7 +78,7 @@ class DatabaseViews:
 
 @dataclass(frozen=True)
 class PlaceTrainingConfig:
-    """How the head is trained (defaults: best measured on city-small, docs/place-descriptor.md).
+    """How the head is trained (defaults: the configuration measured on city-small, docs/place-descriptor.md).
 
     positive_m / positive_deg: two cameras closer than this, looking within this angle, show the
     same place (the retrieval benchmark's own rule is 10 m / 45 deg); positive_covisible: or they
@@ -93,12 +93,12 @@ class PlaceTrainingConfig:
     positive_deg: float = 45.0
     positive_covisible: float = 0.3
     negative_m: float = 25.0
-    views: int = 6
-    steps: int = 600
-    batch_size: int = 64
-    lr: float = 3e-3
+    views: int = 4
+    steps: int = 300
+    batch_size: int = 32
+    lr: float = 1e-2
     weight_decay: float = 1e-4
-    temperature: float = 0.05
+    temperature: float = 0.1
     threads: int = 1
 
     def to_json(self) -> str:

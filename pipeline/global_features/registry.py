@@ -55,7 +55,7 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     # NetVLAD head on the ALIKED trunk, from a user's state-dict file (set `weights`)
     "netvlad-aliked": GlobalConfig(name="netvlad", backbone="aliked-n16", layer="block4", num_clusters=64),
     # trained on the map's database images with their poses (place.py, docs/place-descriptor.md)
-    "place-xfeat": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=32),
+    "place-xfeat": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=32, pca_dim=256),
 }
 
 #: the offline default, chosen by retrieval recall (bench/retrieval.py): on Strecha every offline
