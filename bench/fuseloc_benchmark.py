@@ -509,7 +509,8 @@ def _merge_parts(run_dir: Path, label: str) -> None:
 
 def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
                     lightglue: bool = True, only: str | None = None,
-                    part: tuple[int, int] | None = None) -> tuple[list[BenchResult], dict]:
+                    part: tuple[int, int] | None = None, diagnose: bool = True,
+                    cached_only: bool = False) -> tuple[list[BenchResult], dict]:
     """Every method of BENCH_METHODS, the oracle and (`lightglue`: aliked-n16 only) the LightGlue
     subset on one benchmark scene, with local features `feature` (None: the default); returns
     the results and the diagnosis ({method: {query: cause}}). `only`: run that one method's
@@ -551,6 +552,9 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
                              matcher_config=config.matcher, label=label)
             return results, {}
         _merge_parts(run_dir, label)
+        if cached_only and not records_path(res).is_file():
+            logger.warning("%s %s: not run yet, left out (--cached-only)", name, label)
+            continue
         if not records_path(res).is_file():
             localize_queries(manifest, codebook, config.localizer, run_dir, config.method, feature_dir=features,
                              global_dir=out, hloc_config=config.hloc, matcher_config=config.matcher, label=label)
@@ -560,25 +564,28 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
     if only is not None and only != ORACLE:
         return results, {}
     codebook, config = files["fuseloc-heavy"]
-    res = _oracle_run(ds, codebook, config.localizer, out / "heavy-oracle")
-    if only is not None:
-        return results, {}
-    results.append(BenchResult(ORACLE, *_evaluation(manifest, res)))
+    res = out / "heavy-oracle" / "results-heavy-oracle.txt"
+    if not (cached_only and not records_path(res).is_file()):
+        res = _oracle_run(ds, codebook, config.localizer, out / "heavy-oracle")
+        if only is not None:
+            return results, {}
+        results.append(BenchResult(ORACLE, *_evaluation(manifest, res)))
 
     if lightglue:
         subset = _subset_manifest(manifest, out / "data-lightglue", lightglue_subset)
         hloc = bench_config("hloc", feature)
         glue = replace(hloc.matcher, name="lightglue")
         res = out / "hloc-lightglue" / "results-hloc-lightglue.txt"
-        if not records_path(res).is_file():
+        if not records_path(res).is_file() and not cached_only:
             localize_queries(subset, files["hloc"][0], hloc.localizer, res.parent, "hloc", feature_dir=features,
                              global_dir=out, hloc_config=hloc.hloc, matcher_config=glue, label="hloc-lightglue")
-        results.append(BenchResult(LIGHTGLUE, *_evaluation(subset, res), subset=True))
+        if records_path(res).is_file():
+            results.append(BenchResult(LIGHTGLUE, *_evaluation(subset, res), subset=True))
 
     diag_file = out / "diagnosis.json"
     diagnosis = json.loads(diag_file.read_text()) if diag_file.is_file() else {}
     todo = [r for r in results if r.method in DIAGNOSED and r.method not in diagnosis]
-    if todo:
+    if todo and diagnose:
         diagnosis.update(diagnose_bench(ds, todo, files))
         diag_file.write_text(json.dumps(diagnosis, indent=1) + "\n")
     return results, diagnosis
@@ -722,10 +729,12 @@ def bench_table(results_by_seed: dict[str, list[BenchResult]], condition: str | 
     th = first[0].evaluation.thresholds
     head = ["method", "queries", *[threshold_label(t, r) for t, r in th], "precision (5m/10°)"]
     rows = []
-    for i, r0 in enumerate(first):
+    for r0 in first:
+        if not all(any(r.method == r0.method for r in results) for results in results_by_seed.values()):
+            continue  # not run on every seed: in the per-seed tables only
         groups = []
         for seed, results in results_by_seed.items():
-            e = results[i].evaluation
+            e = next(r for r in results if r.method == r0.method).evaluation
             names = [n for n in e.names if (condition is None or condition_of(n) == condition)
                      and (not subset_only or lightglue_subset(n)) and (poses is None or pose_of(n) in poses[seed])]
             groups.append((e, seed + "/", names))
@@ -744,6 +753,8 @@ def difference_table(results_by_seed: dict[str, list[BenchResult]], pairs) -> st
     th = first[0].evaluation.thresholds
     rows = []
     for a, b in pairs:
+        if not all({a, b} <= {r.method for r in results} for results in results_by_seed.values()):
+            continue
         diffs, clusters = [], []
         for seed, results in results_by_seed.items():
             by = {r.method: r.evaluation for r in results}
@@ -807,13 +818,15 @@ def localizability_table(names: list[str], out_root: Path, feature: dict | None)
     return markdown_table(head, rows)
 
 
-def bench_sections(names: list[str], out_root: Path, feature: dict | None, lightglue: bool) -> str:
+def bench_sections(names: list[str], out_root: Path, feature: dict | None, lightglue: bool,
+                   diagnose: bool = True, cached_only: bool = False) -> str:
     from fuseloc.pipeline.localizability import MIN_POINTS, localizable_share, scene_query_localizability
     from fuseloc.storage.colmap import read_model
 
     by_seed, diagnoses, localizable = {}, {}, {}
     for name in names:
-        results, diagnosis = run_bench_scene(name, out_root, feature, lightglue)
+        results, diagnosis = run_bench_scene(name, out_root, feature, lightglue, diagnose=diagnose,
+                                             cached_only=cached_only)
         by_seed[name], diagnoses[name] = results, diagnosis
         counts = scene_query_localizability(bench_scene(name), read_model(bench_map(name, out_root, feature)))
         localizable[name] = {p for p, c in counts.items() if c >= MIN_POINTS}
@@ -834,8 +847,10 @@ def bench_sections(names: list[str], out_root: Path, feature: dict | None, light
     if len(names) > 1:
         for name in names:
             text += [f"### {name} alone: all conditions", "", bench_table({name: by_seed[name]}), ""]
-    text += ["## Where the queries are lost (at 0.25m/2°; bench/query_diagnosis.py)", "",
-             diagnosis_table(diagnoses), ""]
+    diagnosed = {n: d for n, d in diagnoses.items() if d}
+    if diagnosed:
+        text += [f"## Where the queries are lost (at 0.25m/2°; bench/query_diagnosis.py; {' + '.join(diagnosed)})", "",
+                 diagnosis_table(diagnosed), ""]
     share = {n: len(localizable[n]) / max(1, len({pose_of(x) for x in by_seed[n][0].evaluation.names})) for n in names}
     text += [f"Localizable share of the benchmark's query poses (>= {MIN_POINTS} map points): "
              + ", ".join(f"{n} {100 * v:.1f} %" for n, v in share.items()), ""]
@@ -857,6 +872,10 @@ def main(argv=None) -> int:
                     "(methods side by side in separate processes; a last run without it makes the tables)")
     ap.add_argument("--part", default=None, help="with --only: K/N, the query poses whose index is K mod N "
                     "(a method in N processes; the last run merges the parts)")
+    ap.add_argument("--cached-only", action="store_true", help="benchmark scenes: tables from the stages "
+                    "on disk only (a method not run yet on a seed is left out of the pooled tables)")
+    ap.add_argument("--no-diagnose", action="store_true", help="benchmark scenes: no per-query diagnosis "
+                    "(bench/query_diagnosis.py) where none is cached yet")
     ap.add_argument("--threads", type=int, default=None, help="FAISS, torch and BLAS threads (default: all)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
@@ -878,7 +897,8 @@ def main(argv=None) -> int:
                 part = tuple(int(x) for x in args.part.split("/")) if args.part else None
                 run_bench_scene(name, args.out, FEATURE if sift else None, not sift, only=args.only, part=part)
             return 0
-        sections.append(bench_sections(bench, args.out, FEATURE if sift else None, lightglue=not sift))
+        sections.append(bench_sections(bench, args.out, FEATURE if sift else None, lightglue=not sift,
+                                       diagnose=not args.no_diagnose, cached_only=args.cached_only))
         logger.info("benchmark scenes: %.0f s in this invocation; %s", time.perf_counter() - t, load_average())
         print(sections[-1], flush=True)
     for name in [n for n in args.datasets if n not in BENCH_SCENES]:
