@@ -1,4 +1,4 @@
-"""`fuseloc demo [OUT]`: the whole method on the embedded city (jobs/demo.py), in a few minutes."""
+"""`fuseloc demo [OUT]`: local-only against FuseLoc on a city of look-alike facades (jobs/demo.py)."""
 from __future__ import annotations
 
 
@@ -10,8 +10,10 @@ def _demo(args) -> int:
 
 
 def register(subparsers) -> None:
-    d = subparsers.add_parser("demo", help="render the tiny city, build the map, compare light / heavy / vanilla")
+    d = subparsers.add_parser("demo", help="render a city of look-alike facades, build the map, compare local-only "
+                                           "with FuseLoc light and heavy (table, query map, Figure 2)")
     d.add_argument("out", nargs="?", default="outputs/demo", metavar="OUT", help="output folder (default: outputs/demo)")
-    d.add_argument("--scene", default="tiny", metavar="NAME", help="scene preset: tiny, small or city (default: tiny)")
+    d.add_argument("--scene", default="demo", metavar="NAME",
+                   help="scene preset (`fuseloc scene presets`): demo, tiny, small, ... (default: demo)")
     d.add_argument("--seed", type=int, default=0, help="scene seed (layout, textures and noise; default: 0)")
     d.set_defaults(func=_demo)

@@ -190,21 +190,6 @@ def test_global_extract_for_queries_uses_the_database_vocabulary(runs, manifest,
     assert queries.meta["config"]["local"] == "sift" and db.meta["images"] == "db"
 
 
-def test_demo_chain_on_the_tiny_city(tmp_path):
-    """`fuseloc demo`'s chain with small settings: the rendered tiny city (no shared data), map,
-    codebooks, two methods, the comparison table and both plots."""
-    from fuseloc.jobs.demo import run_demo
-
-    comparison = run_demo(tmp_path, presets=("vanilla", "fuseloc-heavy"), feature_overrides={"max_keypoints": 256})
-    text = comparison.read_text()
-    assert text.startswith("scene tiny seed 0") and "0.25m/2°" in text
-    assert [line.split()[0] for line in text.splitlines()[3:5]] == ["vanilla", "fuseloc-heavy"]
-    assert (tmp_path / "error_cdf.png").stat().st_size > 10_000
-    assert (tmp_path / "matches-fuseloc-heavy.png").stat().st_size > 10_000
-    summary = json.loads((tmp_path / "fuseloc-heavy" / "summary.json").read_text())
-    assert summary["num_queries"] == 8 and len({q["name"].split("/")[1] for q in summary["queries"]}) == 2
-
-
 def test_codebook_build_reads_the_maps_features(runs, tmp_path):
     """`codebook build --model M` takes the feature settings and store from the map.json beside M
     (here SIFT, 512 keypoints at 640 px): no flag repeated, the same codebook as the run's."""

@@ -81,6 +81,15 @@ PRESETS: dict[str, ScenePreset] = {
         # (issue 17: a third of `small`'s query poses see almost no map point)
         replace(_SMALL, name="small-bench", num_query_poses=110, conditions=BENCH_CONDITIONS,
                 query_placement="near-database", min_seen_points=MIN_SEEN_POINTS),
+        # `fuseloc demo`: tiny's image size on a longer street of look-alike facades (one design
+        # per facade width, so every facade has copies elsewhere), the database a photo every
+        # 4 m, queries where the database saw the scene, by day and underexposed
+        ScenePreset(
+            name="demo", width=320, height=240, fov_deg=65.0, blocks=(4, 2), num_designs=4, num_landmarks=3,
+            side_designs_per_height=1, texels_per_m=24.0, db_streets="middle", db_step=4.0, db_yaws=(45.0, -45.0),
+            num_query_poses=24, conditions=("day", "underexposed"), far=250.0,
+            query_placement="near-database", min_seen_points=MIN_SEEN_POINTS,
+        ),
         ScenePreset(
             name="city", width=640, height=480, fov_deg=65.0, blocks=(10, 10), num_designs=48, num_landmarks=12, side_designs_per_height=4,
             db_step=6.0, num_query_poses=200,
