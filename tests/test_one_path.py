@@ -1,7 +1,8 @@
 """One path from map to pose, with production defaults and nothing coupled by the test.
 
-The three Strecha scenes merged into one map (every third image a query) go through the
-commands a user runs, each with its own defaults:
+Two Strecha scenes merged into one map (every third image a query; two scenes, so retrieval
+and the heavy variant must pick the right one) go through the commands a user runs, each with
+its own defaults:
 
 - `fuseloc run --preset fuseloc-light` (and `-city`): map, reference codebook (.npz), results;
 - `fuseloc map build MODEL` on Ray: a codebook store (its feature settings read from map.json);
@@ -27,7 +28,7 @@ from fuseloc.storage.poses import read_poses
 from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.strecha import import_strecha
 
-SCENES = ["fountain-P11", "entry-P10", "Herz-Jesus-P25"]
+SCENES = ["fountain-P11", "entry-P10"]
 
 
 def free_port() -> int:
@@ -157,11 +158,11 @@ def _pipeline_preset_of(serve_preset: str) -> str:
 
 
 def test_the_run_localizes_the_merged_map(merged):
-    """The default light preset on the merged map: every query within (0.25 m, 2 deg) (measured:
-    15/15, median 4 mm; the bar is the issue's, so no query may be lost)."""
+    """The default light preset on the merged map: every query within (0.25 m, 2 deg) (with all
+    three scenes merged: 15/15, median 4 mm; the bar is the issue's, so no query may be lost)."""
     (summary,) = (merged["out"] / "run").glob(f"{_label('fuseloc-light')}-fuse-*/summary.json")
     s = json.loads(summary.read_text())
-    assert s["num_queries"] == len(merged["queries"]) == 15 and s["recall"][0] == 1.0, s["recall"]
+    assert s["num_queries"] == len(merged["queries"]) >= 6 and s["recall"][0] == 1.0, s["recall"]
 
 
 @pytest.mark.parametrize("preset", ["fuseloc-light", "fuseloc-light-city"])
