@@ -586,13 +586,15 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
     diagnosis = json.loads(diag_file.read_text()) if diag_file.is_file() else {}
     todo = [r for r in results if r.method in DIAGNOSED and r.method not in diagnosis]
     if todo and diagnose:
-        diagnosis.update(diagnose_bench(ds, todo, files))
-        diag_file.write_text(json.dumps(diagnosis, indent=1) + "\n")
+        diagnose_bench(ds, todo, files, diagnosis, diag_file)
     return results, diagnosis
 
 
-def diagnose_bench(ds: BenchDataset, todo: list[BenchResult], files: dict) -> dict:
-    """{method: {query: cause}} (bench/query_diagnosis.py) for the direct methods in `todo`."""
+def diagnose_bench(ds: BenchDataset, todo: list[BenchResult], files: dict, diagnosis: dict, path: Path) -> dict:
+    """Adds {method: {query: cause}} (bench/query_diagnosis.py) for the direct methods in `todo`
+    to `diagnosis`, written to `path` after each method (minutes each on a loaded machine)."""
+    import json
+
     from bench.oracle_retrieval import centre_and_axis, database_poses, pose_close
     from bench.query_diagnosis import diagnose
     from fuseloc.jobs.localize_set import encode_queries, make_localizer
@@ -606,7 +608,6 @@ def diagnose_bench(ds: BenchDataset, todo: list[BenchResult], files: dict) -> di
     queries = read_query_list(m.queries)
     gt = read_poses(m.ground_truth)
     cameras = {q.name: q.camera for q in queries}
-    out = {}
     for r in todo:
         codebook, config = files["fuseloc-heavy" if r.method == ORACLE else r.method]
         book = load_codebook(codebook)
@@ -626,9 +627,10 @@ def diagnose_bench(ds: BenchDataset, todo: list[BenchResult], files: dict) -> di
                 j = row[rec.info["retrieved"]]
                 retrieval_ok[rec.name] = pose_close(*centre_and_axis(gt[rec.name]), db_c[j], db_a[j])
         localizer = make_localizer(book, "fuseloc", localizer_config)
-        out[r.method] = diagnose(r.records, gt, localizer, local, globals_, cameras, retrieval_ok)
+        diagnosis[r.method] = diagnose(r.records, gt, localizer, local, globals_, cameras, retrieval_ok)
+        path.write_text(json.dumps(diagnosis, indent=1) + "\n")
         logger.info("%s %s diagnosed", ds.name, r.method)
-    return out
+    return diagnosis
 
 
 # ----------------------------------------------------------------------------- tables
