@@ -49,7 +49,7 @@ spec:
               num_threads: null
             pose:
               max_reproj_error: 8.0
-              max_iterations: 100000
+              max_iterations: 10000
               min_iterations: 1000
               success_prob: 0.9999
               min_inliers: 12
@@ -58,6 +58,7 @@ spec:
               loss_scale: null
               seed: 0
               bound_by_min_inliers: true
+              progressive_sampling: true
             verification:
               threshold: 0.27
               grid: 8
@@ -67,6 +68,8 @@ spec:
               - 0.0
               - 12.97
               - -5.49
+            candidates: 1
+            candidate_mode: best
           extract: true
           max_body_bytes: 33554432
           max_keypoints: 16384
