@@ -24,8 +24,13 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ..pipeline.evaluation import Evaluation
+    from ..pipeline.query_outcomes import QueryOutcomes
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +62,7 @@ def _metres(t_m: float, r_deg: float) -> str:
     return f"{t_m:.2f} m / {r_deg:.1f}°"
 
 
-def format_demo_table(evaluations: Mapping[str, "Evaluation"]) -> str:  # noqa: F821
+def format_demo_table(evaluations: Mapping[str, Evaluation]) -> str:
     """One row per method: recall (%) at the finest and the coarsest threshold, precision (% of
     the returned poses within PRECISION_THRESHOLD), how many poses it returned and how many of
     them were wrong, and the median errors over all queries and over the returned poses in
@@ -78,16 +83,14 @@ def format_demo_table(evaluations: Mapping[str, "Evaluation"]) -> str:  # noqa: 
             _metres(e.median_translation_error_localized_m, e.median_rotation_error_localized_deg),
         ])
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(heads)]
-    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)
                                    for i, (c, w) in enumerate(zip(cells, widths)))
-    return "\n".join([
-        line(heads), line(["-" * w for w in widths]), *(line(r) for r in rows),
-        "recall: % of all queries within (metres, degrees) of the truth; precision: % of the returned "
-        f"poses within {threshold_label(*PRECISION_THRESHOLD)} (wrong: the others)",
-    ])
+    note = ("recall: % of all queries within (metres, degrees) of the truth; precision: % of the returned "
+            f"poses within {threshold_label(*PRECISION_THRESHOLD)} (wrong: the others)")
+    return "\n".join([line(heads), line(["-" * w for w in widths]), *(line(r) for r in rows), note])
 
 
-def figure_query(outcomes: Mapping[str, "QueryOutcomes"], reference: str) -> tuple[str, str] | None:  # noqa: F821
+def figure_query(outcomes: Mapping[str, QueryOutcomes], reference: str) -> tuple[str, str] | None:
     """(query, FuseLoc preset) for the Figure-2 picture: a day query that local-only
     (`reference`) gets wrong and a FuseLoc preset gets right, else one either of them gets
     right and the other not; the smallest FuseLoc error first. None when no day query differs."""
@@ -114,7 +117,7 @@ def figure_query(outcomes: Mapping[str, "QueryOutcomes"], reference: str) -> tup
     return None
 
 
-def _pose_words(o: "QueryOutcomes", i: int) -> str:  # noqa: F821
+def _pose_words(o: QueryOutcomes, i: int) -> str:
     from ..pipeline.query_outcomes import NO_POSE, REJECTED
 
     if o.kinds[i] in (REJECTED, NO_POSE):
@@ -189,8 +192,8 @@ def run_demo(out_dir: str | Path = "outputs/demo", scene: str = DEMO_SCENE, seed
             plot_matched_points(
                 image, queries[query].camera, gt[query], points3D, out / f"matches-{name}.png", keypoints=keypoints,
                 title=f"{label_of(name)} on {query}: {_pose_words(outcomes[name], i)}\n"
-                      "each dot: a query keypoint matched to a map point; green: a point the true camera sees, "
-                      "red: a point it cannot see (a look-alike facade elsewhere)")
+                      "dots: query keypoints matched to map points; green: inside the true camera's view\n"
+                      "(the right place), red: outside it (a look-alike elsewhere); top right: % green")
     from ..core.errors import MissingDependencyError
     from ..pipeline.view_3d import write_view_3d
 

@@ -81,12 +81,14 @@ PRESETS: dict[str, ScenePreset] = {
         # (issue 17: a third of `small`'s query poses see almost no map point)
         replace(_SMALL, name="small-bench", num_query_poses=110, conditions=BENCH_CONDITIONS,
                 query_placement="near-database", min_seen_points=MIN_SEEN_POINTS),
-        # `fuseloc demo`: tiny's image size on a longer street of look-alike facades (one design
-        # per facade width, so every facade has copies elsewhere), the database a photo every
-        # 4 m, queries where the database saw the scene, by day and underexposed
+        # `fuseloc demo`: tiny's image size on 3 x 3 blocks of look-alike facades (one design per
+        # facade width, so every facade has copies elsewhere; 4 landmarks), the database driving
+        # every street, 48 queries where it saw the scene, by day and underexposed. Measured
+        # (SIFT 2048): local-only 37.5 %, light 47.9 %, heavy 39.6 % at (0.25 m, 2 deg); the
+        # middle street alone (4 x 2 blocks, a photo every 4 m) was too easy: 93.8 / 89.6 / 93.8
         ScenePreset(
-            name="demo", width=320, height=240, fov_deg=65.0, blocks=(4, 2), num_designs=4, num_landmarks=3,
-            side_designs_per_height=1, texels_per_m=24.0, db_streets="middle", db_step=4.0, db_yaws=(45.0, -45.0),
+            name="demo", width=320, height=240, fov_deg=65.0, blocks=(3, 3), num_designs=4, num_landmarks=4,
+            side_designs_per_height=1, texels_per_m=24.0, db_streets="all", db_step=10.0, db_yaws=(45.0, -45.0),
             num_query_poses=24, conditions=("day", "underexposed"), far=250.0,
             query_placement="near-database", min_seen_points=MIN_SEEN_POINTS,
         ),
