@@ -210,7 +210,7 @@ def test_cli_lists_presets(capsys):
 
     assert main(["scene", "presets"]) == 0
     out = capsys.readouterr().out
-    assert {line.split()[0] for line in out.splitlines()} == {"tiny", "small", "small-bench", "city"}
+    assert {line.split()[0] for line in out.splitlines()} == {"tiny", "small", "small-bench", "demo", "city"}
     assert main(["scene", "make", "--preset", "huge", "/nonexistent/x"]) == 2
 
 
