@@ -15,7 +15,7 @@ def register(subparsers) -> None:
     make = sub.add_parser("make", help="render a preset into OUT (images, depth, COLMAP model, queries, dataset.json)")
     make.add_argument("out", metavar="OUT", help="output folder")
     make.add_argument("--preset", default="tiny", metavar="NAME",
-                      help="scene preset: tiny, small or city (default: tiny; `fuseloc scene presets`)")
+                      help="scene preset (`fuseloc scene presets` lists them; default: tiny)")
     make.add_argument("--seed", type=int, default=0, help="scene seed (layout, textures and noise; default: 0)")
     make.add_argument("--workers", type=int, default=None, metavar="N", help="render processes (default: all cores)")
     make.set_defaults(func=_make)
