@@ -1,6 +1,6 @@
 """`fuseloc evaluate RESULTS GROUND_TRUTH`: score benchmark-format pose results.
 
-Prints the table (precision, medians in cm / deg, recall at each threshold), and writes into
+Prints the table (precision, medians in cm or m / deg, recall at each threshold), and writes into
 the output folder (default: the folder of RESULTS) `summary.json` (see `Evaluation.to_dict`,
 plus the inputs and the plot paths), `error_cdf.png` and `query_map.png` (estimated against
 true query positions seen from above, over the map with --model; with --records, poses refused

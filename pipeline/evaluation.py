@@ -244,25 +244,30 @@ class Evaluation:
             raise FuseLocError(f"not an evaluation summary: {type(e).__name__}: {e}") from None
 
     def format_table(self, label: str | None = None) -> str:
-        """A plain-text report: Cambridge-style medians ('cm / deg') and the
+        """A plain-text report: medians ('cm / deg', metres from 1 m) and the
         visuallocalization.net recall row ('0.25m/2°  0.5m/5°  5m/10°')."""
         return format_comparison({label or "result": self})
 
 
-def format_pose_error(t_m: float, r_deg: float, template: str = "{t} cm / {r}°") -> str:
-    """A (translation m, rotation deg) error as text: centimetres with 1 decimal, degrees with 2,
-    "inf" for failures, "n/a" for NaN (nothing to measure); `template` places the two."""
+def format_pose_error(t_m: float, r_deg: float, template: str | None = None) -> str:
+    """A (translation m, rotation deg) error as text, degrees with 2 decimals, "inf" for failures,
+    "n/a" for NaN (nothing to measure). Without `template`: "4.2 cm / 0.15°" below a metre,
+    "123.73 m / 2.00°" from one up (a city's wrong poses are hundreds of metres off, which reads
+    badly in cm). A `template` ("{t}/{r}") places the two, the translation in centimetres."""
     if math.isnan(t_m):
         return "n/a"
-    t = "inf" if math.isinf(t_m) else f"{100 * t_m:.1f}"
     r = "inf" if math.isinf(r_deg) else f"{r_deg:.2f}"
-    return template.format(t=t, r=r)
+    if template is not None:
+        return template.format(t="inf" if math.isinf(t_m) else f"{100 * t_m:.1f}", r=r)
+    if math.isinf(t_m):
+        return f"inf / {r}°"
+    return f"{100 * t_m:.1f} cm / {r}°" if t_m < 1.0 else f"{t_m:.2f} m / {r}°"
 
 
 def format_comparison(evaluations: Mapping[str, Evaluation]) -> str:
     """One row per method (e.g. FUSELOC light, local-only, hloc): localized count, precision (%
     of the returned poses within PRECISION_THRESHOLD), medians over all queries and over
-    localized ones ('cm / deg'), and recall (%) at each threshold.
+    localized ones ('cm / deg', metres from 1 m), and recall (%) at each threshold.
     Methods may use different thresholds only if each keeps its own columns: all must match."""
     if not evaluations:
         raise FuseLocError("nothing to format: no evaluations")

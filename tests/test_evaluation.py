@@ -126,10 +126,10 @@ def test_table_shows_cm_deg_and_recall_row():
     est, gt = _constructed_set()
     table = evaluate(est, gt).format_table("fuseloc-light")
     assert "0.25m/2°  0.5m/5°  5m/10°" in table
-    assert "170.0 cm / 5.50°" in table and "25.0 cm / 2.00°" in table
+    assert "1.70 m / 5.50°" in table and "25.0 cm / 2.00°" in table  # metres from one up
     assert "4/6" in table and "33.3" in table and "66.7" in table
     both = format_comparison({"fuseloc": evaluate(est, gt), "local-only": evaluate({}, gt)})
-    assert "local-only" in both and "inf cm / inf°" in both and "n/a" in both
+    assert "local-only" in both and "inf / inf°" in both and "n/a" in both
 
 
 def test_unknown_names_and_bad_inputs_are_errors():

@@ -93,9 +93,9 @@ def test_view_is_self_contained_and_holds_the_scene(tmp_path, scene):
     for i, n in enumerate(names):
         want = outcomes.estimated_centres[outcomes.names.index(n)]
         assert np.allclose(got[i], want, rtol=1e-6, atol=1e-3), n
-    assert "500 m" not in json.dumps(centres["hovertext"])  # errors written in cm
+    assert "500 m" not in json.dumps(centres["hovertext"])  # errors written with their decimals
     far = outcomes.names[1]
-    assert "wrong" in centres["hovertext"][names.index(far)] and "50000.0 cm" in centres["hovertext"][names.index(far)]
+    assert "wrong" in centres["hovertext"][names.index(far)] and "500.00 m" in centres["hovertext"][names.index(far)]
     assert list(traces["refused"]["customdata"][::FRUSTUM_VERTICES]) == [outcomes.names[3]]
     assert list(traces["no-pose"]["customdata"]) == [outcomes.names[4]]
     assert "verification score 0.10" in traces["refused"]["hovertext"][0]
