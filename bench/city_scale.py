@@ -118,8 +118,9 @@ class Run:
         found = [json.loads(p.read_text()) for p in (self.out / "stages").glob("*.json")]
         return {r["stage"]: r for r in sorted(found, key=lambda r: r["finished"])}
 
-    def stage(self, name: str, cmd: list[str], *, log_name: str | None = None) -> dict:
-        """Run `cmd` once (skipped when its record exists); returns the record."""
+    def stage(self, name: str, cmd: list[str], *, log_name: str | None = None, ok_codes=(0,)) -> dict:
+        """Run `cmd` once (skipped when its record exists); returns the record. An exit code
+        outside `ok_codes` fails the run."""
         record = self.stage_record(name)
         if record.is_file():
             return json.loads(record.read_text())
@@ -137,11 +138,11 @@ class Run:
             peak, cpu = sampler.stop()
         wall = time.perf_counter() - t0
         (self.out / "logs" / f"{log_name or name}.out").write_text(stdout)
-        if proc.returncode != 0:
+        if proc.returncode not in ok_codes:
             raise SystemExit(f"stage {name} failed (exit {proc.returncode}); see {log}")
         result = {"stage": name, "command": shlex.join(cmd), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
                   "peak_rss_mb": round(peak / 2**20), "load_start": round(load0, 2),
-                  "load_end": round(os.getloadavg()[0], 2), "finished": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                  "load_end": round(os.getloadavg()[0], 2), "exit_code": proc.returncode, "finished": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                   "stdout_tail": stdout.strip().splitlines()[-40:]}
         record.write_text(json.dumps(result, indent=2) + "\n")
         print(f"    {wall:.0f} s wall, {cpu:.0f} s CPU, peak {peak / 2**20:.0f} MB", flush=True)
@@ -199,7 +200,8 @@ def run_all(run: Run, stages: set[str] | None = None) -> dict:
             sys.executable, "-m", "bench.load_test", "--codebook", str(store), "--query-features",
             str(_single_dir(query_features)), "--query-globals", str(query_globals),
             "--queries", str((run.scene / queries["queries"]).resolve()), "--replicas", "1", "2",
-            "--clients", "4", "--seconds", "20", "--requests", "600"])
+            "--clients", "4", "--seconds", "20", "--requests", "600"],
+            ok_codes=(0, 1))  # 1: measured, but the load test's own latency bar was not met
     return records
 
 
