@@ -456,7 +456,7 @@ def localize_batch(manifest, codebook: str | Path, config: BatchConfig | str, ou
     from ..storage.queries import read_query_list
     from ..storage.records import write_records
     from .evaluate_cli import evaluate_files
-    from .localize_set import _manifest, localization_label, make_localizer, records_path
+    from .localize_set import _manifest, check_hloc_codebook, localization_label, records_path
     from .ray_runtime import init_ray
 
     if isinstance(config, str):
@@ -472,7 +472,7 @@ def localize_batch(manifest, codebook: str | Path, config: BatchConfig | str, ou
         raise ShapeError(f"{config.method if config.method == 'hloc' else 'heavy variant'}: codebook {codebook} "
                          "holds no database global descriptors")
     if config.method == "hloc":
-        make_localizer(book, "hloc", config.localizer, config.hloc, config.matcher)  # ConfigError here too
+        check_hloc_codebook(book)  # ConfigError here, not in an actor (which loads the model itself)
     label = config.label or localization_label(config.method, config.localizer, config.hloc, config.matcher)
     queries = read_query_list(m.queries)
     names = [q.name for q in queries]

@@ -310,16 +310,27 @@ def build_codebook_stage(model_path: str | Path, feature_config: FeatureConfig, 
     return out
 
 
+def _check_hloc_inputs(model_path, feature_store) -> None:
+    if not model_path or not feature_store:
+        raise ConfigError("hloc needs the map model and the database features the codebook was built from, and "
+                          "this codebook does not record them: build it with `fuseloc codebook build` or "
+                          "`fuseloc run`, which record both")
+
+
+def check_hloc_codebook(codebook) -> None:
+    """ConfigError unless `codebook` records the map model and database features hloc needs (a
+    cheap check for a driver, before workers load them)."""
+    local_meta = codebook.meta.get("local_features", {})
+    _check_hloc_inputs(local_meta.get("model"), local_meta.get("store"))
+
+
 def _localizer(codebook, method: str, localizer_config, hloc_config, matcher_config, model_path, feature_store):
     """The localizer object of `method` over a loaded codebook."""
     if method == "fuseloc":
         from ..pipeline.localize import Localizer
 
         return Localizer(codebook, localizer_config)
-    if not model_path or not feature_store:
-        raise ConfigError("hloc needs the map model and the database features the codebook was built from, and "
-                          "this codebook does not record them: build it with `fuseloc codebook build` or "
-                          "`fuseloc run`, which record both")
+    _check_hloc_inputs(model_path, feature_store)
     from ..pipeline.hloc_baseline import HierarchicalLocalizer
     from ..pipeline.matchers import get_matcher
     from ..storage.colmap import read_model
