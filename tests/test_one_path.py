@@ -10,13 +10,17 @@ its own defaults:
   queried over HTTP with the query images) on both codebooks.
 
 Every consumer of one codebook must return the same poses (to 1e-6) for the same localizer
-preset. The Ray build and the reference builder fit the same vocabulary on the same features, so
-their codebooks agree to float16 rounding; poses through them are compared at that precision.
+preset. The consumers handed the run's cached query features get every query; those that encode
+the query images themselves (the batch job's actors, the default service's replica) get the
+first query of each scene (one extraction at the default 1024 px costs ~4 s of CPU). The Ray
+build and the reference builder fit the same vocabulary on the same features, so their
+codebooks agree to float16 rounding; poses through them are compared at that precision.
 """
 from __future__ import annotations
 
 import json
 import socket
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -24,11 +28,13 @@ import pytest
 from fuseloc.jobs.cli import build_parser, main
 from fuseloc.storage.codebook_file import load_codebook
 from fuseloc.storage.codebooks import open_codebook
-from fuseloc.storage.poses import read_poses
-from fuseloc.storage.queries import read_query_list
+from fuseloc.storage.manifest import load_manifest, save_manifest
+from fuseloc.storage.poses import read_poses, write_poses
+from fuseloc.storage.queries import read_query_list, write_query_list
 from fuseloc.storage.strecha import import_strecha
 
 SCENES = ["fountain-P11", "entry-P10"]
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def free_port() -> int:
@@ -38,7 +44,19 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def merged(strecha_root, tmp_path_factory):
+def one_thread(one_torch_thread):
+    """What runs in this process (the run's extraction and matching, `fuseloc localize`) on one
+    torch, BLAS and OpenMP thread, as the batch actors and the service replicas run theirs: on
+    the shared 2-core machine more threads spin against the other jobs (measured here: ALIKED
+    at 1024 px 3.7-3.9 s CPU per image with one torch thread, 5.5 s with two)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def merged(strecha_root, tmp_path_factory, one_thread):
     """`fuseloc run` with two presets on the merged map (shared caches), as a user runs it."""
     out = tmp_path_factory.mktemp("one_path")
     manifest = import_strecha([strecha_root / s for s in SCENES], out / "data")
@@ -50,8 +68,23 @@ def merged(strecha_root, tmp_path_factory):
         runs[preset] = config
     (model,) = {c["model"] for c in runs.values()}
     (npz,) = {c["codebook"] for c in runs.values()}
-    return {"out": out, "manifest": manifest, "model": model, "npz": npz, "runs": runs,
-            "queries": read_query_list(out / "data" / "queries.txt")}
+    queries = read_query_list(out / "data" / "queries.txt")
+    # for the consumers that encode the images: the first query of each scene
+    image_queries = [next(q for q in queries if q.name.startswith(f"{scene}/")) for scene in SCENES]
+    return {"out": out, "manifest": manifest, "model": model, "npz": npz, "runs": runs, "queries": queries,
+            "image_queries": image_queries,
+            "image_manifest": _with_queries(manifest, image_queries, out / "image_queries")}
+
+
+def _with_queries(manifest, entries, out_dir):
+    """A copy of the dataset manifest in `out_dir` with the query list `entries` and their ground truth."""
+    m = load_manifest(manifest).resolve()
+    truth = read_poses(m.ground_truth)
+    out_dir.mkdir(parents=True)
+    m = replace(m, queries=write_query_list(entries, out_dir / "queries.txt"),
+                ground_truth=write_poses({q.name: truth[q.name] for q in entries}, out_dir / "ground_truth.txt"),
+                source=None)
+    return save_manifest(m, out_dir)
 
 
 def _localizer_dict(preset: str) -> dict:
@@ -102,40 +135,53 @@ def _localize_cli(merged, codebook, preset: str, out) -> dict:
     return read_poses(path)
 
 
-def _batch_cli(merged, codebook, preset: str, out, *flags) -> dict:
+def _batch_cli(merged, codebook, preset: str, out, *flags, manifest=None) -> dict:
     localizer = preset.removeprefix("fuseloc-")
-    assert main(["batch", "localize", str(merged["manifest"]), "--codebook", str(codebook), "--localizer", localizer,
+    manifest = merged["manifest"] if manifest is None else manifest
+    assert main(["batch", "localize", str(manifest), "--codebook", str(codebook), "--localizer", localizer,
                  "--out", str(out), *flags]) == 0
     (path,) = out.glob("results-*.txt")
     return read_poses(path)
 
 
-def _served(merged, codebook, serve_preset: str, images: bool = True) -> dict:
-    """Every query sent over HTTP to the service `fuseloc serve CODEBOOK --preset P` runs: the
-    images (the replica encodes them), or the features the run cached for them."""
+@pytest.fixture(scope="module")
+def serve_port(ray_session):
+    """One Ray Serve (controller and HTTP proxy on a free loopback port) for the module's services:
+    each test deploys its own application on it and deletes it again, so every service starts
+    its own replica; Serve is shut down at the end (Ray stays up)."""
+    from ray import serve
+
+    port = free_port()
+    serve.start(http_options={"host": "127.0.0.1", "port": port})
+    yield port
+    serve.shutdown()
+
+
+def _served(merged, codebook, serve_preset: str, port: int, images: bool = True) -> dict:
+    """The queries sent over HTTP to the service `fuseloc serve CODEBOOK --preset P` runs: the
+    images of `image_queries` (the replica encodes them), or the features the run cached for
+    every query."""
     from ray import serve
 
     from fuseloc.jobs.serve_cli import serve_config_from_args
     from fuseloc.serving.app import deploy
     from fuseloc.serving.client import LocalizationClient
 
-    port = free_port()
     args = build_parser().parse_args(["serve", str(codebook), "--preset", serve_preset, "--port", str(port)])
     config = serve_config_from_args(args).replace(replica_cpus=1.0, health_check_period_s=2.0)
-    serve.start(http_options={"host": "127.0.0.1", "port": port})
     try:
         with LocalizationClient(deploy(config), timeout=300) as client:
             if images:
                 data = merged["out"] / "data"
                 root = json.loads((data / "dataset.json").read_text())["images"]
                 results = [client.localize_image((data / root / q.name).resolve(), q.camera, name=q.name)
-                           for q in merged["queries"]]
+                           for q in merged["image_queries"]]
             else:
                 local, global_ = _cached_query_features(merged)
                 results = [client.localize_features(local[q.name], global_[q.name], q.camera, q.name)
                            for q in merged["queries"]]
     finally:
-        serve.shutdown()
+        serve.delete(config.app_name)
     return {r.name: r.cam_from_world for r in results if r.localized}
 
 
@@ -172,9 +218,13 @@ def test_localize_on_the_reference_codebook_equals_the_run(merged, preset, tmp_p
 
 
 def test_batch_on_the_reference_codebook_equals_the_run(merged, ray_session, tmp_path):
-    """The batch job's actors encode the query images themselves (the map's QueryEncoder)."""
-    want = _run_results(merged, "fuseloc-light")
-    _same_poses(_batch_cli(merged, merged["npz"], "fuseloc-light", tmp_path / "batch"), want, 1e-6, "batch localize")
+    """The batch job's actors encode the query images themselves (the map's QueryEncoder): the
+    first query of each scene."""
+    run = _run_results(merged, "fuseloc-light")
+    want = {q.name: run[q.name] for q in merged["image_queries"] if q.name in run}
+    assert len(want) == len(SCENES)  # the run localized every query
+    _same_poses(_batch_cli(merged, merged["npz"], "fuseloc-light", tmp_path / "batch", manifest=merged["image_manifest"]),
+                want, 1e-6, "batch localize")
 
 
 def test_the_ray_build_records_the_contract(merged, store):
@@ -187,7 +237,7 @@ def test_the_ray_build_records_the_contract(merged, store):
 
 
 @pytest.mark.parametrize("serve_preset", ["default", "city"])
-def test_every_consumer_of_the_ray_store_gives_the_same_poses(merged, store, serve_preset, tmp_path):
+def test_every_consumer_of_the_ray_store_gives_the_same_poses(merged, store, serve_port, serve_preset, tmp_path):
     preset = _pipeline_preset_of(serve_preset)
     local = _localize_cli(merged, store, preset, tmp_path / "localize")
     (query_globals,) = (merged["out"] / "run").glob("global-*-queries.npz")
@@ -195,8 +245,10 @@ def test_every_consumer_of_the_ray_store_gives_the_same_poses(merged, store, ser
     _same_poses(_batch_cli(merged, store, preset, tmp_path / "batch", "--feature-dir", str(query_features),
                            "--global-descriptors", str(query_globals)), local, 1e-6, f"batch {preset}")
     # images through the default service (its replicas encode them), the run's features through the city one
-    _same_poses(_served(merged, store, serve_preset, images=serve_preset == "default"), local, 1e-6,
-                f"serve --preset {serve_preset}")
+    images = serve_preset == "default"
+    sent = {q.name for q in (merged["image_queries"] if images else merged["queries"])}
+    _same_poses(_served(merged, store, serve_preset, serve_port, images=images),
+                {n: pose for n, pose in local.items() if n in sent}, 1e-6, f"serve --preset {serve_preset}")
     # against the reference builder's codebook of the same map: the Ray build fits the vocabulary
     # on its own sample order and sums in another order, so its means differ a little; the poses
     # agree to well within the benchmark's finest threshold (measured: at most 0.1 m on a query

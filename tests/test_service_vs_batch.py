@@ -57,7 +57,9 @@ def free_port() -> int:
 def tiny(tmp_path_factory):
     """The rendered tiny city, its map and fused codebook (a .npz and a store holding it)."""
     out = tmp_path_factory.mktemp("service_vs_batch")
-    manifest = make_scene(out / "scene", preset="tiny", seed=0)
+    # rendered in this process: the same bytes as on worker processes (tests/test_scene.py), without
+    # starting them
+    manifest = make_scene(out / "scene", preset="tiny", seed=0, workers=1)
     m = load_manifest(manifest).check().resolve()
     features = out / "features"
     model = map_model(m, CONFIG, out)
