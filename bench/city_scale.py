@@ -166,7 +166,7 @@ def run_all(run: Run, stages: set[str] | None = None) -> dict:
         records["ray-idle"] = run.stage("ray-idle", [sys.executable, "-m", "bench.city_scale", "--idle-cluster"])
     if want("geometry"):
         records["geometry"] = run.stage("geometry", [*FUSELOC, "map", "triangulate", str(run.manifest), "--feature",
-                                                     run.feature, "--two-view-tracks", "--out", str(run.out / "map")])
+                                                     run.feature, "--out", str(run.out / "map")])
     if stages is not None and not {n.split("-")[0] for n in stages} & {"codebook", "queries", "batch", "service"}:
         return records
     geometry = run.stage_record("geometry")

@@ -79,9 +79,9 @@ def share_probe(seconds: float = 4.0) -> dict:
 
 
 def run_one(manifest, reference, feature, actors: int, work: Path) -> dict:
-    from fuseloc.jobs.localize_set import MAP_TRIANGULATION
     from fuseloc.jobs.map_geometry import GeometryConfig, triangulate_map_on_ray
     from fuseloc.pipeline.matchers import MatcherConfig
+    from fuseloc.pipeline.triangulation import MAP_TRIANGULATION
     from fuseloc.storage.colmap import model_stats, read_model
 
     shutil.rmtree(work, ignore_errors=True)

@@ -4,7 +4,7 @@
     .venv/bin/python -m bench.scene_geometry --scene outputs/city-small --out outputs/bench/city-small
 
 The map is the project's: `map_model` (known database poses, `triangulate_map`, the settings of
-`jobs.localize_set.MAP_TRIANGULATION`, SIFT 1024 keypoints at full size, mutual-NN + ratio 0.8)
+`pipeline.triangulation.MAP_TRIANGULATION`, SIFT 1024 keypoints at full size, mutual-NN + ratio 0.8)
 in `OUT/map-sift-k1024-r1024-mnn/`, reused when there (bench/fuseloc_benchmark.py builds it;
 its map.json records the settings, printed here). Otherwise it is triangulated first
 (~15 min on the shared 2-core machine for the 304 database images of `small`).

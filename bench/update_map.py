@@ -55,6 +55,7 @@ from fuseloc.pipeline.global_features.base import GlobalConfig
 from fuseloc.pipeline.map_update import update_map_geometry
 from fuseloc.pipeline.matchers import MatcherConfig
 from fuseloc.pipeline.triangulation import (
+    MAP_TRIANGULATION,
     MapPaths,
     TriangulationConfig,
     triangulate_map,
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
             cached = ROOT / "outputs" / "bench" / Path(args.dataset).resolve().name / "features"
             feature_dir = cached if cached.is_dir() else out / "features"
         # the settings of the benchmark map whose features are cached (bench/localize: map.json)
-        triangulation = TriangulationConfig(min_inliers=8, ignore_two_view_tracks=False)
+        triangulation = MAP_TRIANGULATION
     else:
         # every image is a database image (query_every larger than the scene)
         manifest = load_manifest(import_strecha(STRECHA / args.scene, out / "dataset", query_every=1000,

@@ -50,7 +50,7 @@ from ..pipeline.localize import (
     localizer_preset,
 )
 from ..pipeline.matchers import MatcherConfig
-from ..pipeline.triangulation import TriangulationConfig
+from ..pipeline.triangulation import MAP_TRIANGULATION, TriangulationConfig
 
 logger = logging.getLogger(__name__)
 
@@ -60,12 +60,6 @@ FEATURES_DIR = "features"
 
 
 # ----------------------------------------------------------------------------- configuration
-
-
-#: Map tracks for the pipeline: matches are verified against the known poses, so two-view
-#: tracks are trustworthy, and a sparse database (the city's) needs them: on the tiny city
-#: COLMAP's defaults (no two-view tracks, 15 inliers per pair) kept 208 points, these 1605.
-MAP_TRIANGULATION = TriangulationConfig(ignore_two_view_tracks=False, min_inliers=8)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from dataclasses import replace
 
 from .cli_options import (
     add_actors_arg,
@@ -74,25 +75,29 @@ def ray_init_args(args: argparse.Namespace) -> dict:
     return {"address": args.address, "num_cpus": args.num_cpus, "temp_dir": args.ray_temp_dir}
 
 
+def triangulation_config(args: argparse.Namespace):
+    """`map triangulate`'s TriangulationConfig: the map preset (`MAP_TRIANGULATION`, what `fuseloc
+    run` builds) with the flags given on the command line."""
+    from ..pipeline.triangulation import MAP_TRIANGULATION
+
+    given = {"max_epipolar_error": args.max_epipolar_error, "min_inliers": args.min_inliers,
+             "min_tri_angle_deg": args.min_tri_angle, "filter_max_reproj_error": args.max_reproj_error,
+             "final_max_reproj_error": args.final_max_reproj_error,
+             "ignore_two_view_tracks": None if args.two_view_tracks is None else not args.two_view_tracks}
+    return replace(MAP_TRIANGULATION, **{k: v for k, v in given.items() if v is not None})
+
+
 def _triangulate(args) -> int:
     from ..pipeline.matchers import MatcherConfig
-    from ..pipeline.triangulation import TriangulationConfig
     from .map_geometry import triangulate_map_on_ray
 
     manifest = _manifest(args.manifest)
     geometry = geometry_config(args)
     feature = local_feature_config(args)
     matcher = MatcherConfig(name=args.matcher, ratio=args.ratio if args.ratio > 0 else None)
-    config = TriangulationConfig(
-        max_epipolar_error=args.max_epipolar_error,
-        min_tri_angle_deg=args.min_tri_angle,
-        filter_max_reproj_error=args.max_reproj_error,
-        ignore_two_view_tracks=not args.two_view_tracks,
-        final_max_reproj_error=args.final_max_reproj_error,
-    )
     model = triangulate_map_on_ray(manifest.images, manifest.model, feature, matcher, args.out, pairs=args.pairs,
-                                   config=config, feature_dir=args.feature_dir, geometry=geometry,
-                                   ray_init=ray_init_args(args))
+                                   config=triangulation_config(args), feature_dir=args.feature_dir,
+                                   geometry=geometry, ray_init=ray_init_args(args))
     _report(model)
     return 0
 
@@ -129,20 +134,25 @@ def register(subparsers) -> None:
                          description="Extract features, match covisible pairs, verify matches against the "
                                      "known poses and triangulate with COLMAP (poses fixed). Extraction and "
                                      "matching run on Ray workers (--actors) and resume where a killed run "
-                                     "stopped. Pixel thresholds are at the detection resolution (--resize-max).")
+                                     "stopped. The defaults are the map settings `fuseloc run` uses; pixel thresholds are "
+                                     "at the detection resolution (--resize-max).")
     _add_feature_args(tri)
     tri.add_argument("--matcher", default="mnn", help="2D-2D matcher (database pairs): mnn or lightglue (default: mnn)")
     tri.add_argument("--ratio", type=float, default=0.8,
                      help="Lowe ratio test (2D-2D matches, mnn only; 0: off; default: 0.8)")
     tri.add_argument("--pairs", default=None, metavar="FILE",
                      help="hloc pair file: name0 name1 per line (default: pairs from pose covisibility)")
-    tri.add_argument("--max-epipolar-error", type=float, default=4.0, metavar="PX",
+    # Defaults: the map preset, MAP_TRIANGULATION (None here: "not given", resolved by triangulation_config).
+    tri.add_argument("--max-epipolar-error", type=float, default=None, metavar="PX",
                      help="Sampson inlier threshold of the match verification (px; default: 4)")
-    tri.add_argument("--max-reproj-error", type=float, default=4.0, metavar="PX",
+    tri.add_argument("--min-inliers", type=int, default=None, metavar="N",
+                     help="pairs with fewer verified matches are not used (default: 8)")
+    tri.add_argument("--max-reproj-error", type=float, default=None, metavar="PX",
                      help="reprojection error threshold of COLMAP's track filter (px; default: 4)")
-    tri.add_argument("--min-tri-angle", type=float, default=1.5, metavar="DEG",
+    tri.add_argument("--min-tri-angle", type=float, default=None, metavar="DEG",
                      help="minimum triangulation angle (degrees; default: 1.5)")
-    tri.add_argument("--two-view-tracks", action="store_true", help="also create points seen in two images only")
+    tri.add_argument("--two-view-tracks", action=argparse.BooleanOptionalAction, default=None,
+                     help="create points seen in two images only too (default: on; COLMAP's own default is off)")
     tri.add_argument("--final-max-reproj-error", type=float, default=None, metavar="PX",
                      help="reprojection error threshold of an extra final filter (px; default: off)")
     add_geometry_args(tri)

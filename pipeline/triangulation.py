@@ -89,6 +89,13 @@ class TriangulationConfig:
             raise ConfigError("TriangulationConfig needs min_inliers >= 1 and min_track_length >= 2")
 
 
+#: The map preset, what `fuseloc run` and `fuseloc map triangulate` build by default. Matches are
+#: verified against the known poses, so two-view tracks are trustworthy, and a sparse database
+#: (the city's) needs them: on the tiny city COLMAP's defaults (`TriangulationConfig()`: no
+#: two-view tracks, 15 inliers per pair) kept 208 points, these 1605.
+MAP_TRIANGULATION = TriangulationConfig(ignore_two_view_tracks=False, min_inliers=8)
+
+
 @dataclass(frozen=True)
 class MapPaths:
     """Files of one map run (see module doc)."""

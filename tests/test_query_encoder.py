@@ -97,3 +97,29 @@ def test_feature_sift_means_one_thing_everywhere(argv):
     args = build_parser().parse_args(argv + ["--feature", "sift"])
     got = replace(DEFAULT_FEATURE, **feature_overrides(args))
     assert got == default_config("sift") == FeatureConfig("sift", 1024, 1024)
+
+
+def test_map_triangulate_builds_the_map_that_fuseloc_run_builds(capsys):
+    """One map preset: `map triangulate` without flags triangulates as `fuseloc run` does
+    (MAP_TRIANGULATION), a flag changes only its own setting, and the help states the preset."""
+    from fuseloc.jobs.localize_set import PipelineConfig
+    from fuseloc.jobs.map_cli import triangulation_config
+    from fuseloc.pipeline.triangulation import MAP_TRIANGULATION, TriangulationConfig
+
+    argv = ["map", "triangulate", "M", "--out", "o"]
+    assert triangulation_config(build_parser().parse_args(argv)) == MAP_TRIANGULATION == PipelineConfig().triangulation
+    assert MAP_TRIANGULATION != TriangulationConfig()  # COLMAP's defaults stay a named choice, not the map's
+    colmap = build_parser().parse_args(argv + ["--no-two-view-tracks", "--min-inliers", "15"])
+    assert triangulation_config(colmap) == replace(MAP_TRIANGULATION, ignore_two_view_tracks=True, min_inliers=15)
+    on = build_parser().parse_args(argv + ["--two-view-tracks", "--min-tri-angle", "3"])
+    assert triangulation_config(on) == replace(MAP_TRIANGULATION, min_tri_angle_deg=3.0)
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["map", "triangulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    c = MAP_TRIANGULATION
+    for flag, value in [("--min-inliers", c.min_inliers), ("--max-epipolar-error", c.max_epipolar_error),
+                        ("--max-reproj-error", c.filter_max_reproj_error), ("--min-tri-angle", c.min_tri_angle_deg)]:
+        own_help = text.split(flag, 2)[-1].split(" --", 1)[0]  # after the usage line, up to the next flag
+        assert f"default: {value:g})" in own_help, (flag, own_help)
+    assert "(default: on;" in text.split("--two-view-tracks", 2)[-1]

@@ -103,6 +103,9 @@ def test_triangulate_from_pair_file_and_cli(fountain, tmp_path, capsys):
     features_root = fountain["model"].parent / "features"
     code = cli_main(["map", "triangulate", str(fountain["manifest"].source), "--feature", "sift",
                      "--max-keypoints", "1024", "--resize-max", "800", "--pairs", str(pair_file),
+                     # the fixture's CONFIG (COLMAP's track settings), so the point counts compare
+                     "--no-two-view-tracks", "--min-inliers", str(CONFIG.min_inliers),
+                     "--final-max-reproj-error", str(CONFIG.final_max_reproj_error),
                      "--feature-dir", str(features_root), "--out", str(tmp_path / "maps")])
     assert code == 0
     model = tmp_path / "maps" / "map-sift-k1024-r800-mnn" / "model"
