@@ -11,7 +11,8 @@ The bar: the peaks of the two sizes differ by < 25% and stay < 2 GB at 20M obser
 in-memory build would hold 20M x 128 float32 = 10 GB of fused descriptors).
 
 RSS counts shared pages (Ray's object store in /dev/shm, shared libraries) in every process
-that maps them, so the figure is an upper bound of the real footprint.
+that maps them, so the figure is an upper bound of the real footprint; the summed PSS
+(`bench.common.TreeSampler`), reported beside it, counts them once.
 """
 from __future__ import annotations
 
@@ -21,41 +22,10 @@ import os
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
-
-def summed_rss() -> int:
-    """RSS of this process and all its descendants (a local Ray cluster's processes), bytes."""
-    import psutil
-
-    me = psutil.Process()
-    total = 0
-    for p in [me, *me.children(recursive=True)]:
-        try:
-            total += p.memory_info().rss
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            pass
-    return total
-
-
-class Sampler(threading.Thread):
-    def __init__(self, period_s: float = 0.1):
-        super().__init__(daemon=True)
-        self.period_s, self.peak, self.samples = period_s, 0, 0
-        self._halt = threading.Event()
-
-    def run(self):
-        while not self._halt.is_set():
-            self.peak = max(self.peak, summed_rss())
-            self.samples += 1
-            self._halt.wait(self.period_s)
-
-    def stop(self) -> int:
-        self._halt.set()
-        self.join()
-        return self.peak
+from bench.common import ROOT, TreeSampler
 
 
 def run_one(n: int, args) -> dict:
@@ -72,21 +42,24 @@ def run_one(n: int, args) -> dict:
     work.mkdir(parents=True)
     init_ray(num_cpus=args.num_cpus, temp_dir=Path(args.work) / "ray", object_store_memory=args.object_store_mb << 20)
     time.sleep(args.idle_s)  # let the cluster's start-up settle
-    idle = sorted(summed_rss() for _ in range(10) if not time.sleep(0.2))[5]
+    probe = TreeSampler()
+    idle_rss, idle_pss = (sorted(x)[5] for x in zip(*[probe.sample() for _ in range(10) if not time.sleep(0.2)]))
     source = SyntheticObservations(num_points=-(-n // args.obs_per_point), observations_per_point=args.obs_per_point,
                                    dim=args.dim, shard_observations=args.shard_observations)
-    sampler = Sampler()
+    sampler = TreeSampler(period_s=0.1)
     sampler.start()
     t0 = time.perf_counter()
     version = build_from_observations(source, work / "store", BuildConfig(chunk_points=args.chunk_points),
                                       work / "spill", progress=False)
     seconds = time.perf_counter() - t0
-    peak = sampler.stop()
+    usage = sampler.stop()
     shutil.rmtree(work, ignore_errors=True)
     return {"observations": n, "points": source.num_points, "dim": args.dim, "version": version,
-            "idle_rss_mb": round(idle / 2**20), "peak_rss_mb": round(peak / 2**20),
-            "peak_minus_idle_mb": round((peak - idle) / 2**20), "seconds": round(seconds, 1),
-            "observations_per_s": round(n / seconds), "samples": sampler.samples}
+            "idle_rss_mb": round(idle_rss / 2**20), "peak_rss_mb": round(usage.peak_rss / 2**20),
+            "peak_minus_idle_mb": round((usage.peak_rss - idle_rss) / 2**20),
+            "idle_pss_mb": round(idle_pss / 2**20), "peak_pss_mb": round(usage.peak_pss / 2**20),
+            "pss_minus_idle_mb": round((usage.peak_pss - idle_pss) / 2**20), "seconds": round(seconds, 1),
+            "observations_per_s": round(n / seconds)}
 
 
 def main(argv=None):
@@ -107,10 +80,10 @@ def main(argv=None):
         return
     results = []
     for n in args.observations:
-        cmd = [sys.executable, __file__, "--single", str(n)] + [a for a in (argv or sys.argv[1:])
+        cmd = [sys.executable, "-m", "bench.build_memory", "--single", str(n)] + [a for a in (argv or sys.argv[1:])
                                                                if a not in map(str, args.observations)
                                                                and a != "--observations"]
-        out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
+        out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ, cwd=ROOT)
         lines = [line for line in out.stdout.splitlines() if line.startswith("RESULT ")]
         if out.returncode or not lines:
             sys.stderr.write(out.stderr[-4000:])

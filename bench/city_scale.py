@@ -22,9 +22,10 @@ themselves resume too: the build's spill folder, the batch job's records).
 
 Wall and CPU time and memory are those of the stage's whole process tree: the command and every
 process it starts (a local Ray cluster's GCS, raylet and workers are its descendants), sampled
-every 0.25 s with psutil. RSS counts shared pages (Ray's object store, libraries) once per
-process, so the peak is an upper bound; CPU time is the last sample of each process (a process
-that lives less than one period may be missed: the figure is a lower bound).
+every 0.25 s with psutil (`bench.common.TreeSampler`). Memory is the peak of the tree's summed
+PSS, which counts a shared page (Ray's object store, libraries) once, beside its summed RSS,
+which counts it once per process (an upper bound); CPU time is the last sample of each process
+(a process that lives less than one period may be missed: the figure is a lower bound).
 
 `--doc` writes the measured figures and the cost model (bench/scale_model.py) into the
 "End to end" section of a markdown file, leaving its other sections as they are.
@@ -38,58 +39,17 @@ import os
 import shlex
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.common import ROOT, load_average
+from bench.common import ROOT, TreeSampler, load_average
 
 FUSELOC = [sys.executable, "-m", "fuseloc"]
 SAMPLE_S = 0.25
 #: the batch runs: name -> `fuseloc batch localize` flags (vanilla uses the local-only store)
 METHODS = {"vanilla": ["--localizer", "light"], "light": ["--localizer", "light"],
            "heavy": ["--localizer", "heavy"], "hloc": ["--variant", "hloc"]}
-
-
-class TreeSampler(threading.Thread):
-    """Peak summed RSS and summed CPU seconds of a process and all its descendants."""
-
-    def __init__(self, pid: int):
-        super().__init__(daemon=True)
-        import psutil
-
-        self.root = psutil.Process(pid)
-        self.peak_rss, self.cpu = 0, {}
-        self._halt = threading.Event()
-
-    def _sample(self) -> None:
-        import psutil
-
-        try:
-            procs = [self.root, *self.root.children(recursive=True)]
-        except psutil.NoSuchProcess:
-            return
-        rss = 0
-        for p in procs:
-            try:
-                with p.oneshot():
-                    rss += p.memory_info().rss
-                    t = p.cpu_times()
-                    self.cpu[(p.pid, p.create_time())] = t.user + t.system + t.children_user + t.children_system
-            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
-                pass
-        self.peak_rss = max(self.peak_rss, rss)
-
-    def run(self):
-        while not self._halt.is_set():
-            self._sample()
-            self._halt.wait(SAMPLE_S)
-
-    def stop(self) -> tuple[int, float]:
-        self._halt.set()
-        self.join()
-        return self.peak_rss, sum(self.cpu.values())
 
 
 @dataclass
@@ -132,20 +92,23 @@ class Run:
         t0, load0 = time.perf_counter(), os.getloadavg()[0]
         with open(log, "w") as fh:
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=fh, env=env, cwd=ROOT, text=True)
-            sampler = TreeSampler(proc.pid)
+            sampler = TreeSampler(proc.pid, SAMPLE_S)
             sampler.start()
             stdout, _ = proc.communicate()
-            peak, cpu = sampler.stop()
+            usage = sampler.stop()
+        cpu = usage.cpu_s
         wall = time.perf_counter() - t0
         (self.out / "logs" / f"{log_name or name}.out").write_text(stdout)
         if proc.returncode not in ok_codes:
             raise SystemExit(f"stage {name} failed (exit {proc.returncode}); see {log}")
         result = {"stage": name, "command": shlex.join(cmd), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
-                  "peak_rss_mb": round(peak / 2**20), "load_start": round(load0, 2),
+                  "peak_rss_mb": round(usage.peak_rss / 2**20), "peak_pss_mb": round(usage.peak_pss / 2**20),
+                  "load_start": round(load0, 2),
                   "load_end": round(os.getloadavg()[0], 2), "exit_code": proc.returncode, "finished": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                   "stdout_tail": stdout.strip().splitlines()[-40:]}
         record.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"    {wall:.0f} s wall, {cpu:.0f} s CPU, peak {peak / 2**20:.0f} MB", flush=True)
+        print(f"    {wall:.0f} s wall, {cpu:.0f} s CPU, peak {usage.peak_pss / 2**20:.0f} MB PSS "
+              f"({usage.peak_rss / 2**20:.0f} MB RSS)", flush=True)
         return result
 
 
@@ -317,7 +280,8 @@ def main(argv=None) -> int:
     run_all(run, set(args.stages) if args.stages else None)
     records = run.records()
     summary = {"preset": args.preset, "seed": args.seed, "feature": args.feature, "workers": args.workers,
-               "stages": {k: {f: v[f] for f in ("wall_s", "cpu_s", "peak_rss_mb", "load_start", "load_end")}
+               "stages": {k: {f: v.get(f) for f in ("wall_s", "cpu_s", "peak_pss_mb", "peak_rss_mb", "load_start",
+                                                   "load_end")}
                           for k, v in records.items()},
                "map": map_figures(run, records) if "geometry" in records else None,
                "accuracy": accuracy(run), "service": records.get("service", {}).get("stdout_tail"),

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import statistics
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,6 +18,70 @@ STRECHA_SCENES = ("fountain-P11", "entry-P10", "Herz-Jesus-P25")
 def load_average() -> str:
     """The machine's load when a figure was taken (printed beside every timing)."""
     return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+@dataclass(frozen=True)
+class TreeUsage:
+    """What a process tree used: peak summed RSS and PSS (bytes) and CPU seconds."""
+
+    peak_rss: int
+    peak_pss: int
+    cpu_s: float
+
+
+class TreeSampler(threading.Thread):
+    """Peak summed memory and summed CPU seconds of a process and all its descendants (a local
+    Ray cluster's GCS, raylet and workers are its driver's), sampled every `period_s` with psutil.
+
+    Memory is summed two ways. RSS counts a shared page (Ray's object store in /dev/shm, torch's
+    libraries) once per process that maps it, so the sum is an upper bound. PSS splits each
+    shared page between the processes that map it, so the sum counts it once: the tree's real
+    footprint (Linux's /proc/PID/smaps_rollup; elsewhere PSS reads as RSS). CPU time is each
+    process's last sample, its reaped children included: a process that lives less than one
+    period may be missed, so the figure is a lower bound.
+    """
+
+    def __init__(self, pid: int | None = None, period_s: float = 0.25):
+        super().__init__(daemon=True)
+        import psutil
+
+        self.root = psutil.Process(pid)
+        self.period_s = period_s
+        self.peak_rss = self.peak_pss = 0
+        self._cpu: dict[tuple[int, float], float] = {}
+        self._halt = threading.Event()
+
+    def sample(self) -> tuple[int, int]:
+        """One sample: (summed RSS, summed PSS) now, bytes; also updates the peaks and CPU."""
+        import psutil
+
+        try:
+            procs = [self.root, *self.root.children(recursive=True)]
+        except psutil.NoSuchProcess:
+            return 0, 0
+        rss = pss = 0
+        for p in procs:
+            try:
+                with p.oneshot():
+                    mem = p.memory_full_info()
+                    rss += mem.rss
+                    pss += getattr(mem, "pss", mem.rss)
+                    t = p.cpu_times()
+                    self._cpu[(p.pid, p.create_time())] = t.user + t.system + t.children_user + t.children_system
+            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                pass
+        self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+        return rss, pss
+
+    def run(self):
+        while not self._halt.is_set():
+            self.sample()
+            self._halt.wait(self.period_s)
+
+    def stop(self) -> TreeUsage:
+        self._halt.set()
+        self.join()
+        return TreeUsage(self.peak_rss, self.peak_pss, sum(self._cpu.values()))
 
 
 def set_threads(n: int) -> None:

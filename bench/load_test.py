@@ -267,7 +267,8 @@ def main(argv=None) -> int:
         raise SystemExit("--codebook, --query-features, --query-globals and --queries go together")
     if cache is not None or all(given):
         # Precomputed inputs (the benchmark's caches by default): no map build.
-        scene = args.scene or "city-small"
+        # the map's name: the scene's, or that of the store given
+        scene = args.scene or ("city-small" if not all(given) else Path(args.codebook).resolve().parent.name)
         cache = cache or {"ground_truth": args.ground_truth}
         codebook = Path(args.codebook or cache["codebook"])
         bodies, _ = cached_inputs(Path(args.query_features or cache["query_features"]),

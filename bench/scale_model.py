@@ -70,6 +70,10 @@ def service_rates(summary: dict) -> dict[int, float]:
     return rates
 
 
+def _mb(mb: int | None) -> str:
+    return "n/a" if mb is None else f"{mb:,}"
+
+
 def _fmt_s(s: float) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
@@ -87,22 +91,28 @@ def report(summaries: list[dict]) -> str:
            "Measured with `.venv/bin/python -m bench.city_scale --preset P --out DIR` (one run per scene), "
            "report by `.venv/bin/python -m bench.scale_model DIR/summary.json ... --doc docs/scale.md`. "
            "Wall and CPU time and memory are those of each stage's whole process tree (Ray's processes "
-           "included); RSS counts shared pages once per process (an upper bound).", ""]
+           "included). Memory is the peak summed PSS (a shared page counted once: Ray's object store, "
+           "libraries), against the idle cluster's; the summed RSS beside it counts shared pages once per "
+           "process (an upper bound).", ""]
     for s in summaries:
         m = s["map"]
-        idle = s["stages"].get("ray-idle", {}).get("peak_rss_mb")
+        idle = s["stages"].get("ray-idle", {})
+        idle_pss, idle_rss = idle.get("peak_pss_mb"), idle.get("peak_rss_mb")
         out += [f"### `{s['preset']}` (seed {s['seed']}, {s['feature']}, {s['workers']} workers)", "",
                 f"Map: {m['db_images']:,} database images, {m['points']:,} points, {m['observations']:,} "
                 f"observations; {m['queries']:,} queries; fused store {m['store_bytes'] / 2**20:.0f} MB "
                 f"(local-only {m['vanilla_store_bytes'] / 2**20:.0f} MB). Ray's idle footprint: "
-                f"{idle if idle is not None else 'n/a'} MB.", ""]
+                f"{_mb(idle_pss)} MB PSS ({_mb(idle_rss)} MB RSS).", ""]
         rows = []
         for name, st in s["stages"].items():
-            above = "" if idle is None or name in ("ray-idle", "render") else f"{st['peak_rss_mb'] - idle:+,}"
-            rows.append([name, _fmt_s(st["wall_s"]), _fmt_s(st["cpu_s"]), f"{st['peak_rss_mb']:,}", above,
+            pss = st.get("peak_pss_mb")
+            above = ("" if name in ("ray-idle", "render") or pss is None or idle_pss is None
+                     else f"{pss - idle_pss:+,}")
+            rows.append([name, _fmt_s(st["wall_s"]), _fmt_s(st["cpu_s"]), _mb(pss), above, _mb(st.get("peak_rss_mb")),
                          f"{st['load_start']:.1f} / {st['load_end']:.1f}"])
         total = sum(st["wall_s"] for n, st in s["stages"].items() if n not in ("render", "ray-idle"))
-        out += [markdown_table(["stage", "wall", "CPU", "peak MB", "vs idle Ray", "load (start / end)"], rows), "",
+        out += [markdown_table(["stage", "wall", "CPU", "peak PSS MB", "vs idle Ray", "peak RSS MB",
+                                "load (start / end)"], rows), "",
                 f"End to end without the render: {_fmt_s(total)}.", ""]
         acc = s.get("accuracy") or {}
         if acc:
@@ -142,7 +152,7 @@ def report(summaries: list[dict]) -> str:
         rows.append([str(nodes), *[_fmt_s(pred.get(k, float("nan"))) for k in BUILD_STAGES], _fmt_s(sum(pred.values()))])
     out += [markdown_table(["nodes", *BUILD_STAGES, "build"], rows), ""]
     serial = {k: REAL_CITY[UNITS[k]] * v[0] for k, v in fitted.items() if k in BUILD_STAGES}
-    out += [f"Serial (driver) part that no node count removes: "
+    out += ["Serial (driver) part that no node count removes: "
             + ", ".join(f"{k} {_fmt_s(v)}" for k, v in serial.items()) + ".",
             f"Store: {bytes_per_point:.0f} bytes per point -> {REAL_CITY['points'] * bytes_per_point / 2**30:.1f} GiB "
             "for the real city (one version).",
