@@ -227,6 +227,13 @@ def map_figures(run: Run, records: dict) -> dict:
             "vanilla_store_bytes": du(run.out / "store-vanilla")}
 
 
+def geometry_stages(records: dict) -> dict | None:
+    """The map job's own per-stage wall and CPU seconds (its map.json: the driver's stages and
+    the workers' extract and match), which the cost model splits the geometry stage by."""
+    info = Path(_last_line(records["geometry"])).parent / "map.json"
+    return json.loads(info.read_text()).get("stages") if info.is_file() else None
+
+
 def accuracy(run: Run) -> dict:
     """Per method: recall at the thresholds and precision, overall and per query condition."""
     from bench.fuseloc_benchmark import condition_of
@@ -284,6 +291,7 @@ def main(argv=None) -> int:
                                                    "load_end")}
                           for k, v in records.items()},
                "map": map_figures(run, records) if "geometry" in records else None,
+               "geometry_stages": geometry_stages(records) if "geometry" in records else None,
                "accuracy": accuracy(run), "service": records.get("service", {}).get("stdout_tail"),
                "this_call_s": round(time.perf_counter() - t0, 1)}
     (run.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

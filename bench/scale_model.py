@@ -10,6 +10,10 @@ publishing) and a parallel part (the Ray workers), from one run with `p` workers
     wall = serial + parallel / p,    cpu = serial + parallel
     =>  parallel = (cpu - wall) * p / (p - 1),   serial = cpu - parallel      (clamped to >= 0)
 
+except where the job measured the split itself: the geometry job's map.json times its driver's
+stages (planning, COLMAP's database, triangulation), and the rest of the stage's CPU is the
+workers'. (Inferred from a loaded machine's wall time, waiting for a core reads as serial work.)
+
 Both parts scale with the stage's unit of work: database images for the geometry (pairs grow
 with images on a street drive), observations for the codebook, queries for encoding and the
 batch runs. A cluster of N nodes x C cores then takes serial + parallel / (N C) per stage. The
@@ -35,9 +39,20 @@ NODE_CORES = 16
 SECTION = "## End to end"
 
 
-def split(stage: dict, workers: int) -> tuple[float, float]:
-    """(serial, parallel) CPU seconds of a measured stage run with `workers` workers."""
+#: the geometry job's stages that run on the driver (jobs/map_geometry.py); extract and match
+#: run on the workers
+DRIVER_STAGES = ("plan", "reference", "ray start", "database", "triangulate")
+
+
+def split(stage: dict, workers: int, driver_cpu: float | None = None) -> tuple[float, float]:
+    """(serial, parallel) CPU seconds of a measured stage run with `workers` workers. Where the
+    job recorded its driver's own CPU (`driver_cpu`), that is the serial part and the rest of the
+    tree's CPU the parallel one; else they are inferred from wall and CPU time, which on a
+    loaded machine counts waiting for a core as serial work."""
     wall, cpu = stage["wall_s"], stage["cpu_s"]
+    if driver_cpu is not None:
+        serial = min(cpu, driver_cpu)
+        return serial, cpu - serial
     if workers <= 1:
         return cpu, 0.0
     parallel = min(cpu, max(0.0, (cpu - wall) * workers / (workers - 1)))
@@ -47,10 +62,12 @@ def split(stage: dict, workers: int) -> tuple[float, float]:
 def fit(summary: dict) -> dict[str, tuple[float, float]]:
     """Per stage: (serial, parallel) CPU seconds per unit of work."""
     units = summary["map"]
+    geometry = summary.get("geometry_stages")
+    driver = {"geometry": sum(geometry[k]["cpu_s"] for k in DRIVER_STAGES if k in geometry)} if geometry else {}
     model = {}
     for stage, unit in UNITS.items():
         if stage in summary["stages"] and units.get(unit):
-            s, p = split(summary["stages"][stage], summary["workers"])
+            s, p = split(summary["stages"][stage], summary["workers"], driver.get(stage))
             model[stage] = (s / units[unit], p / units[unit])
     return model
 
