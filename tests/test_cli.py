@@ -1,7 +1,7 @@
 """The `fuseloc` command line as a whole: one vocabulary of flags over every subcommand's --help,
 -v/-q anywhere, --version from one place, `python -m fuseloc`, other libraries' logging routed
-through ours and quiet by default, and `fuseloc run --config` reading back the config.json a run
-wrote (a real run on Strecha fountain-P11, then its reproduction).
+through ours and quiet by default. (`fuseloc run --config` reading back the config.json a run wrote
+is tested in tests/test_byod.py, on the real fountain-P11 run that module makes anyway.)
 
 "Meaning" of an argument, for the vocabulary checks: its dest, its action kind, its value type
 (str and Path are both text), its choices, and the gist of its help: the text before the first
@@ -12,12 +12,10 @@ it: `localize MANIFEST CODEBOOK` and `batch localize MANIFEST --codebook` use on
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 from collections import defaultdict
@@ -305,47 +303,3 @@ def test_pycolmap_glog_follows_the_verbosity():
                          check=False)
     assert run.returncode == 0, run.stderr
     assert "glog-default" not in run.stderr and "glog-verbose" in run.stderr and "glog-again" not in run.stderr
-
-
-# ----------------------------------------------------------------------------- run --config
-
-
-SMALL = ["--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--vlad-clusters", "16", "--no-plots"]
-
-
-@pytest.fixture(scope="module")
-def fountain(strecha_root, tmp_path_factory):
-    from fuseloc.storage.strecha import import_strecha
-
-    return import_strecha(strecha_root / "fountain-P11", tmp_path_factory.mktemp("fountain"))
-
-
-def test_run_config_reproduces_the_run(fountain, tmp_path, capsys):
-    out = tmp_path / "runs"
-    assert main(["run", str(fountain), "--preset", "fuseloc-light", "--out", str(out), *SMALL]) == 0
-    (run_dir,) = [p for p in out.iterdir() if (p / "config.json").is_file()]
-    recorded = json.loads((run_dir / "config.json").read_text())
-    first = (run_dir / "results-light.txt").read_text()
-    shutil.copy(run_dir / "config.json", tmp_path / "config.json")
-    shutil.rmtree(run_dir)
-
-    # no MANIFEST, no preset, no flags: the recorded manifest and configuration, the same run folder
-    capsys.readouterr()
-    assert main(["run", "--config", str(tmp_path / "config.json"), "--out", str(out)]) == 0
-    assert capsys.readouterr().out.strip().splitlines()[-1] == str(run_dir / "summary.json")
-    assert json.loads((run_dir / "config.json").read_text()) == recorded
-    assert (run_dir / "results-light.txt").read_text() == first
-
-    # flags apply on top of the recorded configuration, as on top of a preset
-    from fuseloc.jobs.run_cli import run_config_from_args
-
-    args = build_parser().parse_args(["run", "--config", str(tmp_path), "--localizer", "heavy", "--lambda", "0.3"])
-    manifest, config = run_config_from_args(args)
-    assert manifest == recorded["manifest"] and config.localizer.variant == "heavy" and config.fusion.lambda_ == 0.3
-    assert config.feature.name == "sift" and config.global_descriptor.num_clusters == 16
-
-    code = main(["run", "--config", str(tmp_path / "config.json"), "--preset", "vanilla", "--out", str(out)])
-    assert code == 2 and "give --config or --preset, not both" in capsys.readouterr().err
-    (tmp_path / "bad.json").write_text('{"config": {"feature": {"nam": "sift"}}}')
-    assert main(["run", "--config", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
-    assert "run configuration" in capsys.readouterr().err
