@@ -37,8 +37,15 @@ WORKER_CPUS = 2
 OBJECT_STORE_BYTES = 200 << 20
 #: How fast the GCS declares a node dead once its raylet stops answering health checks
 #: (Ray's defaults: every 3 s, 5 misses, ~15 s). Here ~1.5 s, so the tests stay short.
+#: prestart_worker_first_driver off: by default each raylet starts one idle Python worker per
+#: CPU when it first sees a driver. The jobs' workers never reuse them (a job's tasks and
+#: actors run in its runtime env, they have none): every node boot (five in the module) would
+#: start two workers that only import Ray and exit idle. `PRESTART_ENV` does the same for the
+#: single-node reference run, whose Ray `init_ray` starts.
 SYSTEM_CONFIG = {"health_check_initial_delay_ms": 1000, "health_check_period_ms": 500,
-                 "health_check_timeout_ms": 1000, "health_check_failure_threshold": 3}
+                 "health_check_timeout_ms": 1000, "health_check_failure_threshold": 3,
+                 "prestart_worker_first_driver": False}
+PRESTART_ENV = {"RAY_prestart_worker_first_driver": "0"}
 
 
 def _reply(**fields) -> None:
@@ -91,6 +98,10 @@ def main(root: str) -> int:
             except Exception:  # noqa: BLE001 (a killed node's processes are gone already)
                 cluster.worker_nodes.discard(node)
         try:
+            # the head as the workers: killed, not stopped process by process with a second's
+            # grace each (Cluster.shutdown's default); the test sweeps for leftovers anyway
+            if cluster.head_node is not None:
+                cluster.remove_node(cluster.head_node, allow_graceful=False)
             cluster.shutdown()
         except Exception as e:  # noqa: BLE001 (the test sweeps what is left of the cluster anyway)
             print(f"cluster shutdown: {type(e).__name__}: {e}", file=sys.stderr)

@@ -1,11 +1,17 @@
 """Drivers of tests/test_multinode.py: the jobs as a user runs them, each in a process of its own.
 
     python tests/multinode_driver.py jobs JOBS.json      the build and/or the batch job, in order
+    python tests/multinode_driver.py jobs - [RAY_TEMP]   the same, with JOBS.json's content read from
+                                                         stdin once Ray is up (prints {"kind": "ray"})
     python tests/multinode_driver.py serve SERVE.json    deploy the service, then report its replicas
 
 With RAY_ADDRESS set the jobs join that cluster (`jobs.ray_runtime.init_ray`, as `fuseloc map
 build` / `fuseloc batch localize` do); with `"local_temp"` in JOBS.json they first start a
-single-node Ray of 2 CPUs with its temp files there (the single-node reference run). Every job
+single-node Ray of 2 CPUs with its temp files there (the single-node reference run; `jobs -
+RAY_TEMP` starts it before its jobs are known, so it starts while the test makes their input).
+With `"wait_resources": [NAME, ...]` the driver waits until the cluster has every one of these
+custom resources (a worker node that is being started) before its first job or its service: so
+the driver starts beside the node, and the job still sees both workers from its start. Every job
 prints one JSON line with what it produced. The configurations live here, so the reference and
 the multi-node runs cannot drift apart.
 
@@ -52,13 +58,34 @@ def _emit(**fields) -> None:
     sys.stdout.flush()
 
 
+def _init_local(temp_dir: str) -> None:
+    from fuseloc.jobs.ray_runtime import init_ray
+
+    init_ray(num_cpus=2, temp_dir=temp_dir, object_store_memory=300 << 20)
+
+
+def wait_resources(names, timeout_s: float = 240.0) -> None:
+    """Until the cluster has each custom resource in `names` (its node has registered)."""
+    import ray
+
+    from fuseloc.jobs.ray_runtime import init_ray
+
+    init_ray()  # joins $RAY_ADDRESS, as the jobs do themselves (idempotent)
+    deadline = time.monotonic() + timeout_s
+    while not all(ray.cluster_resources().get(name, 0) >= 1 for name in names):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no {names} in the cluster after {timeout_s:.0f} s: {ray.cluster_resources()}")
+        time.sleep(0.1)
+
+
 def run_jobs(spec: dict) -> None:
     from fuseloc.jobs.batch_localize import localize_batch
     from fuseloc.jobs.build_map import build_map
-    from fuseloc.jobs.ray_runtime import init_ray
 
     if spec.get("local_temp"):
-        init_ray(num_cpus=2, temp_dir=spec["local_temp"], object_store_memory=300 << 20)
+        _init_local(spec["local_temp"])
+    if spec.get("wait_resources"):
+        wait_resources(spec["wait_resources"])
     for job in spec["jobs"]:
         t0 = time.perf_counter()
         if job["kind"] == "build":
@@ -93,6 +120,8 @@ def run_serve(spec: dict) -> None:
     from fuseloc.serving.config import ServeConfig, http_options
 
     init_ray()
+    if spec.get("wait_resources"):
+        wait_resources(spec["wait_resources"])
     config = ServeConfig.from_dict(spec["config"])
     t0 = time.perf_counter()
     serve.start(proxy_location="HeadOnly", http_options=http_options(config))
@@ -109,7 +138,7 @@ def run_serve(spec: dict) -> None:
             status = serve.status().applications[config.app_name]
             deployment = status.deployments[DEPLOYMENT_NAME]
             states = {str(k).rsplit(".", 1)[-1]: v for k, v in deployment.replica_states.items()}
-            replicas = [a for a in ray._private.state.state.actor_table(None).values()
+            replicas = [a for a in ray._private.state.state.actor_table(None, actor_state_name="ALIVE").values()
                         if a["ActorClassName"].startswith("ServeReplica") and a["State"] == "ALIVE"]
             for a in replicas:
                 nodes[a["ActorID"]] = a["Address"]["NodeID"]
@@ -121,7 +150,26 @@ def run_serve(spec: dict) -> None:
         stop.wait(0.2)
 
 
+def run_jobs_from_stdin(temp_dir: str | None) -> None:
+    """`jobs -`: Ray first (a local one in `temp_dir`, else the cluster's), then the spec."""
+    from fuseloc.jobs.ray_runtime import init_ray
+
+    t0 = time.perf_counter()
+    if temp_dir:
+        _init_local(temp_dir)
+    else:
+        init_ray()
+    _emit(kind="ray", seconds=time.perf_counter() - t0)
+    line = sys.stdin.readline()
+    if not line.strip():
+        raise SystemExit("no jobs on stdin")
+    run_jobs(json.loads(line))
+
+
 if __name__ == "__main__":
-    what, path = sys.argv[1], Path(sys.argv[2])
-    spec = json.loads(path.read_text())
-    {"jobs": run_jobs, "serve": run_serve}[what](spec)
+    what, path = sys.argv[1], sys.argv[2]
+    if what == "jobs" and path == "-":
+        run_jobs_from_stdin(sys.argv[3] if len(sys.argv) > 3 else None)
+    else:
+        spec = json.loads(Path(path).read_text())
+        {"jobs": run_jobs, "serve": run_serve}[what](spec)

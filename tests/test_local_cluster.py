@@ -71,7 +71,7 @@ class Command:
         while not any(text in line for line in self.lines):
             if self.proc.poll() is not None or time.time() > deadline:
                 raise AssertionError(f"no {text!r} (exit {self.proc.poll()}):\n{''.join(self.lines[-40:])}")
-            time.sleep(0.2)
+            time.sleep(0.05)
 
     def started(self) -> list[psutil.Process]:
         """Live processes of the command: its session, or naming its Ray temp folder."""
@@ -112,7 +112,7 @@ def assert_none_left(cmd: Command, timeout: float = 20.0) -> None:
         left = cmd.started()
         if not left or time.time() > deadline:
             break
-        time.sleep(0.5)
+        time.sleep(0.1)
     names = []
     for p in left:
         try:

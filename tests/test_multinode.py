@@ -19,6 +19,11 @@ Why separate processes: Ray hosts one session per process, and the other test mo
 single-node `ray_session` in the pytest process for the whole run. This module never connects the
 pytest process to Ray; the cluster, the drivers and the reference run are processes it starts and
 stops (even when a test fails), with every Ray temp file under the module's temp folder.
+
+What runs side by side, to keep the module short: the cluster and the reference run's own Ray
+start while the fountain map is triangulated; a worker node that a test before has killed is
+started again while the next test's driver starts (the driver waits until both workers are in
+the cluster before its job or service starts, so the placement on two workers is the same).
 """
 from __future__ import annotations
 
@@ -32,6 +37,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,7 +45,7 @@ import httpx
 import numpy as np
 import psutil
 import pytest
-from multinode_cluster import WORKERS, environment
+from multinode_cluster import PRESTART_ENV, WORKERS, environment
 from multinode_driver import BUILD, FEATURE
 
 from fuseloc.pipeline.matchers import MatcherConfig
@@ -64,6 +70,8 @@ pytestmark = pytest.mark.slow  # a few minutes: three Ray clusters, four jobs, a
 #: requests the service must see during a node loss, so that the 1 % bound means something (a
 #: request in flight on the dying replica fails: about one per client, and there are two)
 MIN_REQUESTS_DURING_LOSS = 300
+#: requests that must have been answered after the recovery (all of them successfully)
+MIN_REQUESTS_AFTER_RECOVERY = 30
 
 
 # ----------------------------------------------------------------------------- processes
@@ -129,37 +137,72 @@ def _kill_all(procs: list[psutil.Process]) -> None:
 
 
 class MultiNodeCluster:
-    """The cluster process (tests/multinode_cluster.py) and its commands."""
+    """The cluster process (tests/multinode_cluster.py) and its commands.
 
-    def __init__(self, root: Path):
-        """Starts the cluster process; its first command waits until the cluster is up."""
-        self.root = root
-        self.log = root / "cluster.log"
-        self.started = time.monotonic()
-        with open(self.log, "w") as log:
-            self.proc = subprocess.Popen([sys.executable, str(HERE / "multinode_cluster.py"), str(root)], cwd=ROOT,
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True)
-        self.lines = Lines(self.proc, "the cluster process")
+    Ray gives a starting raylet 30 s to register with the GCS (a constant in ray._private.node);
+    on a badly overloaded machine that can pass, so a cluster that does not come up is stopped
+    and started once more in a fresh folder."""
+
+    ATTEMPTS = 2
+
+    def __init__(self):
+        """Starts the cluster process and returns at once: the cluster comes up while the caller
+        does other work; the first command (or `ready()`) waits for it."""
+        self.roots: list[Path] = []
         self.address = None
         self.node_ids: dict[str, str] = {}
+        self._pending: list[tuple[str, Callable[[dict], None] | None]] = []  # sent, answer not read yet
+        self._start()
+
+    def _start(self) -> None:
+        # a short folder whatever pytest's base temp is: Ray's socket paths must stay under the
+        # 107-byte limit of Unix sockets
+        self.root = Path(tempfile.mkdtemp(prefix="fl-mn-"))
+        self.roots.append(self.root)
+        self.log = self.root / "cluster.log"
+        self.started = time.monotonic()
+        with open(self.log, "w") as log:
+            self.proc = subprocess.Popen([sys.executable, str(HERE / "multinode_cluster.py"), str(self.root)],
+                                         cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True)
+        self.lines = Lines(self.proc, "the cluster process")
 
     def ready(self) -> None:
-        if self.address is not None:
-            return
-        try:
-            ready = self.lines.next(timeout=300)
-        except AssertionError as e:
-            raise AssertionError(f"{e}; its log: {self.log.read_text()[-3000:]}") from None
-        self.address, self.node_ids = ready["address"], dict(ready["node_ids"])
-        self.start_seconds = ready["seconds"]
+        while self.address is None:
+            try:
+                ready = self.lines.next(timeout=300)
+            except AssertionError as e:
+                self.close()
+                if len(self.roots) >= self.ATTEMPTS:
+                    raise AssertionError(f"{e}; its log: {self.log.read_text()[-3000:]}") from None
+                self._start()
+                continue
+            self.address, self.node_ids = ready["address"], dict(ready["node_ids"])
+            self.start_seconds = ready["seconds"]
 
-    def command(self, timeout: float = 120, **command) -> dict:
+    def send(self, on_answer: Callable[[dict], None] | None = None, **command) -> None:
+        """Send a command without waiting for its answer (`on_answer` gets it, in `drain`: the
+        cluster process answers in the order of the commands)."""
         self.ready()
         self.proc.stdin.write(json.dumps(command) + "\n")
         self.proc.stdin.flush()
-        answer = self.lines.next(timeout)
-        assert answer.get("ok"), f"cluster command {command}: {answer.get('error')}"
-        return answer
+        self._pending.append((str(command), on_answer))
+
+    def drain(self, timeout: float = 120) -> None:
+        """Wait for the answers of the commands sent and not answered yet."""
+        while self._pending:
+            what, on_answer = self._pending[0]
+            answer = self.lines.next(timeout)
+            self._pending.pop(0)
+            assert answer.get("ok"), f"cluster command {what}: {answer.get('error')}"
+            if on_answer is not None:
+                on_answer(answer)
+
+    def command(self, timeout: float = 120, **command) -> dict:
+        self.drain()
+        answers = []
+        self.send(answers.append, **command)
+        self.drain(timeout)
+        return answers[0]
 
     def env(self) -> dict[str, str]:
         self.ready()
@@ -176,11 +219,16 @@ class MultiNodeCluster:
     def alive(self) -> set[str]:
         return {n["name"] for n in self.command(cmd="nodes")["nodes"].values() if n["alive"] and n["name"]}
 
-    def ensure_workers(self) -> None:
-        """Both workers up (a test before this one may have killed one)."""
+    def start_workers(self) -> Callable[[], None]:
+        """Start again the workers that are not alive (a test before this one may have killed
+        one) and return at once, with the function that waits until they are up (the next
+        command waits for them as well)."""
+        alive = self.alive()
         for name in WORKERS:
-            if name not in self.alive():
-                self.add(name)
+            if name not in alive:
+                self.send(lambda answer, name=name: self.node_ids.__setitem__(name, answer["node_id"]),
+                          cmd="add", node=name)
+        return self.drain
 
     def actors(self, prefix: str = "") -> list[dict]:
         return self.command(cmd="actors", prefix=prefix)["actors"]
@@ -197,20 +245,34 @@ class MultiNodeCluster:
         _stop(self.proc)
         _kill_all(_leftovers(self.root))  # whatever of the cluster outlived its shutdown
 
+    def leftovers(self) -> list[psutil.Process]:
+        return [p for root in self.roots for p in _leftovers(root)]
+
 
 class Driver:
-    """A driver process: `multinode_driver.py WHAT SPEC` with its JSON lines and its log."""
+    """A driver process: `multinode_driver.py WHAT SPEC` with its JSON lines and its log.
 
-    def __init__(self, what: str, spec: dict, env: dict, workdir: Path):
+    With spec None, the driver starts (imports, Ray) at once and waits for its spec on stdin
+    (`send_spec`): `multinode_driver.py jobs - RAY_TEMP`."""
+
+    def __init__(self, what: str, spec: dict | None, env: dict, workdir: Path, local_temp: str | None = None):
         workdir.mkdir(parents=True, exist_ok=True)
-        spec_path = workdir / f"{what}.json"
-        spec_path.write_text(json.dumps(spec, default=str))
+        if spec is None:
+            args = [what, "-", *([local_temp] if local_temp else [])]
+        else:
+            spec_path = workdir / f"{what}.json"
+            spec_path.write_text(json.dumps(spec, default=str))
+            args = [what, str(spec_path)]
         self.log = workdir / f"{what}.log"
         with open(self.log, "w") as log:
-            self.proc = subprocess.Popen([sys.executable, str(HERE / "multinode_driver.py"), what, str(spec_path)],
+            self.proc = subprocess.Popen([sys.executable, str(HERE / "multinode_driver.py"), *args],
                                          cwd=ROOT, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          stderr=log, text=True)
         self.lines = Lines(self.proc, f"the {what} driver")
+
+    def send_spec(self, spec: dict) -> None:
+        self.proc.stdin.write(json.dumps(spec, default=str) + "\n")
+        self.proc.stdin.flush()
 
     def tail(self) -> str:
         return self.log.read_text(errors="replace")[-4000:]
@@ -312,59 +374,86 @@ def fountain(tmp_path_factory, strecha_root):
             "batch_manifest": batch_manifest, "queries": entries}
 
 
+class ReferenceRun:
+    """The reference run's driver, started before the data it runs on is made: it starts its
+    single-node Ray (2 CPUs) meanwhile, then waits for its jobs (`jobs -`). Its Ray starts beside
+    the cluster and the triangulation; on a badly overloaded machine its raylet may miss Ray's
+    30 s to register (as the cluster's may), so a driver whose Ray did not come up is replaced
+    once by a fresh one."""
+
+    ATTEMPTS = 2
+
+    def __init__(self, out: Path):
+        self.out, self.ray_dirs, self.driver = out, [], None
+        self._start()
+
+    def _start(self) -> None:
+        # Ray's socket paths must stay under the 107-byte limit of Unix sockets, whatever
+        # pytest's base temp folder is: the local cluster's files go to a short folder of their own
+        ray_dir = Path(tempfile.mkdtemp(prefix="fl-ray-"))
+        self.ray_dirs.append(ray_dir)
+        env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+        env.update(RAY_TMPDIR=str(ray_dir), TMPDIR=str(ray_dir), **PRESTART_ENV)
+        self.driver = Driver("jobs", None, env, self.out / f"driver{len(self.ray_dirs)}", local_temp=str(ray_dir / "ray"))
+
+    def ready(self) -> Driver:
+        """The driver, once its Ray is up."""
+        while True:
+            try:
+                started = self.driver.next(timeout=300)
+                assert started.get("kind") == "ray", started
+                return self.driver
+            except AssertionError:
+                self.close()
+                if len(self.ray_dirs) >= self.ATTEMPTS:
+                    raise
+                self._start()
+
+    def close(self) -> None:
+        self.driver.close()
+        # the driver stops its Ray at exit; nothing may stay anyway
+        _kill_all(_leftovers(self.out) + [p for d in self.ray_dirs for p in _leftovers(d)])
+
+
 @pytest.fixture(scope="module")
-def single_node(fountain, tmp_path_factory):
+def reference_driver(tmp_path_factory):
+    """The reference run's driver (`ReferenceRun`), started first thing: its Ray comes up while
+    the fountain map is triangulated."""
+    run = ReferenceRun(tmp_path_factory.mktemp("multinode_single"))
+    try:
+        yield run
+    finally:
+        run.close()
+        for d in run.ray_dirs:
+            shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def single_node(reference_driver, fountain):
     """The reference: the build, then the batch job on its codebook, on a single-node Ray (2 CPUs)
     started by a driver of its own (the same configurations as the multi-node runs)."""
-    out = tmp_path_factory.mktemp("multinode_single")
-    # Ray's socket paths must stay under the 107-byte limit of Unix sockets, whatever pytest's
-    # base temp folder is: the local cluster's files go to a short folder of their own
-    ray_dir = Path(tempfile.mkdtemp(prefix="fl-ray-"))
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    env.update(RAY_TMPDIR=str(ray_dir), TMPDIR=str(ray_dir))
+    driver, out = reference_driver.ready(), reference_driver.out
     store = out / "store"
-    spec = {"local_temp": str(ray_dir / "ray"), "jobs": [
+    driver.send_spec({"jobs": [
         {"kind": "build", "model": fountain["model"], "images": fountain["images"], "store": store,
          "spill": out / "spill"},
-        {"kind": "batch", "manifest": fountain["batch_manifest"], "codebook": store, "out": out / "batch"}]}
-    driver = Driver("jobs", spec, env, out)
-    try:
-        lines = driver.finish()
-    finally:
-        driver.close()
-        _kill_all(_leftovers(out) + _leftovers(ray_dir))  # the driver stops its Ray at exit; nothing may stay anyway
-        shutil.rmtree(ray_dir, ignore_errors=True)
-    build, batch = lines
+        {"kind": "batch", "manifest": fountain["batch_manifest"], "codebook": store, "out": out / "batch"}]})
+    build, batch = driver.finish()
     return {"store": store, "version": build["version"], "spill": out / "spill", "batch": out / "batch",
             "seconds": {"build": build["seconds"], "batch": batch["seconds"]}}
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    """Head + worker-a + worker-b, stopped at the end of the module whatever happened.
-
-    Ray gives a starting raylet 30 s to register with the GCS (a constant in ray._private.node);
-    on a badly overloaded machine that can pass, so a cluster that does not come up is stopped
-    and started once more in a fresh folder."""
-    roots = []
-    for attempt in range(2):
-        # a short folder whatever pytest's base temp is: Ray's socket paths must stay under the
-        # 107-byte limit of Unix sockets
-        roots.append(Path(tempfile.mkdtemp(prefix="fl-mn-")))
-        c = MultiNodeCluster(roots[-1])
-        try:
-            c.ready()
-            break
-        except AssertionError:
-            c.close()
-            if attempt == 1:
-                raise
+def cluster():
+    """Head + worker-a + worker-b, stopped at the end of the module whatever happened. Requested
+    first by the tests: it comes up while the other fixtures make the data and the reference."""
+    c = MultiNodeCluster()
     try:
         yield c
     finally:
         c.close()
-    left = [p for root in roots for p in _leftovers(root)]
-    for root in roots:
+    left = c.leftovers()
+    for root in c.roots:
         shutil.rmtree(root, ignore_errors=True)
     assert not left, "processes of the cluster outlived it"
 
@@ -391,15 +480,16 @@ def _assert_same_codebook(got_store: Path, got_version: str, want_store: Path, w
 
 
 def test_build_finishes_after_losing_a_worker_node_and_equals_the_single_node_build(
-        fountain, single_node, cluster, tmp_path, record_property):
-    cluster.ensure_workers()
+        cluster, reference_driver, fountain, single_node, tmp_path, record_property):
+    workers_up = cluster.start_workers()
     spill, store = tmp_path / "spill", tmp_path / "store"
     num_shards = -(-fountain["num_images"] // BUILD.shard_images)
     assert num_shards == 7  # several shards per worker
-    spec = {"jobs": [{"kind": "build", "model": fountain["model"], "images": fountain["images"], "store": store,
-                      "spill": spill}]}
+    spec = {"wait_resources": list(WORKERS), "jobs": [
+        {"kind": "build", "model": fountain["model"], "images": fountain["images"], "store": store, "spill": spill}]}
     driver = Driver("jobs", spec, cluster.env(), tmp_path / "driver")
     try:
+        workers_up()
         seen = _kill_mid_job(cluster, driver, lambda: _markers(spill), num_shards, [MAP_ACTORS])
         (result,) = driver.finish()
     finally:
@@ -421,15 +511,16 @@ def test_build_finishes_after_losing_a_worker_node_and_equals_the_single_node_bu
 
 
 def test_batch_finishes_after_losing_a_worker_node_and_equals_the_single_node_batch(
-        fountain, single_node, cluster, tmp_path, record_property):
-    cluster.ensure_workers()
+        cluster, reference_driver, fountain, single_node, tmp_path, record_property):
+    workers_up = cluster.start_workers()
     out = tmp_path / "batch"
     parts = out / "parts"
     total = len(fountain["queries"])
-    spec = {"jobs": [{"kind": "batch", "manifest": fountain["batch_manifest"], "codebook": single_node["store"],
-                      "out": out}]}
+    spec = {"wait_resources": list(WORKERS), "jobs": [
+        {"kind": "batch", "manifest": fountain["batch_manifest"], "codebook": single_node["store"], "out": out}]}
     driver = Driver("jobs", spec, cluster.env(), tmp_path / "driver")
     try:
+        workers_up()
         seen = _kill_mid_job(cluster, driver, lambda: len(list(parts.glob("part-*.parquet"))), total, BATCH_ACTORS)
         (result,) = driver.finish()
     finally:
@@ -538,20 +629,22 @@ def _client(url: str, bodies: list[bytes], stop: threading.Event, log: list) -> 
 
 
 def test_service_keeps_answering_while_a_worker_node_dies_and_comes_back(
-        fountain, single_node, cluster, tmp_path, record_property):
+        cluster, reference_driver, fountain, single_node, tmp_path, record_property):
     from fuseloc.serving.config import ServeConfig
 
-    cluster.ensure_workers()
+    workers_up = cluster.start_workers()
     port = _free_port()
     # pnp_budget_s: RANSAC's time budget, generous here: on a shared 2-core machine one replica
     # answering both clients may be starved of CPU, and a timed-out PnP would count as a failure
     config = ServeConfig(map=str(single_node["store"]), port=port, num_replicas=2, replica_cpus=0.5, extract=False,
                          health_check_period_s=1.0, health_check_timeout_s=10.0, poll_interval_s=2.0,
                          pnp_budget_s=30.0)
-    bodies = _query_bodies(single_node["store"], fountain)
-    driver = Driver("serve", {"config": config.to_dict()}, cluster.env(), tmp_path / "serve")
+    driver = Driver("serve", {"config": config.to_dict(), "wait_resources": list(WORKERS)}, cluster.env(),
+                    tmp_path / "serve")
     stop, log, clients = threading.Event(), [], []
     try:
+        bodies = _query_bodies(single_node["store"], fountain)  # while the driver and a returning worker start
+        workers_up()
         ready = driver.next(timeout=300)
         assert ready.get("ready"), ready
         status = Status(driver)
@@ -577,7 +670,9 @@ def test_service_keeps_answering_while_a_worker_node_dies_and_comes_back(
         _wait_for(lambda: status.running() == 2 and cluster.node_ids["worker-a"] in status.nodes(), 180,
                   "the replica to come back on the returned node")
         t_recovered = status.latest["t"]
-        time.sleep(3.0)  # and keeps answering on both
+        # and keeps answering on both
+        _wait_for(lambda: sum(1 for e in log if e[0] > t_recovered) >= MIN_REQUESTS_AFTER_RECOVERY, 120,
+                  f"{MIN_REQUESTS_AFTER_RECOVERY} requests after the recovery")
     finally:
         stop.set()
         for t in clients:
@@ -610,4 +705,5 @@ def test_service_keeps_answering_while_a_worker_node_dies_and_comes_back(
     print(f"\nservice through a node loss: {json.dumps(figures)}")
     assert len(during) >= MIN_REQUESTS_DURING_LOSS, figures
     assert len(failed) <= MAX_FAILED_FRACTION * len(during), figures
-    assert after and all(e[2] for e in after), figures  # recovered: every request after it answered
+    # recovered: every request after it answered
+    assert len(after) >= MIN_REQUESTS_AFTER_RECOVERY and all(e[2] for e in after), figures
