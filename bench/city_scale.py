@@ -103,6 +103,7 @@ class Run:
             raise SystemExit(f"stage {name} failed (exit {proc.returncode}); see {log}")
         result = {"stage": name, "command": shlex.join(cmd), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
                   "peak_rss_mb": round(usage.peak_rss / 2**20), "peak_pss_mb": round(usage.peak_pss / 2**20),
+                  "peak_process_mb": round(usage.peak_process_pss / 2**20), "peak_process": usage.peak_process,
                   "load_start": round(load0, 2),
                   "load_end": round(os.getloadavg()[0], 2), "exit_code": proc.returncode, "finished": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                   "stdout_tail": stdout.strip().splitlines()[-40:]}
@@ -287,8 +288,8 @@ def main(argv=None) -> int:
     run_all(run, set(args.stages) if args.stages else None)
     records = run.records()
     summary = {"preset": args.preset, "seed": args.seed, "feature": args.feature, "workers": args.workers,
-               "stages": {k: {f: v.get(f) for f in ("wall_s", "cpu_s", "peak_pss_mb", "peak_rss_mb", "load_start",
-                                                   "load_end")}
+               "stages": {k: {f: v.get(f) for f in ("wall_s", "cpu_s", "peak_pss_mb", "peak_rss_mb", "peak_process_mb",
+                                                   "peak_process", "load_start", "load_end")}
                           for k, v in records.items()},
                "map": map_figures(run, records) if "geometry" in records else None,
                "geometry_stages": geometry_stages(records) if "geometry" in records else None,

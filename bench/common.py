@@ -22,11 +22,15 @@ def load_average() -> str:
 
 @dataclass(frozen=True)
 class TreeUsage:
-    """What a process tree used: peak summed RSS and PSS (bytes) and CPU seconds."""
+    """What a process tree used: peak summed RSS and PSS (bytes), CPU seconds, and the largest
+    PSS any one process of it reached (bytes) with that process's name (a Ray worker's is its
+    actor or task: `ray::MapWorker`)."""
 
     peak_rss: int
     peak_pss: int
     cpu_s: float
+    peak_process_pss: int = 0
+    peak_process: str = ""
 
 
 class TreeSampler(threading.Thread):
@@ -47,7 +51,8 @@ class TreeSampler(threading.Thread):
 
         self.root = psutil.Process(pid)
         self.period_s = period_s
-        self.peak_rss = self.peak_pss = 0
+        self.peak_rss = self.peak_pss = self.peak_process_pss = 0
+        self.peak_process = ""
         self._cpu: dict[tuple[int, float], float] = {}
         self._halt = threading.Event()
 
@@ -64,8 +69,10 @@ class TreeSampler(threading.Thread):
             try:
                 with p.oneshot():
                     mem = p.memory_full_info()
-                    rss += mem.rss
-                    pss += getattr(mem, "pss", mem.rss)
+                    own = getattr(mem, "pss", mem.rss)
+                    rss, pss = rss + mem.rss, pss + own
+                    if own > self.peak_process_pss:
+                        self.peak_process_pss, self.peak_process = own, p.name()
                     t = p.cpu_times()
                     self._cpu[(p.pid, p.create_time())] = t.user + t.system + t.children_user + t.children_system
             except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
@@ -81,7 +88,8 @@ class TreeSampler(threading.Thread):
     def stop(self) -> TreeUsage:
         self._halt.set()
         self.join()
-        return TreeUsage(self.peak_rss, self.peak_pss, sum(self._cpu.values()))
+        return TreeUsage(self.peak_rss, self.peak_pss, sum(self._cpu.values()), self.peak_process_pss,
+                         self.peak_process)
 
 
 def set_threads(n: int) -> None:

@@ -20,7 +20,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 from bench.common import ROOT, STRECHA, load_average, markdown_table
 

@@ -822,7 +822,7 @@ def localizability_table(names: list[str], out_root: Path, feature: dict | None)
 
 def bench_sections(names: list[str], out_root: Path, feature: dict | None, lightglue: bool,
                    diagnose: bool = True, cached_only: bool = False) -> str:
-    from fuseloc.pipeline.localizability import MIN_POINTS, localizable_share, scene_query_localizability
+    from fuseloc.pipeline.localizability import MIN_POINTS, scene_query_localizability
     from fuseloc.storage.colmap import read_model
 
     by_seed, diagnoses, localizable = {}, {}, {}

@@ -191,7 +191,7 @@ def main(argv=None) -> int:
         print(f"| {p} | {dim} | " + " | ".join(cells) + f" | {tf:.1f} | {te:.2f} |", flush=True)
         print(f"  ({load_average()} after {p})", flush=True)
     if args.dataset:
-        print(f"\nR@1 by pose (top-1 camera within 10 m and 45 deg of the query's); oracle: the share of queries for which some database image is correct\n")
+        print("\nR@1 by pose (top-1 camera within 10 m and 45 deg of the query's); oracle: the share of queries for which some database image is correct\n")
         oracle = {g: float(np.mean([any(pose_close(centres[i], axes[i], centres[j], axes[j]) for j in db) for i in q]))
                   for g, q in qsets.items()}
         print("| preset | " + " | ".join(groups) + " | all |")

@@ -87,6 +87,18 @@ def service_rates(summary: dict) -> dict[int, float]:
     return rates
 
 
+def _largest_process(summaries: list[dict]) -> str:
+    """The largest single process of the build stages, per measured run."""
+    parts = []
+    for s in summaries:
+        build = [(st["peak_process_mb"], st.get("peak_process") or "?", name) for name, st in s["stages"].items()
+                 if name.split("-")[0] in BUILD_STAGES and st.get("peak_process_mb") is not None]
+        if build:
+            mb, proc, stage = max(build)
+            parts.append(f"`{s['preset']}` ({s['map']['db_images']:,} images) {mb:,} MB PSS ({proc}, {stage})")
+    return ("the largest process of a build stage: " + ", ".join(parts) + ".") if parts else "not measured."
+
+
 def _mb(mb: int | None) -> str:
     return "n/a" if mb is None else f"{mb:,}"
 
@@ -125,11 +137,13 @@ def report(summaries: list[dict]) -> str:
             pss = st.get("peak_pss_mb")
             above = ("" if name in ("ray-idle", "render") or pss is None or idle_pss is None
                      else f"{pss - idle_pss:+,}")
+            largest = st.get("peak_process_mb")
+            largest = "n/a" if largest is None else f"{largest:,} ({st.get('peak_process') or '?'})"
             rows.append([name, _fmt_s(st["wall_s"]), _fmt_s(st["cpu_s"]), _mb(pss), above, _mb(st.get("peak_rss_mb")),
-                         f"{st['load_start']:.1f} / {st['load_end']:.1f}"])
+                         largest, f"{st['load_start']:.1f} / {st['load_end']:.1f}"])
         total = sum(st["wall_s"] for n, st in s["stages"].items() if n not in ("render", "ray-idle"))
         out += [markdown_table(["stage", "wall", "CPU", "peak PSS MB", "vs idle Ray", "peak RSS MB",
-                                "load (start / end)"], rows), "",
+                                "largest process, PSS MB", "load (start / end)"], rows), "",
                 f"End to end without the render: {_fmt_s(total)}.", ""]
         acc = s.get("accuracy") or {}
         if acc:
@@ -173,8 +187,9 @@ def report(summaries: list[dict]) -> str:
             + ", ".join(f"{k} {_fmt_s(v)}" for k, v in serial.items()) + ".",
             f"Store: {bytes_per_point:.0f} bytes per point -> {REAL_CITY['points'] * bytes_per_point / 2**30:.1f} GiB "
             "for the real city (one version).",
-            "Peak memory per worker: bounded by the extraction budget (docs/extraction.md) and one shard; "
-            "it does not grow with the map (bench/build_memory.py).", ""]
+            "Peak memory per worker: " + _largest_process(summaries)
+            + " It is bounded by the extraction budget (docs/extraction.md) and one shard, and does not grow "
+            "with the map (bench/build_memory.py).", ""]
     if rates:
         per_replica = max(v / r for r, v in rates.items())
         out += [f"Replicas for a target rate: {per_replica:.1f} localizations/s per replica measured here, so "
