@@ -53,6 +53,12 @@ def trained(strecha_views):
     return _train(strecha_views)
 
 
+@pytest.fixture(scope="module")
+def descriptors(strecha_views, trained):
+    """The trained descriptor of every image `[N x D]`, computed once for the module."""
+    return np.stack([trained.extract(im) for im in strecha_views[0]])
+
+
 def test_training_is_deterministic_for_a_seed(strecha_views, trained):
     again = _train(strecha_views).state()
     first = trained.state()
@@ -62,14 +68,14 @@ def test_training_is_deterministic_for_a_seed(strecha_views, trained):
     assert trained.stats["loss_end"] < trained.stats["loss_start"]  # it learned something
 
 
-def test_stored_descriptor_reloads_to_identical_retrieval(strecha_views, trained, tmp_path):
+def test_stored_descriptor_reloads_to_identical_retrieval(strecha_views, trained, descriptors, tmp_path):
     images, _, _, _, query = strecha_views
     path = tmp_path / "place.npz"
     np.savez(path, **trained.state())  # plain arrays, as the map stores the VLAD vocabulary
     with np.load(path, allow_pickle=False) as f:
         state = {k: f[k] for k in f.files}
     reloaded = get_global_extractor(CONFIG, state=state)
-    before = np.stack([trained.extract(im) for im in images])
+    before = descriptors  # the trained extractor's, before the round trip
     after = np.stack([reloaded.extract(im) for im in images])
     assert np.array_equal(before, after)
     q, db = np.flatnonzero(query), np.flatnonzero(~query)
@@ -81,10 +87,10 @@ def test_stored_descriptor_reloads_to_identical_retrieval(strecha_views, trained
     assert np.array_equal(encoder.global_(images[q[0]], None), before[q[0]])
 
 
-def test_trained_descriptor_retrieves_held_out_views_better_than_chance(strecha_views, trained):
+def test_trained_descriptor_retrieves_held_out_views_better_than_chance(strecha_views, descriptors):
     images, centres, axes, scene, query = strecha_views
     q, db = np.flatnonzero(query), np.flatnonzero(~query)
-    desc = np.stack([trained.extract(im) for im in images])
+    desc = descriptors
     top = db[nearest_database_images(desc[q], desc[db], 1)[0][:, 0]]
 
     def correct(i, j):  # same place: within 10 m, looking within 45 deg
@@ -103,8 +109,8 @@ def test_bad_input_is_refused_clearly(strecha_views, trained):
         place_pairs(far)
     with pytest.raises(ShapeError, match="has a positive"):  # before any image is described
         PlaceExtractor(CONFIG, TINY).fit([images[j] for j in db], views=far)
-    with pytest.raises(ShapeError, match="images but"):
-        PlaceExtractor(CONFIG, TINY).fit([images[j] for j in db[:-1]], views=DatabaseViews(centres[db], axes[db]))
+    with pytest.raises(ShapeError, match="2 database images but"):  # two images are enough to show the count check
+        PlaceExtractor(CONFIG, TINY).fit([images[j] for j in db[:2]], views=DatabaseViews(centres[db], axes[db]))
     with pytest.raises(ShapeError, match="poses"):
         PlaceExtractor(CONFIG, TINY).fit([images[j] for j in db])
     with pytest.raises(NotFittedError):
