@@ -84,3 +84,26 @@ def s3_server():
         else:
             os.environ[k] = v
     server.stop()
+
+
+#: `fuseloc run` flags of the small Strecha fountain run: SIFT at ~640 px (512 keypoints), VLAD-16
+#: over the same SIFT descriptors (no published place-recognition weights can be had here)
+FOUNTAIN_SIFT = ["--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--vlad-clusters", "16"]
+
+
+@pytest.fixture(scope="session")
+def fountain_sift_run(strecha_root, tmp_path_factory):
+    """Strecha fountain-P11 imported as a dataset (7 database images with ground-truth poses and
+    no points, 4 held-out queries), then `fuseloc run --preset fuseloc-heavy` with FOUNTAIN_SIFT,
+    once per session: {"manifest", "out", "code"}. Its folder holds the caches the run made (the
+    features, the triangulated map, the VLAD vocabulary and database descriptors, the fused
+    codebook), shared by tests/test_end_to_end.py (which checks the run and adds runs and stage
+    commands to the folder) and tests/test_batch_eval.py (which localizes with the codebook and
+    adds its queries' features to the feature store)."""
+    from fuseloc.jobs.cli import main
+    from fuseloc.storage.strecha import import_strecha
+
+    manifest = import_strecha(strecha_root / "fountain-P11", tmp_path_factory.mktemp("fountain"))
+    out = tmp_path_factory.mktemp("fountain_run")
+    code = main(["run", str(manifest), "--preset", "fuseloc-heavy", "--out", str(out), *FOUNTAIN_SIFT, "--no-plots"])
+    return {"manifest": manifest, "out": out, "code": code}

@@ -3,10 +3,12 @@
 Real data end to end: Strecha fountain-P11 (7 map images with ground-truth poses), a map
 triangulated from SIFT (~640 px, 512 keypoints), a VLAD-16 vocabulary over the same SIFT
 descriptors (the real offline global descriptor; no published place-recognition weights can
-be had here) and the fused heavy codebook. The query list is fountain's 4 held-out images plus
-one image of another scene (entry-P10, with its true pose), which must come out as a failure
-record. Both paths run the same extractors, codebook and RANSAC seed, so the batch poses must
-equal `localize_queries`' to 1e-6. One real local Ray session (`ray_session`).
+be had here) and the fused heavy codebook: those of the session's `fuseloc run` on fountain
+(`fountain_sift_run` in conftest.py, checked by tests/test_end_to_end.py), found by the same
+stage functions. The query list is fountain's 4 held-out images plus one image of another scene
+(entry-P10, with its true pose), which must come out as a failure record. Both paths run the
+same extractors, codebook and RANSAC seed, so the batch poses must equal `localize_queries'` to
+1e-6. One real local Ray session (`ray_session`).
 """
 from __future__ import annotations
 
@@ -52,10 +54,11 @@ def _with_queries(manifest_path, entries, truth, out_dir):
 
 
 @pytest.fixture(scope="module")
-def fountain(strecha_root, tmp_path_factory):
+def fountain(strecha_root, fountain_sift_run, tmp_path_factory):
     """Map + codebook (npz and store), manifests, and the single-process localization."""
+    assert fountain_sift_run["code"] == 0
     out = tmp_path_factory.mktemp("batch")
-    fountain = import_strecha(strecha_root / "fountain-P11", out / "fountain")
+    fountain = fountain_sift_run["manifest"]
     entry = import_strecha(strecha_root / "entry-P10", out / "entry")
     fm, em = load_manifest(fountain).resolve(), load_manifest(entry).resolve()
     assert fm.images == em.images  # both name images relative to the Strecha root
@@ -69,11 +72,15 @@ def fountain(strecha_root, tmp_path_factory):
 
     config = PIPELINE_PRESETS["fuseloc-heavy"].with_feature(name="sift", max_keypoints=512, resize_max=640)
     config = replace(config, global_descriptor=replace(config.global_descriptor, num_clusters=16))
-    features = out / "features"
-    model = map_model(fountain, config, out)
+    # the map, database features and descriptors and the codebook: the session run's (its caches)
+    cache = fountain_sift_run["out"]
+    features = cache / "features"
+    model = map_model(fountain, config, cache)
     extract_local(fountain, config.feature, features, "db")
-    db_globals = extract_global(fountain, config.global_descriptor, out, "db", features)
-    codebook = build_codebook_stage(model, config.feature, features, db_globals, config.fusion, out)
+    db_globals = extract_global(fountain, config.global_descriptor, cache, "db", features)
+    codebook = build_codebook_stage(model, config.feature, features, db_globals, config.fusion, cache)
+    recorded = json.loads((cache / "heavy-fuse-l0.7-random-0-gunit" / "config.json").read_text())
+    assert (recorded["model"], recorded["codebook"]) == (str(model), str(codebook))  # the run's, found
     store = out / "store"
     version = import_codebook(codebook, store)
     single = localize_queries(full, codebook, config.localizer, out / "single", feature_dir=features, global_dir=out)

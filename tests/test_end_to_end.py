@@ -5,6 +5,9 @@ vocabulary (16 words over the same SIFT descriptors: the real offline global des
 published place-recognition weights can be had here), builds the fused codebook, localizes the
 queries and scores them against the ground truth. Then the local-only codebook and the
 hierarchical baseline on the same caches, the stage commands, and bad inputs.
+
+The import and the heavy run are the session's (`fountain_sift_run` in conftest.py: the batch
+tests localize with the same map and codebook); this module checks what that run wrote.
 """
 from __future__ import annotations
 
@@ -14,29 +17,29 @@ import shutil
 import numpy as np
 import pytest
 
+from conftest import FOUNTAIN_SIFT
 from fuseloc.jobs.cli import main
 from fuseloc.storage.codebook_file import load_codebook
 from fuseloc.storage.poses import read_poses
 from fuseloc.storage.records import read_records
-from fuseloc.storage.strecha import import_strecha
 
-SMALL = ["--feature", "sift", "--max-keypoints", "512", "--resize-max", "640", "--vlad-clusters", "16", "--no-plots"]
+SMALL = [*FOUNTAIN_SIFT, "--no-plots"]
 # Measured: 4/4 queries within (0.25 m, 2 deg) for heavy, light and vanilla (median ~1 cm);
 # the floor leaves room for one query lost to RANSAC/platform differences.
 MIN_RECALL = 0.75
 
 
 @pytest.fixture(scope="module")
-def manifest(strecha_root, tmp_path_factory):
-    return import_strecha(strecha_root / "fountain-P11", tmp_path_factory.mktemp("fountain"))
+def manifest(fountain_sift_run):
+    return fountain_sift_run["manifest"]
 
 
 @pytest.fixture(scope="module")
-def runs(manifest, tmp_path_factory):
-    """`fuseloc run` with the heavy preset, then vanilla into the same folder (shared caches)."""
-    out = tmp_path_factory.mktemp("runs")
-    codes = {p: main(["run", str(manifest), "--preset", p, "--out", str(out), *SMALL])
-             for p in ("fuseloc-heavy", "vanilla")}
+def runs(fountain_sift_run, manifest):
+    """`fuseloc run` with the heavy preset (the session's), then vanilla into the same folder (shared caches)."""
+    out = fountain_sift_run["out"]
+    codes = {"fuseloc-heavy": fountain_sift_run["code"],
+             "vanilla": main(["run", str(manifest), "--preset", "vanilla", "--out", str(out), *SMALL])}
     return out, codes
 
 
