@@ -7,7 +7,7 @@ be had here) and the fused heavy codebook: those of the session's `fuseloc run` 
 (`fountain_sift_run` in conftest.py, checked by tests/test_end_to_end.py), found by the same
 stage functions. The query list is fountain's 4 held-out images plus one image of another scene
 (entry-P10, with its true pose), which must come out as a failure record. Both paths run the
-same extractors, codebook and RANSAC seed, so the batch poses must equal `localize_queries'` to
+same extractors, codebook and RANSAC seed, so the batch poses must equal `localize_queries`' to
 1e-6. One real local Ray session (`ray_session`).
 """
 from __future__ import annotations
