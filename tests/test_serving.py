@@ -554,22 +554,29 @@ def test_openapi_schema_is_valid_and_declares_what_the_service_answers(service):
 
 
 def test_schemathesis_with_all_checks(service, tmp_path):
-    """schemathesis 4 with every check against the running service, for ~40 s (coverage and
-    fuzzing phases, one worker). tests/schemathesis.toml says which refusals of a schema-valid
-    binary body count as accepting it, and why."""
+    """schemathesis 4 with every check against the running service: every phase once over every
+    operation (examples, coverage, fuzzing: a fixed number of generated cases per operation,
+    seed 0, one worker; a count, not a time budget, so the run does the same work however loaded
+    the machine is). tests/schemathesis.toml sets that count and says which refusals of a
+    schema-valid binary body count as accepting it, and why."""
     config = Path(__file__).with_name("schemathesis.toml")
     st = Path(sys.executable).with_name("st")
     command = [str(st), "--config-file", str(config), "run", f"{service['url']}/openapi.json", "--checks", "all",
-               "--max-time", "40", "--workers", "1", "--request-timeout", "20", "--seed", "0"]
+               "--workers", "1", "--request-timeout", "20", "--seed", "0"]
     t = time.perf_counter()
     run = subprocess.run(command, capture_output=True, text=True, timeout=150, cwd=tmp_path)
-    summary = [line for line in run.stdout.splitlines() if "generated" in line or " passed" in line]
+    summary = [line.strip() for line in run.stdout.splitlines()
+               if any(word in line for word in ("generated", " passed", "Selected:", "Tested:"))]
     print(f"schemathesis ({time.perf_counter() - t:.0f} s): {' | '.join(summary)}")
     if run.returncode != 0:  # the failures, with long byte strings shortened
         report = run.stdout[run.stdout.find("FAILURES"):run.stdout.find("SUMMARY")] or run.stdout[-4000:]
         report = re.sub(r"((\\x[0-9a-f]{2})|[^\x20-\x7e\n]){40,}", "<bytes>", report)
         pytest.fail(f"schemathesis failed:\n{report[:8000]}\n{run.stderr[-2000:]}")
     assert "Fuzzing" in run.stdout and "Coverage" in run.stdout
+    # every operation of the schema was selected and tested
+    (selected, total), tested = re.search(r"Selected: (\d+)/(\d+)", run.stdout).groups(), \
+        re.search(r"Tested: (\d+)", run.stdout).group(1)
+    assert int(total) >= 3 and selected == total == tested, summary
     assert service["http"].get("/healthz").json()["internal_errors"] == 0
 
 
