@@ -74,8 +74,10 @@ def _publish_worker(url: str, staging_id: str) -> str:
     return CodebookStore(url).resume(staging_id).publish()
 
 
-def _follow_latest(url: str, ready_file: str, want: str, timeout_s: float) -> list[str]:
-    """A long-lived reader: one CodebookStore, polled like a Serve replica with follow_latest."""
+def _follow_latest(url: str, ready_file: str, want: str, timeout_s: float, poll_s: float = 0.5) -> list[str]:
+    """A long-lived reader: one CodebookStore, polled like a Serve replica with follow_latest
+    (every poll_s, as tests/test_serving.py's replicas; the service's default is 5 s). Each poll
+    is a listing the S3 server in the test process answers while the other version is written."""
     store = CodebookStore(url)
     first = store.versions()
     Path(ready_file).write_text(" ".join(first))
@@ -83,7 +85,7 @@ def _follow_latest(url: str, ready_file: str, want: str, timeout_s: float) -> li
     while time.time() < deadline:
         if store.latest() == want:
             return store.versions()
-        time.sleep(0.05)
+        time.sleep(poll_s)
     return store.versions()
 
 
