@@ -99,6 +99,12 @@ def _largest_process(summaries: list[dict]) -> str:
     return ("the largest process of a build stage: " + ", ".join(parts) + ".") if parts else "not measured."
 
 
+def _service_lines(lines: list[str]) -> list[str]:
+    """The load test's own output, without Ray's log lines that reach its stdout (`(raylet) ...`,
+    in terminal colours)."""
+    return [line for line in lines if "(raylet)" not in line and "\x1b[" not in line]
+
+
 def _mb(mb: int | None) -> str:
     return "n/a" if mb is None else f"{mb:,}"
 
@@ -157,7 +163,7 @@ def report(summaries: list[dict]) -> str:
         if rates:
             out += ["Service (load test, 4 clients): "
                     + ", ".join(f"{r} replica{'s' if r > 1 else ''}: {v:.1f} localizations/s" for r, v in rates.items())
-                    + ". Full output:", "", "```", *s["service"][-12:], "```", ""]
+                    + ". Full output:", "", "```", *_service_lines(s["service"])[-12:], "```", ""]
     if len(summaries) > 1:
         out += ["### The cost model, checked", "",
                 f"Fitted on `{base['preset']}` (serial and parallel CPU seconds per unit of work, above), "
