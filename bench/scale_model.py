@@ -1,11 +1,14 @@
 """A cost model of map building and serving, fitted on measured end-to-end runs
 (bench/city_scale.py), and the report that docs/scale.md holds.
 
-    .venv/bin/python -m bench.scale_model outputs/city-scale-small/summary.json outputs/city-scale/summary.json \\
+    .venv/bin/python -m bench.scale_model outputs/city-scale-tiny/summary.json outputs/city-scale-small/summary.json \\
+        outputs/city-scale/summary.json \\
         --doc docs/scale.md
 
-Each stage is split, Amdahl-style, into a serial part (the driver: planning, triangulation,
-publishing) and a parallel part (the Ray workers), from one run with `p` workers:
+Each stage's wall time is a fixed cost (process start, imports, Ray's start, model loading:
+the stage's wall time on the smallest run, `tiny`) plus its work, which is split, Amdahl-style,
+into a serial part (the driver: planning, triangulation, publishing) and a parallel part (the
+Ray workers), from one run with `p` workers (fixed cost taken off):
 
     wall = serial + parallel / p,    cpu = serial + parallel
     =>  parallel = (cpu - wall) * p / (p - 1),   serial = cpu - parallel      (clamped to >= 0)
@@ -16,9 +19,9 @@ workers'. (Inferred from a loaded machine's wall time, waiting for a core reads 
 
 Both parts scale with the stage's unit of work: database images for the geometry (pairs grow
 with images on a street drive), observations for the codebook, queries for encoding and the
-batch runs. A cluster of N nodes x C cores then takes serial + parallel / (N C) per stage. The
-model is fitted on the first (smallest) run and checked against the others: the prediction
-error per stage is printed and written beside the projection.
+batch runs. A cluster of N nodes x C cores then takes fixed + serial + parallel / (N C) per
+stage. The model is fitted on the second smallest run (`small`) and checked against the larger
+ones: the prediction error per stage is printed and written beside the projection.
 """
 from __future__ import annotations
 
@@ -59,22 +62,29 @@ def split(stage: dict, workers: int, driver_cpu: float | None = None) -> tuple[f
     return cpu - parallel, parallel
 
 
-def fit(summary: dict) -> dict[str, tuple[float, float]]:
-    """Per stage: (serial, parallel) CPU seconds per unit of work."""
+def fit(summary: dict, fixed: dict | None = None) -> dict[str, tuple[float, float, float]]:
+    """Per stage: (fixed wall seconds, serial and parallel CPU seconds per unit of work).
+
+    `fixed`: the stage records of a run with next to no work (the `tiny` scene): their wall and
+    CPU time are each stage's fixed cost (process start, imports, Ray's start, model loading),
+    taken off before the per-unit costs are fitted. Without it a small run's start-up reads as
+    work per unit and a large run is overpredicted many times."""
     units = summary["map"]
     geometry = summary.get("geometry_stages")
     driver = {"geometry": sum(geometry[k]["cpu_s"] for k in DRIVER_STAGES if k in geometry)} if geometry else {}
     model = {}
     for stage, unit in UNITS.items():
         if stage in summary["stages"] and units.get(unit):
-            s, p = split(summary["stages"][stage], summary["workers"], driver.get(stage))
-            model[stage] = (s / units[unit], p / units[unit])
+            st, base = summary["stages"][stage], (fixed or {}).get(stage) or {"wall_s": 0.0, "cpu_s": 0.0}
+            work = {"wall_s": max(0.0, st["wall_s"] - base["wall_s"]), "cpu_s": max(0.0, st["cpu_s"] - base["cpu_s"])}
+            s, p = split(work, summary["workers"], driver.get(stage))
+            model[stage] = (base["wall_s"], s / units[unit], p / units[unit])
     return model
 
 
 def predict(model: dict, units: dict, nodes: int, cores: int = NODE_CORES) -> dict[str, float]:
     """Wall seconds per stage on `nodes` x `cores`."""
-    return {stage: units[UNITS[stage]] * (s + p / (nodes * cores)) for stage, (s, p) in model.items()}
+    return {stage: f + units[UNITS[stage]] * (s + p / (nodes * cores)) for stage, (f, s, p) in model.items()}
 
 
 def service_rates(summary: dict) -> dict[int, float]:
@@ -120,8 +130,13 @@ def _accuracy_cell(c: dict) -> str:
 
 
 def report(summaries: list[dict]) -> str:
-    base = summaries[0]
-    model = fit(base)
+    """The section, from runs sorted by size. With three or more, the smallest gives the fixed
+    costs, the next the per-unit costs, and the others check them; with two, there are no fixed
+    costs and the larger checks the smaller's."""
+    fixed_run = summaries[0] if len(summaries) >= 3 else None
+    fixed = fixed_run["stages"] if fixed_run else None
+    base = summaries[1] if fixed_run else summaries[0]
+    model = fit(base, fixed)
     out = [SECTION, "",
            "Measured with `.venv/bin/python -m bench.city_scale --preset P --out DIR` (one run per scene), "
            "report by `.venv/bin/python -m bench.scale_model DIR/summary.json ... --doc docs/scale.md`. "
@@ -164,18 +179,24 @@ def report(summaries: list[dict]) -> str:
             out += ["Service (load test, 4 clients): "
                     + ", ".join(f"{r} replica{'s' if r > 1 else ''}: {v:.1f} localizations/s" for r, v in rates.items())
                     + ". Full output:", "", "```", *_service_lines(s["service"])[-12:], "```", ""]
-    if len(summaries) > 1:
+    checked = [s for s in summaries if s is not base and s is not fixed_run]
+    if checked:
+        fixed_text = (f"each stage's fixed cost is its wall time on `{fixed_run['preset']}` "
+                      f"({fixed_run['map']['db_images']} images, {fixed_run['map']['queries']} queries), "
+                      "and the serial and parallel CPU seconds per unit of work are fitted " if fixed_run else
+                      "serial and parallel CPU seconds per unit of work fitted ")
         out += ["### The cost model, checked", "",
-                f"Fitted on `{base['preset']}` (serial and parallel CPU seconds per unit of work, above), "
-                "predicting the other runs on their own machine and worker count:", ""]
+                f"Wall = fixed + units x (serial + parallel / cores): {fixed_text}on `{base['preset']}` "
+                f"(units: {', '.join(sorted(set(UNITS.values())))}), predicting the other runs on their own machine "
+                "and worker count:", ""]
         rows = []
-        for s in summaries[1:]:
+        for s in checked:
             pred = {k: v for k, v in predict(model, s["map"], 1, s["workers"]).items() if k in s["stages"]}
             for stage, wall in pred.items():
                 measured = s["stages"][stage]["wall_s"]
                 rows.append([s["preset"], stage, _fmt_s(wall), _fmt_s(measured), f"{100 * (wall - measured) / measured:+.0f} %"])
         out += [markdown_table(["run", "stage", "predicted", "measured", "error"], rows), ""]
-    fitted = fit(summaries[-1])  # the largest run's unit costs project the real city
+    fitted = fit(summaries[-1], fixed)  # the largest run's unit costs project the real city
     rates = service_rates(summaries[-1])
     m = summaries[-1]["map"]
     bytes_per_point = m["store_bytes"] / max(1, m["points"])
@@ -188,7 +209,7 @@ def report(summaries: list[dict]) -> str:
         pred = predict({k: v for k, v in fitted.items() if k in BUILD_STAGES}, REAL_CITY, nodes)
         rows.append([str(nodes), *[_fmt_s(pred.get(k, float("nan"))) for k in BUILD_STAGES], _fmt_s(sum(pred.values()))])
     out += [markdown_table(["nodes", *BUILD_STAGES, "build"], rows), ""]
-    serial = {k: REAL_CITY[UNITS[k]] * v[0] for k, v in fitted.items() if k in BUILD_STAGES}
+    serial = {k: f + REAL_CITY[UNITS[k]] * v for k, (f, v, _) in fitted.items() if k in BUILD_STAGES}
     out += ["Serial (driver) part that no node count removes: "
             + ", ".join(f"{k} {_fmt_s(v)}" for k, v in serial.items()) + ".",
             f"Store: {bytes_per_point:.0f} bytes per point -> {REAL_CITY['points'] * bytes_per_point / 2**30:.1f} GiB "
