@@ -1,6 +1,7 @@
 """Map geometry on Ray (jobs/map_geometry.py) against the single-process path it shares its stages
 with (pipeline/triangulation.py). Real parts: five of fountain-P11's database photographs with
-their ground-truth poses, pycolmap SIFT at 640 px, mutual-NN matching, verification against the
+their ground-truth poses, pycolmap SIFT at 480 px (512 keypoints: the equality of the two paths
+does not depend on the resolution), mutual-NN matching, verification against the
 known poses, COLMAP's triangulator, and the session's real local Ray cluster with two workers.
 
 Tolerance of "the same model": the Ray path writes the same features (one file per image, the
@@ -31,7 +32,7 @@ from fuseloc.storage.manifest import load_manifest
 from fuseloc.storage.pairs import read_pair_matches
 from fuseloc.storage.strecha import import_strecha
 
-FEATURE = default_config("sift", max_keypoints=1024, resize_max=640)
+FEATURE = default_config("sift", max_keypoints=512, resize_max=480)
 MATCHER = MatcherConfig("mnn")
 # 5 images, 10 pairs: 3 extraction shards (2 + 2 + 1 images), 3 matching shards (4 + 4 + 2 pairs)
 GEOMETRY = GeometryConfig(actors=2, shard_images=2, shard_pairs=4, keep_work=True)
@@ -55,6 +56,7 @@ def _tracks(rec: pycolmap.Reconstruction) -> dict[frozenset, np.ndarray]:
 def _assert_same_model(model, expected) -> None:
     rec, ref = read_model(model), read_model(expected)
     stats, ref_stats = model_stats(rec), model_stats(ref)
+    assert ref_stats["points"] > 100  # a real model to compare, not two empty ones
     for key in ("registered_images", "points", "observations"):
         assert stats[key] == ref_stats[key], key
     assert sorted(im.name for im in rec.images.values()) == sorted(im.name for im in ref.images.values())
@@ -141,7 +143,8 @@ def test_a_failed_shard_is_a_clear_error(scene, ray_session, tmp_path, capsys):
     with pytest.raises(ShardFailed, match=rf"extract shard 0 \(2 images from {bad}\): .*cannot read image .*{bad}"):
         triangulate_map_on_ray(images, scene["reference"], FEATURE, MATCHER, tmp_path / "maps",
                                geometry=GEOMETRY, progress=False)
-    assert not MapPaths(tmp_path / "maps" / "map-sift-k1024-r640-mnn").complete
+    assert (tmp_path / "maps" / f"map-{FEATURE.tag}-mnn").is_dir()  # the run folder exists, unfinished
+    assert not MapPaths(tmp_path / "maps" / f"map-{FEATURE.tag}-mnn").complete
     with pytest.raises(FuseLocError, match="actors must be >= 0"):
         GeometryConfig(actors=-1)
     code = cli_main(["map", "triangulate", str(scene["manifest"]), "--feature", "sift", "--actors", "-1",
