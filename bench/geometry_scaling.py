@@ -165,9 +165,18 @@ def section(args, results: dict[int, dict], ray_start_s: float, command: str, sm
                  else ""), ""]
     loads = {a: r["load"].removeprefix("load average ") for a, r in results.items()}
     busy = max(float(v.split()[0]) for v in loads.values()) > (os.cpu_count() or 1)
+    # The load average counts every runnable thread, those of other sessions' lowest-priority work
+    # too; the share probe says whether this benchmark had the cores all the same.
+    had_cores = bool(probe) and probe["gain"] >= 1.8
+    caveat = ""
+    if busy and had_cores:
+        caveat = (" The load average counts other sessions' work too, but the share probe shows the benchmark had "
+                  "the cores (other work ran at the lowest priority in its own scheduler groups).")
+    elif busy:
+        caveat = (" The machine was shared and loaded beyond its cores: these figures are ratios under load, "
+                  "not the scaling of an idle machine; rerun the command on a quiet one.")
     lines += ["Load average at each configuration's end: " + "; ".join(f"{_label(a)}: {v}" for a, v in loads.items())
-              + "." + (" The machine was shared and loaded beyond its cores: these figures are ratios under load, "
-                       "not the scaling of an idle machine; rerun the command on a quiet one." if busy else ""), ""]
+              + "." + caveat, ""]
     if small:
         lines += [f"Small maps (the first {small_n} images, {small[2]['pairs']} pairs): 2 Ray workers "
                   f"{small[2]['stages_wall_s']:.1f} s, single process {small[0]['stages_wall_s']:.1f} s "
