@@ -148,7 +148,7 @@ def report(summaries: list[dict]) -> str:
         m = s["map"]
         idle = s["stages"].get("ray-idle", {})
         idle_pss, idle_rss = idle.get("peak_pss_mb"), idle.get("peak_rss_mb")
-        out += [f"### `{s['preset']}` (seed {s['seed']}, {s['feature']}, {s['workers']} workers)", "",
+        out += [f"### `{s['preset']}` (seed {s['seed']}, {s['feature']}, {s['workers']} worker{'s' if s['workers'] != 1 else ''})", "",
                 f"Map: {m['db_images']:,} database images, {m['points']:,} points, {m['observations']:,} "
                 f"observations; {m['queries']:,} queries; fused store {m['store_bytes'] / 2**20:.0f} MB "
                 f"(local-only {m['vanilla_store_bytes'] / 2**20:.0f} MB). Ray's idle footprint: "
