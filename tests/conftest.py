@@ -107,3 +107,22 @@ def fountain_sift_run(strecha_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("fountain_run")
     code = main(["run", str(manifest), "--preset", "fuseloc-heavy", "--out", str(out), *FOUNTAIN_SIFT, "--no-plots"])
     return {"manifest": manifest, "out": out, "code": code}
+
+
+def manifest_with_queries(manifest, entries, out_dir, truth=None):
+    """A copy of a dataset manifest in `out_dir` with the query list `entries` and their ground
+    truth (`truth`: {name: cam_from_world}; None: the manifest's own, for those entries)."""
+    from dataclasses import replace
+
+    from fuseloc.storage.manifest import load_manifest, save_manifest
+    from fuseloc.storage.poses import read_poses, write_poses
+    from fuseloc.storage.queries import write_query_list
+
+    m = load_manifest(manifest).resolve()
+    if truth is None:
+        own = read_poses(m.ground_truth)
+        truth = {q.name: own[q.name] for q in entries}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    m = replace(m, queries=write_query_list(entries, out_dir / "queries.txt"),
+                ground_truth=write_poses(truth, out_dir / "ground_truth.txt"), source=None)
+    return save_manifest(m, out_dir)

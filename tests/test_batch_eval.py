@@ -17,12 +17,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import manifest_with_queries
 
 from fuseloc.core.errors import FuseLocError
 from fuseloc.jobs.batch_localize import BATCH_PRESETS, PARTS_DIR, localize_batch
 from fuseloc.jobs.cli import main
 from fuseloc.jobs.localize_set import (
-    PIPELINE_PRESETS,
     build_codebook_stage,
     extract_global,
     extract_local,
@@ -31,26 +31,18 @@ from fuseloc.jobs.localize_set import (
     map_model,
     records_path,
 )
+from fuseloc.jobs.run_cli import read_run_config
 from fuseloc.storage.codebook_store import VersionNotFound, import_codebook
 from fuseloc.storage.feature_store import MissingFeaturesError
-from fuseloc.storage.manifest import load_manifest, save_manifest
-from fuseloc.storage.poses import read_poses, write_poses
-from fuseloc.storage.queries import read_query_list, write_query_list
+from fuseloc.storage.manifest import load_manifest
+from fuseloc.storage.poses import read_poses
+from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.records import read_records
 from fuseloc.storage.strecha import import_strecha
 
 OTHER_SCENE = "entry-P10/images/0001.jpg"
 # Two 0.5-CPU actors fit the test session's 2 CPUs beside whatever else runs in it.
 SMALL_RUN = replace(BATCH_PRESETS["heavy"], batch_size=2, extract_cpus=0.5, match_cpus=0.5)
-
-
-def _with_queries(manifest_path, entries, truth, out_dir):
-    """A copy of a dataset manifest in `out_dir` with another query list and ground truth."""
-    m = load_manifest(manifest_path).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    m = replace(m, queries=write_query_list(entries, out_dir / "queries.txt"),
-                ground_truth=write_poses(truth, out_dir / "ground_truth.txt"), source=None)
-    return save_manifest(m, out_dir)
 
 
 @pytest.fixture(scope="module")
@@ -65,21 +57,22 @@ def fountain(strecha_root, fountain_sift_run, tmp_path_factory):
     queries = read_query_list(fm.queries) + [q for q in read_query_list(em.queries) if q.name == OTHER_SCENE]
     truth = {**read_poses(fm.ground_truth), OTHER_SCENE: read_poses(em.ground_truth)[OTHER_SCENE]}
     assert len(queries) == 5
-    full = _with_queries(fountain, queries, truth, out / "full")
+    full = manifest_with_queries(fountain, queries, out / "full", truth)
     # the first run's subset: two fountain queries and the other scene's image
     subset = [queries[0], queries[1], queries[4]]
-    part = _with_queries(fountain, subset, {q.name: truth[q.name] for q in subset}, out / "subset")
+    part = manifest_with_queries(fountain, subset, out / "subset", {q.name: truth[q.name] for q in subset})
 
-    config = PIPELINE_PRESETS["fuseloc-heavy"].with_feature(name="sift", max_keypoints=512, resize_max=640)
-    config = replace(config, global_descriptor=replace(config.global_descriptor, num_clusters=16))
-    # the map, database features and descriptors and the codebook: the session run's (its caches)
+    # the map, database features and descriptors and the codebook: the session run's (its caches),
+    # found by the stage functions from the configuration the run recorded
     cache = fountain_sift_run["out"]
+    (recorded_path,) = cache.glob("heavy-*/config.json")
+    _, config = read_run_config(recorded_path)
     features = cache / "features"
     model = map_model(fountain, config, cache)
     extract_local(fountain, config.feature, features, "db")
     db_globals = extract_global(fountain, config.global_descriptor, cache, "db", features)
     codebook = build_codebook_stage(model, config.feature, features, db_globals, config.fusion, cache)
-    recorded = json.loads((cache / "heavy-fuse-l0.7-random-0-gunit" / "config.json").read_text())
+    recorded = json.loads(recorded_path.read_text())
     assert (recorded["model"], recorded["codebook"]) == (str(model), str(codebook))  # the run's, found
     store = out / "store"
     version = import_codebook(codebook, store)

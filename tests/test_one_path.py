@@ -20,17 +20,16 @@ from __future__ import annotations
 
 import json
 import socket
-from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import manifest_with_queries
 
 from fuseloc.jobs.cli import build_parser, main
 from fuseloc.storage.codebook_file import load_codebook
 from fuseloc.storage.codebooks import open_codebook
-from fuseloc.storage.manifest import load_manifest, save_manifest
-from fuseloc.storage.poses import read_poses, write_poses
-from fuseloc.storage.queries import read_query_list, write_query_list
+from fuseloc.storage.poses import read_poses
+from fuseloc.storage.queries import read_query_list
 from fuseloc.storage.strecha import import_strecha
 
 SCENES = ["fountain-P11", "entry-P10"]
@@ -73,18 +72,7 @@ def merged(strecha_root, tmp_path_factory, one_thread):
     image_queries = [next(q for q in queries if q.name.startswith(f"{scene}/")) for scene in SCENES]
     return {"out": out, "manifest": manifest, "model": model, "npz": npz, "runs": runs, "queries": queries,
             "image_queries": image_queries,
-            "image_manifest": _with_queries(manifest, image_queries, out / "image_queries")}
-
-
-def _with_queries(manifest, entries, out_dir):
-    """A copy of the dataset manifest in `out_dir` with the query list `entries` and their ground truth."""
-    m = load_manifest(manifest).resolve()
-    truth = read_poses(m.ground_truth)
-    out_dir.mkdir(parents=True)
-    m = replace(m, queries=write_query_list(entries, out_dir / "queries.txt"),
-                ground_truth=write_poses({q.name: truth[q.name] for q in entries}, out_dir / "ground_truth.txt"),
-                source=None)
-    return save_manifest(m, out_dir)
+            "image_manifest": manifest_with_queries(manifest, image_queries, out / "image_queries")}
 
 
 def _localizer_dict(preset: str) -> dict:
