@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -61,6 +62,7 @@ from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.index import IndexConfig
 from fuseloc.pipeline.localize import LocalizerConfig
 from fuseloc.pipeline.pose import PoseConfig
+from fuseloc.pipeline.features import FEATURES
 
 logger = logging.getLogger("fuseloc_benchmark")
 
@@ -328,6 +330,8 @@ LIGHTGLUE = "hloc, LightGlue"
 #: LightGlue matches ten pairs per query on the CPU (~1-2 s a pair on the shared machine): it runs
 #: on a fixed subset, the first LIGHTGLUE_POSES query poses under every condition
 LIGHTGLUE_POSES = 25
+#: the local features the LightGlue reference runs with (those it has shipped weights for)
+LIGHTGLUE_FEATURES = ("aliked-n16", "disk", "xfeat")
 #: methods whose lost queries are diagnosed (bench/query_diagnosis.py)
 DIAGNOSED = ("local-only", "fuseloc-light", "fuseloc-heavy", ORACLE)
 
@@ -478,6 +482,14 @@ def bench_map(name: str, out_root: Path, feature: dict | None) -> Path:
     return bench_out(name, out_root, feature) / f"map-{base.feature.tag}-{base.matcher.name}" / "model"
 
 
+def bench_feature(name: str) -> dict | None:
+    """`--bench-feature`: None for the project default, else the feature overrides (every
+    feature at the sweep's 1024 keypoints and 1024 px, so sift is the sweep's own FEATURE)."""
+    if name == "default":
+        return None
+    return {**FEATURE, "name": name}
+
+
 def bench_config(preset: str, feature: dict | None) -> PipelineConfig:
     """A pipeline preset, with `feature` overrides (None: the preset's own, the project default)."""
     config = pipeline_preset(preset)
@@ -511,7 +523,7 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
                     lightglue: bool = True, only: str | None = None,
                     part: tuple[int, int] | None = None, diagnose: bool = True,
                     cached_only: bool = False) -> tuple[list[BenchResult], dict]:
-    """Every method of BENCH_METHODS, the oracle and (`lightglue`: aliked-n16 only) the LightGlue
+    """Every method of BENCH_METHODS, the oracle and (`lightglue`) the LightGlue
     subset on one benchmark scene, with local features `feature` (None: the default); returns
     the results and the diagnosis ({method: {query: cause}}). `only`: run that one method's
     stage and stop (the stages are files: methods run side by side in separate processes, a
@@ -820,6 +832,89 @@ def localizability_table(names: list[str], out_root: Path, feature: dict | None)
     return markdown_table(head, rows)
 
 
+def feature_comparison(names: list[str], out_root: Path, features: list[str],
+                       figure: Path | None = None) -> str:
+    """The local features side by side on the benchmark scenes (issue 17, item 5), from the
+    stages each `--bench-feature F` run left on disk (a feature or method not run on every seed
+    is left out). Rows: feature and method; cells pooled over the seeds, recall per condition
+    at (0.25 m, 2 deg), night also at (5 m, 10 deg), and precision, with 95 % intervals where
+    the bars are read. `figure`: the same recall as grouped bars, one panel per method."""
+    from bench.common import markdown_table
+
+    head = ["feature", "method", "queries", "all 0.25m/2°", *[f"{c} 0.25m/2°" for c in CITY_CONDITIONS[:-1]],
+            "night 0.25m/2°", "night 5m/10°", "precision (5m/10°)"]
+    rows, bars = [], {}  # bars: {method: {feature tag: [(recall, (lo, hi)) per condition]}}
+    for name in features:
+        feature = bench_feature(name)
+        lightglue = bench_config("hloc", feature).feature.name in LIGHTGLUE_FEATURES
+        by_seed = {n: run_bench_scene(n, out_root, feature, lightglue, diagnose=False, cached_only=True)[0]
+                   for n in names}
+        tag = bench_config("vanilla", feature).feature.tag
+        methods = [r.method for r in next(iter(by_seed.values()))
+                   if all(any(x.method == r.method for x in rs) for rs in by_seed.values())]
+        for method in methods:
+            def pooled(condition=None):
+                groups = []
+                for seed, results in by_seed.items():
+                    e = next(r for r in results if r.method == method).evaluation
+                    groups.append((e, seed + "/", [n for n in e.names if condition in (None, condition_of(n))]))
+                return sum(len(g[2]) for g in groups), groups
+
+            n, every = pooled()
+            per = [interval_cells(pooled(c)[1]) for c in CITY_CONDITIONS]
+            subset = any(r.subset for r in next(iter(by_seed.values())) if r.method == method)
+            label = method + (f" (first {LIGHTGLUE_POSES} poses)" if subset else "")
+            cells = interval_cells(every)
+            rows.append([tag, label, str(n), cells[0], *[p[0].split(" [")[0] for p in per[:-1]], per[-1][0],
+                         per[-1][-2], cells[-1]])
+            bars.setdefault(label, {})[tag] = [_parse_cell(p[0]) for p in per]
+    if figure is not None:
+        plot_features(bars, figure, " + ".join(names))
+    return markdown_table(head, rows)
+
+
+def _parse_cell(cell: str) -> tuple[float, tuple[float, float]]:
+    """`45.2 [40.1, 50.3]` -> (45.2, (40.1, 50.3)); `n/a` -> NaN."""
+    if cell == "n/a":
+        return math.nan, (math.nan, math.nan)
+    value, interval = cell.split(" [")
+    lo, hi = interval.rstrip("]").split(", ")
+    return float(value), (float(lo), float(hi))
+
+
+def plot_features(bars: dict[str, dict[str, list]], path: Path, scenes: str) -> Path:
+    """Recall at (0.25 m, 2 deg) per query condition, one bar per local feature with its 95 %
+    interval, one panel per method."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    from fuseloc.pipeline.viz import _save
+
+    tags = list(dict.fromkeys(t for by_feature in bars.values() for t in by_feature))  # one colour each
+    cols = min(len(bars), 3)
+    rows = -(-len(bars) // cols)
+    fig = Figure(figsize=(5.0 * cols, 3.4 * rows + 0.6), dpi=110, layout="constrained")
+    for i, (method, by_feature) in enumerate(bars.items()):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        width = 0.8 / len(tags)
+        for tag, values in by_feature.items():
+            k = tags.index(tag)
+            x = np.arange(len(CITY_CONDITIONS)) + (k - (len(tags) - 1) / 2) * width
+            y = np.array([v for v, _ in values])
+            err = np.array([[v - lo, hi - v] for v, (lo, hi) in values]).T
+            ax.bar(x, y, width, yerr=err, capsize=2, label=tag, color=f"C{k}")
+        ax.set_xticks(np.arange(len(CITY_CONDITIONS)), CITY_CONDITIONS)
+        ax.set_title(method, fontsize=10)
+        ax.set_ylabel("recall at 0.25m/2° (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(axis="y", alpha=0.3)
+    handles = [Patch(color=f"C{k}", label=t)
+               for k, t in enumerate(tags)]
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(tags), fontsize=8)
+    fig.suptitle(f"{scenes}: recall per query condition and local feature (95 % intervals)", fontsize=10)
+    return _save(fig, path)
+
+
 def bench_sections(names: list[str], out_root: Path, feature: dict | None, lightglue: bool,
                    diagnose: bool = True, cached_only: bool = False) -> str:
     from fuseloc.pipeline.localizability import MIN_POINTS, scene_query_localizability
@@ -867,13 +962,22 @@ def main(argv=None) -> int:
     ap.add_argument("--datasets", nargs="+", default=["strecha", "strecha-hard"], choices=DATASETS)
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
     ap.add_argument("--docs", type=Path, default=None, help="write the tables into this markdown file")
-    ap.add_argument("--bench-feature", choices=("default", "sift"), default="default",
-                    help="local features on the benchmark scenes: the default (aliked-n16, with the LightGlue "
-                         "reference) or SIFT (the database features and map of the SIFT sweep on `small` reused)")
+    ap.add_argument("--bench-feature", choices=("default", *FEATURES), default="default",
+                    help="local features on the benchmark scenes: the project's default, or a feature by name at "
+                         "1024 keypoints and 1024 px (sift reuses the database features and map of the SIFT "
+                         "sweep on `small`); the LightGlue reference runs for the features LightGlue has "
+                         "weights for")
+    ap.add_argument("--compare-features", nargs="+", default=None, metavar="FEATURE",
+                    help="benchmark scenes: the features' tables side by side, from the stages their "
+                         "--bench-feature runs left on disk (runs nothing)")
+    ap.add_argument("--figure", type=Path, default=None, help="with --compare-features: the recall per "
+                    "condition as grouped bars (PNG)")
     ap.add_argument("--only", default=None, help="benchmark scenes: run this one method's stage and stop "
                     "(methods side by side in separate processes; a last run without it makes the tables)")
     ap.add_argument("--part", default=None, help="with --only: K/N, the query poses whose index is K mod N "
                     "(a method in N processes; the last run merges the parts)")
+    ap.add_argument("--no-lightglue", action="store_true", help="benchmark scenes: leave out the LightGlue "
+                    "reference (tens of CPU-seconds a query) where none is cached yet")
     ap.add_argument("--cached-only", action="store_true", help="benchmark scenes: tables from the stages "
                     "on disk only (a method not run yet on a seed is left out of the pooled tables)")
     ap.add_argument("--no-diagnose", action="store_true", help="benchmark scenes: no per-query diagnosis "
@@ -893,13 +997,20 @@ def main(argv=None) -> int:
     bench = [n for n in args.datasets if n in BENCH_SCENES]
     if bench:
         t = time.perf_counter()
-        sift = args.bench_feature == "sift"
+        if args.compare_features:
+            table = feature_comparison(bench, args.out, args.compare_features, args.figure)
+            print(table)
+            if args.docs is not None:
+                args.docs.write_text(table + "\n")
+            return 0
+        feature = bench_feature(args.bench_feature)
+        lightglue = bench_config("hloc", feature).feature.name in LIGHTGLUE_FEATURES and not args.no_lightglue
         if args.only is not None:
             for name in bench:
                 part = tuple(int(x) for x in args.part.split("/")) if args.part else None
-                run_bench_scene(name, args.out, FEATURE if sift else None, not sift, only=args.only, part=part)
+                run_bench_scene(name, args.out, feature, lightglue, only=args.only, part=part)
             return 0
-        sections.append(bench_sections(bench, args.out, FEATURE if sift else None, lightglue=not sift,
+        sections.append(bench_sections(bench, args.out, feature, lightglue=lightglue,
                                        diagnose=not args.no_diagnose, cached_only=args.cached_only))
         logger.info("benchmark scenes: %.0f s in this invocation; %s", time.perf_counter() - t, load_average())
         print(sections[-1], flush=True)
@@ -933,7 +1044,8 @@ and night: 440 query images per seed. Methods: the pipeline presets as a user ge
 covisibility, verification and RANSAC of the presets), with the local features named in the
 section titles; `heavy, oracle retrieval` = fuseloc-heavy fused with the global descriptor of the
 query's true nearest database view (bench/oracle_retrieval.py's oracle); `hloc, LightGlue` =
-the hloc preset with LightGlue (aliked-n16) instead of mutual NN, on the first 25 query poses.
+the hloc preset with LightGlue (for the section's local feature) instead of mutual NN, on the
+first 25 query poses.
 
 Every cell: the value and its 95 % bootstrap interval (2000 resamples, seeded;
 `bench.common.bootstrap_interval`). The bootstrap resamples query poses, not query images: the

@@ -136,3 +136,24 @@ def test_bootstrap_interval_covers_shrinks_and_is_seeded():
     assert all(np.isnan(bootstrap_interval(np.zeros(3), np.zeros(3))))
     with pytest.raises(ValueError):
         bootstrap_interval(np.zeros(3), np.zeros(4))
+
+
+def test_benchmark_features_and_their_figure(tmp_path):
+    """`--bench-feature` takes every registered feature at the sweep's budget, and the feature
+    comparison's cells read back into the figure's bars (a PNG with one panel per method)."""
+    from bench.fuseloc_benchmark import FEATURE, _parse_cell, bench_config, bench_feature, main, plot_features
+    from fuseloc.pipeline.features import FEATURES
+
+    assert bench_feature("default") is None and bench_feature("sift") == FEATURE
+    for name in FEATURES:
+        config = bench_config("fuseloc-heavy", bench_feature(name)).feature
+        assert (config.name, config.max_keypoints, config.resize_max) == (name, 1024, 1024)
+    with pytest.raises(SystemExit):
+        main(["--datasets", "small-bench", "--bench-feature", "superpoint"])
+    assert _parse_cell("45.2 [40.1, 50.3]") == (45.2, (40.1, 50.3))
+    assert np.isnan(_parse_cell("n/a")[0])
+    cells = [_parse_cell(c) for c in ("52.7 [43.6, 61.8]", "51.8 [42.7, 60.9]", "52.7 [43.6, 61.8]", "0.0 [0.0, 0.0]")]
+    bars = {"local-only": {"sift-k1024-r1024": cells, "aliked-n16-k1024-r1024": cells[::-1]},
+            "hloc, LightGlue": {"aliked-n16-k1024-r1024": cells}}
+    png = plot_features(bars, tmp_path / "features.png", "small-bench")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
