@@ -1,10 +1,11 @@
 """`fuseloc global extract`: global (place-recognition) descriptors of a dataset's images.
 
-    fuseloc global extract data/fountain/dataset.json --preset vlad-aliked-64 --names db --out runs/fountain
+    fuseloc global extract data/fountain/dataset.json --preset vlad-sift-64 --names db --out runs/fountain
 """
 from __future__ import annotations
 
 from .cli_options import add_feature_dir_arg, add_local_feature_args, add_manifest_arg, feature_overrides
+from ..pipeline.global_features.registry import DEFAULT_PRESET
 
 
 def _global_extract(args) -> int:
@@ -30,9 +31,9 @@ def register(subparsers) -> None:
                          description="For the database, a method fitted on it (VLAD vocabulary, PCA) is fitted "
                                      "and its state stored; queries use the database file's state.")
     add_manifest_arg(ge)
-    ge.add_argument("--preset", default="vlad-aliked-64", metavar="NAME",
-                    help="global descriptor preset: vlad-aliked-64, vlad-sift-64, gem-aliked, megaloc, ... "
-                         "(default: vlad-aliked-64)")
+    ge.add_argument("--preset", default=DEFAULT_PRESET, metavar="NAME",
+                    help="global descriptor preset: vlad-sift-64, vlad-aliked-64, gem-aliked, megaloc, ... "
+                         f"(default: {DEFAULT_PRESET})")
     ge.add_argument("--names", default="db", choices=["db", "queries"],
                     help="which images: the database's or the queries (default: db)")
     ge.add_argument("--out", required=True, help="output folder")

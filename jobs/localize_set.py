@@ -6,8 +6,8 @@
     results      = localize_queries(manifest, codebook, LocalizerConfig("heavy"), out / "heavy")
     summary      = run_pipeline(manifest, "fuseloc-heavy", out)          # all of the above + evaluation
 
-Output names record provenance: `global-vlad64-aliked-n16-k1024-r1024-db.npz`,
-`codebook-aliked-n16-k1024-r1024+vlad64-aliked-n16-k1024-r1024+fuse-l0.7-random-0-gunit.npz`,
+Output names record provenance: `global-vlad64-sift-k1024-r1024-db.npz`,
+`codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+fuse-l0.7-random-0-gunit.npz`,
 `results-heavy.txt` beside `records-heavy.parquet`. Every stage reuses an output that already
 exists (delete it, or pass `overwrite=True`, to recompute), so sweeping fusion configurations
 costs a codebook build and a localization each: features and global descriptors are computed once.

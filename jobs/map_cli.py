@@ -187,7 +187,7 @@ def _register_build(map_subparsers) -> None:
     add_local_feature_args(p, feature=None, resize_max=None, inherited="the map's, from map.json")
     add_feature_dir_arg(p, "precomputed features to reuse; default: the map's, from map.json")
     p.add_argument("--global", dest="global_preset", default=None, metavar="NAME",
-                   help="global descriptor preset: vlad-aliked-64, gem-aliked, megaloc, ... "
+                   help="global descriptor preset: vlad-sift-64, vlad-aliked-64, gem-aliked, megaloc, ... "
                         "(default: VLAD over the local features)")
     p.add_argument("--vlad-clusters", type=int, default=None, metavar="K",
                    help="VLAD vocabulary size (default: 64 for the default global descriptor)")

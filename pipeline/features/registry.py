@@ -100,7 +100,11 @@ def default_config(name: str, **overrides) -> FeatureConfig:
 
 #: The project's local feature: what `fuseloc run`, `map triangulate`, `map build` and the
 #: service use unless told otherwise (a map records its own in map.json and its codebook).
-DEFAULT_FEATURE = default_config("aliked-n16")
+#: Chosen by the feature comparison on the benchmark scenes (docs/benchmark.md, "Local features"):
+#: SIFT localizes the most queries for every method by day, underexposed and blurred, at less
+#: than half ALIKED's CPU time and a third of its memory (docs/extraction.md); at night only
+#: the learned features match (aliked-n16: `--feature aliked-n16`).
+DEFAULT_FEATURE = default_config("sift")
 
 
 def get_extractor(config: FeatureConfig) -> LocalFeatureExtractor:

@@ -35,12 +35,12 @@ def vlad_for(feature: FeatureConfig, num_clusters: int = 64, **changes) -> Globa
 
 
 GLOBAL_PRESETS: dict[str, GlobalConfig] = {
-    # offline, from the shipped local-feature weights: VLAD over the default local features
-    "vlad-aliked-64": vlad_for(DEFAULT_FEATURE),
-    "vlad-aliked-16": vlad_for(DEFAULT_FEATURE, 16),
-    # PCA-whitened on the database VLADs: best measured on the rendered city (at most N_db - 1 dims)
-    "vlad-aliked-64-pca256": vlad_for(DEFAULT_FEATURE, pca_dim=256),
-    "vlad-sift-64": vlad_for(default_config("sift")),
+    # offline: VLAD over the local features the map already has (the default ones first)
+    "vlad-sift-64": vlad_for(DEFAULT_FEATURE),
+    "vlad-aliked-64": vlad_for(default_config("aliked-n16")),
+    "vlad-aliked-16": vlad_for(default_config("aliked-n16"), 16),
+    # PCA-whitened on the database VLADs (at most N_db - 1 dims)
+    "vlad-aliked-64-pca256": vlad_for(default_config("aliked-n16"), pca_dim=256),
     "gem-aliked": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4"),
     "gem-aliked-rmac": GlobalConfig(name="gem", backbone="aliked-n16", layer="block4", pyramid=2),
     "gem-xfeat": GlobalConfig(name="gem", backbone="xfeat", layer="block5"),
@@ -58,10 +58,12 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     "place-xfeat": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=32, pca_dim=256),
 }
 
-#: the offline default, chosen by retrieval recall (bench/retrieval.py): on Strecha every offline
-#: preset reaches R@5 = 1 (R@1 0.87-1.0); on the rendered small city VLAD-64 over ALIKED has
-#: R@1 0.71 (day) against 0.08 for GeM-XFeat, and it reuses the local features the map needs.
-DEFAULT_PRESET = "vlad-aliked-64"
+#: the offline default: VLAD-64 over the default local features, which it reuses (database and
+#: queries extract them once). By retrieval recall (bench/retrieval.py) VLAD is the strongest
+#: offline descriptor measured: on Strecha every offline preset reaches R@5 = 1 (R@1 0.87-1.0);
+#: on the rendered small city VLAD-64 over ALIKED has R@1 0.71 (day) against 0.08 for GeM-XFeat,
+#: and over SIFT 0.79 by day on the benchmark scene (docs/benchmark.md).
+DEFAULT_PRESET = "vlad-sift-64"
 
 
 def global_config(preset: str, **overrides) -> GlobalConfig:
