@@ -103,7 +103,7 @@ def default_config(name: str, **overrides) -> FeatureConfig:
 #: Chosen by the feature comparison on the benchmark scenes (docs/benchmark.md, "Local features"):
 #: SIFT localizes the most queries for every method by day, underexposed and blurred, at less
 #: than half ALIKED's CPU time and a third of its memory (docs/extraction.md); at night only
-#: the learned features match (aliked-n16: `--feature aliked-n16`).
+#: the learned features match (`--feature disk` or `--feature aliked-n16`).
 DEFAULT_FEATURE = default_config("sift")
 
 
