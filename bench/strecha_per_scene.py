@@ -5,7 +5,10 @@ and reports the merged figures; the method's bar is per scene (every query withi
 2 deg); median centre error at most 1 cm on fountain-P11 and Herz-Jesus-P25, 2 cm on entry-P10).
 This reads that run's result files and scores each scene separately with the one evaluation.
 
-    .venv/bin/python -m bench.strecha_per_scene [--run outputs/bench/strecha]
+    .venv/bin/python -m bench.strecha_per_scene [--run outputs/bench/strecha] [--data MANIFEST]
+
+`--run` may also be a `fuseloc run --out` folder of the merged dataset (one subfolder per preset),
+with `--data` naming the dataset (default: RUN/data).
 """
 from __future__ import annotations
 
@@ -20,8 +23,9 @@ from fuseloc.storage.poses import read_poses
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, default=Path("outputs/bench/strecha"))
+    ap.add_argument("--data", type=Path, default=None, help="the merged dataset (default: RUN/data)")
     args = ap.parse_args()
-    manifest = load_manifest(args.run / "data").resolve()
+    manifest = load_manifest(args.data or args.run / "data").resolve()
     gt = read_poses(manifest.ground_truth)
     scenes = sorted({name.split("/")[0] for name in gt})
     print("| method | " + " | ".join(f"{s}: in (0.25m, 2°) / median" for s in scenes) + " |")
