@@ -58,11 +58,12 @@ from fuseloc.pipeline.evaluation import (
     format_pose_error,
     threshold_label,
 )
+from fuseloc.pipeline.features import FEATURES
 from fuseloc.pipeline.fusion import FusionConfig
 from fuseloc.pipeline.index import IndexConfig
 from fuseloc.pipeline.localize import LocalizerConfig
+from fuseloc.pipeline.matchers import LIGHTGLUE_WEIGHTS
 from fuseloc.pipeline.pose import PoseConfig
-from fuseloc.pipeline.features import FEATURES
 
 logger = logging.getLogger("fuseloc_benchmark")
 
@@ -330,8 +331,6 @@ LIGHTGLUE = "hloc, LightGlue"
 #: LightGlue matches ten pairs per query on the CPU (~1-2 s a pair on the shared machine): it runs
 #: on a fixed subset, the first LIGHTGLUE_POSES query poses under every condition
 LIGHTGLUE_POSES = 25
-#: the local features the LightGlue reference runs with (those it has shipped weights for)
-LIGHTGLUE_FEATURES = ("aliked-n16", "disk", "xfeat")
 #: methods whose lost queries are diagnosed (bench/query_diagnosis.py)
 DIAGNOSED = ("local-only", "fuseloc-light", "fuseloc-heavy", ORACLE)
 
@@ -488,6 +487,11 @@ def bench_feature(name: str) -> dict | None:
     if name == "default":
         return None
     return {**FEATURE, "name": name}
+
+
+def has_lightglue(feature: dict | None) -> bool:
+    """Whether the LightGlue reference can run with `feature` (LightGlue has weights for it)."""
+    return bench_config("hloc", feature).feature.name in LIGHTGLUE_WEIGHTS
 
 
 def bench_config(preset: str, feature: dict | None) -> PipelineConfig:
@@ -846,7 +850,7 @@ def feature_comparison(names: list[str], out_root: Path, features: list[str],
     rows, bars = [], {}  # bars: {method: {feature tag: [(recall, (lo, hi)) per condition]}}
     for name in features:
         feature = bench_feature(name)
-        lightglue = bench_config("hloc", feature).feature.name in LIGHTGLUE_FEATURES
+        lightglue = has_lightglue(feature)
         by_seed = {n: run_bench_scene(n, out_root, feature, lightglue, diagnose=False, cached_only=True)[0]
                    for n in names}
         tag = bench_config("vanilla", feature).feature.tag
@@ -1004,7 +1008,7 @@ def main(argv=None) -> int:
                 args.docs.write_text(table + "\n")
             return 0
         feature = bench_feature(args.bench_feature)
-        lightglue = bench_config("hloc", feature).feature.name in LIGHTGLUE_FEATURES and not args.no_lightglue
+        lightglue = has_lightglue(feature) and not args.no_lightglue
         if args.only is not None:
             for name in bench:
                 part = tuple(int(x) for x in args.part.split("/")) if args.part else None

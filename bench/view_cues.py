@@ -73,8 +73,9 @@ def view_cues(estimate, keypoints, fused, inlier_rows, inlier_dist, codebook, vi
     return {"inlier_share": len(inlier_rows) / len(expected), "explained": explained / len(expected)}
 
 
-def collect(dataset: str, method: str, feature: dict | None, top: int, radius: float) -> list[dict]:
-    """One row per RANSAC pose of the method on the dataset: cues, score, pose errors."""
+def collect(dataset: str, method: str, feature: dict | None, top: int, radius: float) -> tuple[list[dict], int]:
+    """(one row per RANSAC pose of the method on the dataset: cues, score, pose errors; the
+    number of queries)."""
     from fuseloc.core.geometry import pose_error
     from fuseloc.jobs.localize_set import encode_queries, make_localizer
     from fuseloc.pipeline.covisibility import PointVisibility
@@ -118,7 +119,7 @@ def collect(dataset: str, method: str, feature: dict | None, top: int, radius: f
                           visibility, image_points, q.camera, top, radius)
         t, r = pose_error(estimate.cam_from_world, truth[q.name])
         rows.append({"name": q.name, "t": t, "r": r, "score": score_cues(cues, weights), **cues})
-    return rows
+    return rows, len(queries)
 
 
 def fit(X: np.ndarray, y: np.ndarray, l2: float = 1e-2) -> np.ndarray:
@@ -154,12 +155,7 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=1, help="database images whose points are expected")
     ap.add_argument("--radius", type=float, default=6.0, help="pixels around a projected point")
     args = ap.parse_args(argv)
-    rows = collect(args.dataset, args.method, bench_feature(args.bench_feature), args.top, args.radius)
-    from fuseloc.storage.manifest import load_manifest
-    from fuseloc.storage.queries import read_query_list
-
-    out = bench_out(args.dataset, ROOT / "outputs" / "bench", bench_feature(args.bench_feature))
-    queries = len(read_query_list(load_manifest(dataset_manifest(args.dataset, out)).resolve().queries))
+    rows, queries = collect(args.dataset, args.method, bench_feature(args.bench_feature), args.top, args.radius)
     right = np.array([r["t"] <= 5 and r["r"] <= 10 for r in rows])
     fine = np.array([r["t"] <= 0.25 and r["r"] <= 2 for r in rows])
     print(f"{args.dataset} {args.method} {args.bench_feature}: {queries} queries, {len(rows)} RANSAC poses, "
