@@ -1,5 +1,17 @@
 """Lambda and truncation ablations of FUSELOC (the paper's Figures 5 and 6), on the benchmark's caches.
 
+On the benchmark scenes (the default fusion is chosen here, issue 17):
+
+    .venv/bin/python -m bench.ablation --datasets small-bench small-bench-s1 --docs docs/ablation.md --figures docs/figures
+
+runs a grid of lambda (GRID_LAMBDAS) x truncation (GRID_TRUNCATIONS: random-0, pca, pcaw), unit
+norm, through the `fuseloc-light` and `fuseloc-heavy` presets' own localizers (run folders
+`fuseloc-<variant>-<fusion tag>`, shared with bench/fuseloc_benchmark.py), and reports recall and
+precision pooled over the scenes with 95 % bootstrap intervals, with a figure
+(ablation-grid.png). The results and findings are in docs/ablation.md.
+
+The earlier sweep, one seed of the small city and Strecha:
+
     .venv/bin/python -m bench.ablation --datasets city-small strecha-hard --out outputs/bench \\
         --docs docs/ablation.md --figures docs/figures
 
@@ -98,11 +110,15 @@ from pathlib import Path
 import numpy as np
 
 from bench.fuseloc_benchmark import (  # noqa: E402
+    BENCH_SCENES,
     INDEX,
     POSE,
     ROOT,
     BenchDataset,
     _score,
+    bench_config,
+    interval_cells,
+    prepare_bench_scene,
     prepare_dataset,
     write_with_notes,
 )
@@ -160,6 +176,108 @@ def localize_setting(ds: BenchDataset, fusion: FusionConfig, variant: str) -> Ev
     e, _ = _score(ds.manifest, results)
     logger.info("%s %s %s: recall %s", ds.name, variant, fusion.tag, [f"{x:.1f}" for x in e.recall_percent])
     return e
+
+
+# ----------------------------------------------------------------------------- benchmark scenes
+
+
+#: the grid of the benchmark scenes (unit-norm global: the paper's scaling is inert here)
+GRID_LAMBDAS = (0.5, 0.6, 0.7, 0.8, 0.9)
+GRID_TRUNCATIONS = ("random-0", "pca", "pcaw")
+
+
+def grid_fusion(lambda_: float, truncation: str) -> FusionConfig:
+    return fusion_for(lambda_, "unit", truncation)
+
+
+def localize_preset_setting(ds: BenchDataset, fusion: FusionConfig, variant: str) -> Evaluation:
+    """The pipeline preset `fuseloc-<variant>` as a user gets it (its localizer, verification
+    and RANSAC) on the codebook of `fusion`: run folder `fuseloc-<variant>-<fusion tag>`, run
+    once and reused. lambda = 1 is the benchmark's own local-only run."""
+    if fusion.lambda_ == 1.0:
+        label, config = "local-only", bench_config("vanilla", None)
+    else:
+        label, config = f"fuseloc-{variant}", bench_config(f"fuseloc-{variant}", None)
+    run_dir = ds.out / (label if fusion.lambda_ == 1.0 else f"{label}-{fusion.tag}")
+    results = run_dir / f"results-{label}.txt"
+    if not records_path(results).is_file():
+        t = time.perf_counter()
+        codebook = build_codebook_stage(ds.model, ds.base.feature, ds.features, ds.db_globals, fusion, ds.out)
+        localize_queries(ds.manifest, codebook, config.localizer, run_dir, config.method, feature_dir=ds.features,
+                         global_dir=ds.out, label=label)
+        logger.info("%s %s %s: %.0f s", ds.name, label, fusion.tag, time.perf_counter() - t)
+    return _score(ds.manifest, results)[0]
+
+
+def grid_ablation(names, out_root: Path, lambdas=GRID_LAMBDAS, truncations=GRID_TRUNCATIONS,
+                  variants=VARIANTS) -> dict:
+    """{"settings": {(variant, truncation, lambda): {scene: Evaluation}}, "local-only": {scene:
+    Evaluation}} over the benchmark scenes `names` (their caches under `out_root`)."""
+    scenes = {name: prepare_bench_scene(name, out_root) for name in names}
+    grid = {"settings": {}, "local-only": {n: localize_preset_setting(ds, FusionConfig(lambda_=1.0), "light")
+                                            for n, ds in scenes.items()}}
+    for truncation in truncations:
+        for lambda_ in lambdas:
+            for variant in variants:
+                grid["settings"][(variant, truncation, lambda_)] = {
+                    n: localize_preset_setting(ds, grid_fusion(lambda_, truncation), variant)
+                    for n, ds in scenes.items()}
+    return grid
+
+
+def _pooled(evaluations: dict[str, Evaluation]) -> list[str]:
+    """Recall cells and precision, pooled over the scenes, with 95 % bootstrap intervals."""
+    return interval_cells([(e, scene + "/", None) for scene, e in evaluations.items()])
+
+
+def format_grid_table(grid: dict) -> str:
+    """Rows (truncation, lambda); per variant: recall at (0.25 m, 2 deg) and precision, pooled
+    over the scenes with intervals, and the recall of each scene alone."""
+    from bench.common import markdown_table
+
+    variants = list(dict.fromkeys(v for v, _, _ in grid["settings"]))
+    scenes = list(grid["local-only"])
+    head = ["truncation", "lambda"]
+    for v in variants:
+        head += [f"{v}: 0.25m/2°", f"{v}: precision", f"{v}: " + " / ".join(scenes)]
+    rows = []
+    for t, l in dict.fromkeys((t, l) for _, t, l in grid["settings"]):
+        row = [t, f"{l:g}"]
+        for v in variants:
+            evs = grid["settings"][(v, t, l)]
+            cells = _pooled(evs)
+            row += [cells[0], cells[-1], " / ".join(f"{100 * e.recall[0]:.1f}" for e in evs.values())]
+        rows.append(row)
+    local = grid["local-only"]
+    cells = _pooled(local)
+    rows.append(["local-only", "1"] + [cells[0], cells[-1], " / ".join(f"{100 * e.recall[0]:.1f}" for e in local.values())]
+                + ["", "", ""] * (len(variants) - 1))
+    return markdown_table(head, rows)
+
+
+def plot_grid(grid: dict, path: Path) -> Path:
+    """Recall at (0.25 m, 2 deg) against lambda, pooled over the scenes, one panel per variant,
+    one line per truncation with its 95 % interval shaded; local-only as a reference."""
+    from bench.fuseloc_benchmark import _parse_cell
+    from fuseloc.pipeline.viz import _save
+
+    variants = list(dict.fromkeys(v for v, _, _ in grid["settings"]))
+    fig, axes = _figure(len(variants))
+    local, (llo, lhi) = _parse_cell(_pooled(grid["local-only"])[0])
+    for ax, v in zip(axes, variants):
+        for i, t in enumerate(dict.fromkeys(t for _, t, _ in grid["settings"])):
+            ls = sorted(l for vv, tt, l in grid["settings"] if (vv, tt) == (v, t))
+            cells = [_parse_cell(_pooled(grid["settings"][(v, t, l)])[0]) for l in ls]
+            ax.plot(ls, [c[0] for c in cells], "-o", ms=4, color=f"C{i}", label=f"truncation {t}")
+            ax.fill_between(ls, [c[1][0] for c in cells], [c[1][1] for c in cells], color=f"C{i}", alpha=0.15)
+        ax.axhline(local, color="0.4", ls=":", label="local-only (lambda = 1)")
+        ax.axhspan(llo, lhi, color="0.4", alpha=0.08)
+        ax.set_title(f"fuseloc-{v}, {' + '.join(grid['local-only'])}")
+        ax.set_xlabel("lambda (weight of the local descriptor)")
+        ax.set_ylabel("recall at 0.25 m / 2° (%)")
+        ax.grid(alpha=0.3)
+    _legend(fig, axes[0])
+    return _save(fig, path)
 
 
 def hloc_evaluation(ds: BenchDataset) -> Evaluation:
@@ -327,6 +445,28 @@ def write_doc(results: dict, path: Path, figures: dict[str, Path], command: str,
     return write_with_notes(path, "\n".join(text))
 
 
+def write_grid_doc(table: str, path: Path, figure: Path | None, command: str, seconds: float) -> Path:
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    text = ["# Ablations: lambda and truncation", "",
+            f"Produced by `.venv/bin/python {command}` on {when} (this invocation {seconds:.0f} s wall; "
+            f"stages on disk are reused; load average at the end {load}; shared 2-core CPU machine).", "",
+            GRID_SETUP, "", table, ""]
+    if figure is not None:
+        text += [f"![recall against lambda per truncation]({os.path.relpath(figure, path.parent)})", ""]
+    return write_with_notes(path, "\n".join(text))
+
+
+GRID_SETUP = """The benchmark scenes of docs/benchmark.md (small-bench, small-bench-s1: 440 queries each,
+day, underexposed, blur and night), SIFT 1024 keypoints, VLAD-64 global (8192-D) truncated to
+the local dimension 128 and rescaled to unit norm (`global_scale="unit"`), the localizers of the
+`fuseloc-light` and `fuseloc-heavy` presets as a user gets them (index, verification, RANSAC).
+Truncations: `random-0` (128 of the 8192 entries), `pca` (the top 128 principal directions of
+the database's global descriptors), `pcaw` (the same, whitened). Cells: recall at (0.25 m, 2°)
+and precision (returned poses within 5 m, 10°), pooled over both seeds, with 95 % bootstrap
+intervals over query poses; then each seed's recall alone. lambda = 1 is local-only."""
+
+
 DOC_SETUP = """Setup as in docs/benchmark.md (SIFT 1024 keypoints, VLAD-64 global truncated 8192 -> 128,
 PoseLib RANSAC-PnP 8 px, at most 10k iterations). `paper`: the paper's formula
 `lambda * local + (1 - lambda) * trunc(global)`; `unit`: the truncated global rescaled to unit
@@ -339,7 +479,10 @@ points, one Strecha query 6.7 points."""
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--datasets", nargs="+", default=["city-small", "strecha-hard"], choices=tuple(INDEXES))
+    ap.add_argument("--datasets", nargs="+", default=["city-small", "strecha-hard"],
+                    choices=(*INDEXES, *BENCH_SCENES),
+                    help="the benchmark scenes (small-bench small-bench-s1) run the lambda x truncation grid "
+                         "with the presets' localizers, pooled over the scenes")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
     ap.add_argument("--lambdas", nargs="+", type=float, default=list(LAMBDAS))
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
@@ -350,10 +493,24 @@ def main(argv=None) -> int:
                     help="datasets whose lambda sweep includes the paper's scaling (default: all)")
     ap.add_argument("--docs", type=Path, default=None, help="write the tables into this markdown file")
     ap.add_argument("--figures", type=Path, default=None, help="write ablation-lambda.png / -truncation.png here")
+    ap.add_argument("--grid-lambdas", nargs="+", type=float, default=list(GRID_LAMBDAS))
+    ap.add_argument("--grid-truncations", nargs="+", default=list(GRID_TRUNCATIONS))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
     t = time.perf_counter()
+    command = "bench/ablation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if set(args.datasets) <= set(BENCH_SCENES):
+        grid = grid_ablation(args.datasets, args.out, tuple(args.grid_lambdas), tuple(args.grid_truncations),
+                             tuple(args.variants))
+        table = format_grid_table(grid)
+        print(table)
+        figure = plot_grid(grid, args.figures / "ablation-grid.png") if args.figures is not None else None
+        if args.docs is not None:
+            print(f"wrote {write_grid_doc(table, args.docs, figure, command, time.perf_counter() - t)}")
+        return 0
+    if set(args.datasets) & set(BENCH_SCENES):
+        ap.error("the benchmark scenes run their own grid: give them without the other datasets")
     results = run(args.datasets, args.out, tuple(round(l, 3) for l in args.lambdas), tuple(args.truncations),
                   args.truncation_paper, args.paper_scaling_on, tuple(args.variants))
     seconds = time.perf_counter() - t
@@ -370,7 +527,6 @@ def main(argv=None) -> int:
         if all(tb["truncation"] for tb in results.values()):
             figures["truncation ablation"] = plot_truncation(results, args.figures / "ablation-truncation.png")
     if args.docs is not None:
-        command = "bench/ablation.py " + " ".join(argv if argv is not None else sys.argv[1:])
         print(f"wrote {write_doc(results, args.docs, figures, command, seconds)}")
     logger.info("total %.0f s", seconds)
     return 0

@@ -523,17 +523,16 @@ def _merge_parts(run_dir: Path, label: str) -> None:
     logger.info("%s: merged %d parts", run_dir, n)
 
 
-def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
-                    lightglue: bool = True, only: str | None = None,
-                    part: tuple[int, int] | None = None, diagnose: bool = True,
-                    cached_only: bool = False) -> tuple[list[BenchResult], dict]:
-    """Every method of BENCH_METHODS, the oracle and (`lightglue`) the LightGlue
-    subset on one benchmark scene, with local features `feature` (None: the default); returns
-    the results and the diagnosis ({method: {query: cause}}). `only`: run that one method's
-    stage and stop (the stages are files: methods run side by side in separate processes, a
-    last invocation without `only` reads them all)."""
-    import json
+def run_folder(label: str, fusion: FusionConfig) -> str:
+    """A method's run folder under the scene's stages: its label, and for a fused codebook the
+    fusion's tag too (`fuseloc-heavy-fuse-l0.7-pcaw-gunit`), so a run made with another default
+    is never read back as this one's."""
+    return label if fusion.lambda_ == 1.0 else f"{label}-{fusion.tag}"
 
+
+def prepare_bench_scene(name: str, out_root: Path, feature: dict | None = None) -> BenchDataset:
+    """A benchmark scene's features (database and queries), map and database globals with local
+    features `feature` (None: the default), each stage reused from disk when done."""
     out = bench_out(name, out_root, feature)
     out.mkdir(parents=True, exist_ok=True)
     manifest = dataset_manifest(name, out)
@@ -546,7 +545,22 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
     model = map_model(manifest, base, out)
     db_globals = extract_global(manifest, base.global_descriptor, out, "db", features)
     logger.info("%s: features, map and globals ready in %.0f s", name, time.perf_counter() - t)
-    ds = BenchDataset(name, out, manifest, base, model, features, db_globals)
+    return BenchDataset(name, out, manifest, base, model, features, db_globals)
+
+
+def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
+                    lightglue: bool = True, only: str | None = None,
+                    part: tuple[int, int] | None = None, diagnose: bool = True,
+                    cached_only: bool = False) -> tuple[list[BenchResult], dict]:
+    """Every method of BENCH_METHODS, the oracle and (`lightglue`) the LightGlue
+    subset on one benchmark scene, with local features `feature` (None: the default); returns
+    the results and the diagnosis ({method: {query: cause}}). `only`: run that one method's
+    stage and stop (the stages are files: methods run side by side in separate processes, a
+    last invocation without `only` reads them all)."""
+    import json
+
+    ds = prepare_bench_scene(name, out_root, feature)
+    out, manifest, base, model, features, db_globals = ds.out, ds.manifest, ds.base, ds.model, ds.features, ds.db_globals
 
     results, files = [], {}
     for label, preset in BENCH_METHODS:
@@ -555,7 +569,7 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
             raise SystemExit(f"preset {preset} uses other features than the benchmark's defaults")
         codebook = build_codebook_stage(model, config.feature, features, db_globals, config.fusion, out)
         files[label] = (codebook, config)
-        run_dir = out / label
+        run_dir = out / run_folder(label, config.fusion)
         res = run_dir / f"results-{label}.txt"
         if only is not None and only != label:
             continue
@@ -580,9 +594,10 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
     if only is not None and only != ORACLE:
         return results, {}
     codebook, config = files["fuseloc-heavy"]
-    res = out / "heavy-oracle" / "results-heavy-oracle.txt"
+    oracle_dir = out / run_folder("heavy-oracle", config.fusion)
+    res = oracle_dir / "results-heavy-oracle.txt"
     if not (cached_only and not records_path(res).is_file()):
-        res = _oracle_run(ds, codebook, config.localizer, out / "heavy-oracle")
+        res = _oracle_run(ds, codebook, config.localizer, oracle_dir)
         if only is not None:
             return results, {}
         results.append(BenchResult(ORACLE, *_evaluation(manifest, res)))
@@ -598,7 +613,7 @@ def run_bench_scene(name: str, out_root: Path, feature: dict | None = None,
         if records_path(res).is_file():
             results.append(BenchResult(LIGHTGLUE, *_evaluation(subset, res), subset=True))
 
-    diag_file = out / "diagnosis.json"
+    diag_file = out / f"diagnosis-{config.fusion.tag}.json"  # the fused methods' causes change with it
     diagnosis = json.loads(diag_file.read_text()) if diag_file.is_file() else {}
     todo = [r for r in results if r.method in DIAGNOSED and r.method not in diagnosis]
     if todo and diagnose:

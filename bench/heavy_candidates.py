@@ -3,7 +3,7 @@
     .venv/bin/python -m bench.heavy_candidates --datasets city-small city-small-s1 --threads 1
 
 Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset>, read only (the
-map's codebook with the default fusion, `DEFAULT_FUSION`: unit-norm global at lambda 0.7; the
+map's codebook with the fusion preset `random-unit`, the default when these were measured: unit-norm global at lambda 0.7; the
 queries' precomputed SIFT features and VLAD descriptors; the ground truth). Every
 configuration is the `--localizer` preset (default `heavy`, as shipped: its index and
 verification; RANSAC-PnP `--pose`: `benchmark`, the setup of every table in docs/benchmark.md,
@@ -178,17 +178,19 @@ def summarize(names, results, ground_truth, seconds) -> dict:
 
 def run_dataset(dataset: str, base: str, ks, modes, out: Path, max_queries: int | None,
                 pose: str = "benchmark") -> dict[str, dict]:
-    from fuseloc.pipeline.fusion import DEFAULT_FUSION
+    from fuseloc.pipeline.fusion import FUSION_PRESETS
     from fuseloc.pipeline.index import build_index
     from fuseloc.pipeline.localize import Localizer, localizer_preset
     from fuseloc.storage.codebook_file import load_codebook
     from fuseloc.storage.records import write_records
 
+    fusion = FUSION_PRESETS["random-unit"]  # the fusion of the tables above (the default until pcaw)
+
     qs = load_queries(dataset)
     queries = qs.queries
     if max_queries and max_queries < len(queries):  # evenly spaced: every condition
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, max_queries).round().astype(int)]
-    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=DEFAULT_FUSION.tag))
+    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion.tag))
     configs = configurations(ks, modes)
     preset = localizer_preset(base)
     if pose == "benchmark":
@@ -199,7 +201,7 @@ def run_dataset(dataset: str, base: str, ks, modes, out: Path, max_queries: int 
     localizers = {label: Localizer(codebook, preset.replace(candidates=k, candidate_mode=mode), index=index)
                   for label, k, mode in configs}
     logger.info("%s: %d queries, codebook %s (%d points, %s), preset %s, %s; %s", dataset, len(queries),
-                DEFAULT_FUSION.tag, codebook.num_points, index, base, preset.pose, load_average())
+                fusion.tag, codebook.num_points, index, base, preset.pose, load_average())
     warm = queries[0]  # untimed: first-call costs
     for loc in localizers.values():
         loc.localize_features(qs.store.get(warm.name), qs.globals[warm.name], warm.camera, warm.name)

@@ -91,14 +91,16 @@ def variants(base) -> dict:
 
 def dump_matches(dataset: str, method: str, path: Path) -> Path:
     """The RANSAC input of every query of `dataset` under preset `method` -> npz at `path`."""
-    from fuseloc.pipeline.fusion import DEFAULT_FUSION
+    from fuseloc.pipeline.fusion import FUSION_PRESETS
     from fuseloc.pipeline.localize import Localizer, localizer_preset
     from fuseloc.storage.codebook_file import load_codebook
+
+    fusion = FUSION_PRESETS["random-unit"]  # the fusion of the tables above (the default until pcaw)
 
     if path.is_file():
         return path
     qs = load_queries(dataset)
-    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=DEFAULT_FUSION.tag))
+    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion.tag))
     localizer = Localizer(codebook, localizer_preset(method))
     arrays = {}
     for i, q in enumerate(qs.queries):

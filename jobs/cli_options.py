@@ -271,7 +271,7 @@ def add_fusion_args(p: argparse.ArgumentParser, preset: str | None = None) -> No
     with `preset`, also `--fusion NAME` (the preset they override, default `preset`)."""
     if preset is not None:
         p.add_argument("--fusion", default=preset, metavar="NAME",
-                       help=f"fusion preset: default (unit-norm global, lambda 0.7), paper, vanilla, ... (default: {preset})")
+                       help=f"fusion preset: default (PCA-whitened unit-norm global, lambda 0.7), paper, vanilla, ... (default: {preset})")
     p.add_argument("--lambda", dest="lambda_", type=float, default=None,
                    help="weight of the local descriptor in the fused one ([0, 1]; 1: local only; default: the fusion "
                         "preset's)")

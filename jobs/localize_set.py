@@ -7,7 +7,7 @@
     summary      = run_pipeline(manifest, "fuseloc-heavy", out)          # all of the above + evaluation
 
 Output names record provenance: `global-vlad64-sift-k1024-r1024-db.npz`,
-`codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+fuse-l0.7-random-0-gunit.npz`,
+`codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+fuse-l0.7-pcaw-gunit.npz`,
 `results-heavy.txt` beside `records-heavy.parquet`. Every stage reuses an output that already
 exists (delete it, or pass `overwrite=True`, to recompute), so sweeping fusion configurations
 costs a codebook build and a localization each: features and global descriptors are computed once.
@@ -128,7 +128,7 @@ def _preset(localizer: str, fusion: FusionConfig, method: str = "fuseloc") -> Pi
 
 #: Named end-to-end configurations: (feature, global, fusion, localizer) in one table. Every
 #: localizer preset NAME (`pipeline.localize.LOCALIZER_PRESETS`) gives `fuseloc-NAME` with the
-#: default fusion (`pipeline.fusion.DEFAULT_FUSION`: unit-norm global at lambda 0.7, the best
+#: default fusion (`pipeline.fusion.DEFAULT_FUSION`: PCA-whitened unit-norm global at lambda 0.7, the best
 #: measured); `fuseloc-*-paper` keep the paper's literal formula (lambda 0.5, no rescaling),
 #: whose global part weighs only ~sqrt(D/G) here (docs/ablation.md).
 PIPELINE_PRESETS: dict[str, PipelineConfig] = {

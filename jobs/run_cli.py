@@ -2,7 +2,7 @@
 
     fuseloc run data/fountain/dataset.json --preset fuseloc-heavy --out runs/fountain
     fuseloc run data/fountain/dataset.json --preset vanilla --out runs/fountain    # reuses the caches
-    fuseloc run --config runs/fountain/heavy-fuse-l0.7-random-0-gunit/config.json --out runs/again   # the same run
+    fuseloc run --config runs/fountain/heavy-fuse-l0.7-pcaw-gunit/config.json --out runs/again   # the same run
 
 Presets (`fuseloc run --list-presets`) map to (feature, global, fusion, localizer)
 configurations in one table, `jobs.localize_set.PIPELINE_PRESETS`; the flags override parts.

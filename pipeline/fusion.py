@@ -8,7 +8,8 @@ and query descriptors go through exactly the same transform.
 Truncations reduce a `[G]` global descriptor to the local dimension D (paper, Sec. 5.6):
 `random-K` (a fixed random subset of D indices drawn with seed K; the paper's default is
 `random-0`), `first`, `center`, `last` (contiguous index ranges), `gaussian` (seeded Gaussian
-random projection, entries N(0, 1/D)), `pca` (fitted on the database global descriptors).
+random projection, entries N(0, 1/D)), `pca` (the top-D principal directions of the database
+global descriptors), `pcaw` (the same directions, each scaled to unit variance: PCA-whitening).
 
 Scale: truncating an L2-normalised G-dim descriptor to D entries leaves a norm of about
 sqrt(D/G) (~0.125 for 8192 -> 128), so with the paper's formula the global part weighs much
@@ -32,20 +33,22 @@ from .global_features.base import l2_normalise
 
 logger = logging.getLogger(__name__)
 
-TRUNCATIONS = ("random", "first", "center", "last", "gaussian", "pca")
+TRUNCATIONS = ("random", "first", "center", "last", "gaussian", "pca", "pcaw")
+#: the truncations fitted on the database global descriptors
+FITTED_TRUNCATIONS = ("pca", "pcaw")
 NORMALIZE = ("none", "before", "after", "both")
 GLOBAL_SCALES = ("none", "unit")
 
 
 class NotFittedTruncationError(FuseLocError):
-    """A truncation that is fitted on the database (pca) was applied before `fit`."""
+    """A truncation that is fitted on the database (pca, pcaw) was applied before `fit`."""
 
 
 @dataclass(frozen=True)
 class TruncationConfig:
     """Which truncation reduces global descriptors `[G]` to the local dimension D.
 
-    `name`: one of `random`, `first`, `center`, `last`, `gaussian`, `pca`, or `random-K` /
+    `name`: one of `random`, `first`, `center`, `last`, `gaussian`, `pca`, `pcaw`, or `random-K` /
     `gaussian-K`, which carry their seed K (the paper's default is `random-0`). `seed` seeds
     `random` and `gaussian`; where the name carries K, `seed` must be left at 0 or equal K.
     """
@@ -132,12 +135,18 @@ class FusionConfig:
 
 #: Named configurations. `paper`: the paper's formula and default lambda; `vanilla`: local only.
 FUSION_PRESETS: dict[str, FusionConfig] = {
-    # the default: the truncated global rescaled to unit norm at lambda 0.7, the best measured
-    # for the offline VLAD (docs/ablation.md, city-small: heavy +7.3 points over local-only;
-    # strecha-hard: heavy 100 %). Its global term weighs 0.43 of the local one, close to what
-    # the paper's own truncation (8448 -> 512 at lambda 0.3) gives; the paper's literal formula
-    # with our 8192 -> 128 truncation weighs 0.125 and barely changes matching.
-    "default": FusionConfig(lambda_=0.7, global_scale="unit"),
+    # the default: the global descriptor PCA-whitened onto the local dimension (fitted on the
+    # database), rescaled to unit norm, at lambda 0.7: the best measured for both variants on
+    # the benchmark scenes (docs/ablation.md, two seeds pooled: light +7.3 points over
+    # local-only, heavy +8.8). A random subset of 128 of VLAD's 8192 entries keeps little of
+    # the place: by itself it retrieves the right place for a third of the blurred and dark
+    # queries, the whitened projection for four fifths. The global term weighs 0.43 of the
+    # local one, close to what the paper's own truncation (8448 -> 512 at lambda 0.3) gives;
+    # the paper's literal formula with our 8192 -> 128 truncation weighs 0.125.
+    "default": FusionConfig(lambda_=0.7, truncation=TruncationConfig("pcaw"), global_scale="unit"),
+    # the previous default (random subset, unit norm, lambda 0.7): heavy level with the
+    # default, light 4 points below it
+    "random-unit": FusionConfig(lambda_=0.7, global_scale="unit"),
     "paper": FusionConfig(lambda_=0.5),
     "vanilla": FusionConfig(lambda_=1.0),
     "unit-global": FusionConfig(lambda_=0.5, global_scale="unit"),
@@ -156,7 +165,7 @@ def effective_global_weight(config: FusionConfig, global_dim: int, local_dim: in
     lam = float(config.lambda_)
     if lam == 0.0:
         return float("inf")
-    kept = 1.0 if config.global_scale == "unit" or config.truncation.kind in ("gaussian", "pca") \
+    kept = 1.0 if config.global_scale == "unit" or config.truncation.kind in ("gaussian", *FITTED_TRUNCATIONS) \
         else (min(local_dim, global_dim) / global_dim) ** 0.5
     return (1.0 - lam) * kept / lam
 
@@ -219,7 +228,7 @@ class Truncation(ABC):
         name = str(np.asarray(state["name"]))
         kind = _parse_truncation_name(name)[0]
         in_dim, out_dim = int(state["in_dim"]), int(state["out_dim"])
-        if kind in ("gaussian", "pca"):
+        if kind in ("gaussian", *FITTED_TRUNCATIONS):
             t = ProjectionTruncation(name, in_dim, out_dim)
             if "matrix" in state:
                 t._set(np.asarray(state["matrix"]), state.get("mean"))
@@ -254,11 +263,11 @@ class IndexTruncation(Truncation):
 
 
 class ProjectionTruncation(Truncation):
-    """A linear map `(g - mean) @ matrix`, matrix `[G x D]` (gaussian, pca)."""
+    """A linear map `(g - mean) @ matrix`, matrix `[G x D]` (gaussian, pca, pcaw)."""
 
     def __init__(self, name: str, in_dim: int, out_dim: int, matrix=None, mean=None):
         super().__init__(name, in_dim, out_dim)
-        self.needs_fit = _parse_truncation_name(name)[0] == "pca"
+        self.needs_fit = _parse_truncation_name(name)[0] in FITTED_TRUNCATIONS
         self.matrix = self.mean = None
         if matrix is not None:
             self._set(matrix, mean)
@@ -273,7 +282,9 @@ class ProjectionTruncation(Truncation):
         return self.matrix is not None
 
     def fit(self, global_descs: np.ndarray) -> "ProjectionTruncation":
-        """PCA: the top-D principal directions of the database global descriptors `[M x G]`.
+        """PCA: the top-D principal directions of the database global descriptors `[M x G]`;
+        `pcaw` also divides each by its standard deviation times sqrt(D), so every output entry
+        has the same variance and a database descriptor keeps a norm of about 1.
 
         With M <= D there are fewer than D directions of variance; the missing components are
         zero columns (those output entries are always 0) and a warning says so.
@@ -297,12 +308,15 @@ class ProjectionTruncation(Truncation):
         rank = int(np.sum(var > 1e-10 * max(var.max(), 1e-30)))
         k = min(rank, self.out_dim)
         if k < self.out_dim:
-            logger.warning("pca truncation: only %d directions of variance in %d descriptors; "
-                           "%d of %d output entries are zero", k, len(x), self.out_dim - k, self.out_dim)
+            logger.warning("%s truncation: only %d directions of variance in %d descriptors; "
+                           "%d of %d output entries are zero", self.name, k, len(x), self.out_dim - k, self.out_dim)
         comps = comps[:k]
         # SVD signs are arbitrary: fix them (largest entry positive) so refits agree everywhere.
         signs = np.sign(comps[np.arange(k), np.abs(comps).argmax(axis=1)])
         comps = comps * signs[:, None]
+        if _parse_truncation_name(self.name)[0] == "pcaw":
+            std = np.sqrt(var[:k] / len(x))
+            comps = comps / (std[:, None] * np.sqrt(self.out_dim))
         matrix = np.zeros((self.in_dim, self.out_dim), np.float64)
         matrix[:, :k] = comps.T
         self._set(matrix, mean)

@@ -19,6 +19,7 @@ import pytest
 
 from conftest import FOUNTAIN_SIFT
 from fuseloc.jobs.cli import main
+from fuseloc.pipeline.fusion import DEFAULT_FUSION
 from fuseloc.storage.codebook_file import load_codebook
 from fuseloc.storage.poses import read_poses
 from fuseloc.storage.records import read_records
@@ -27,6 +28,8 @@ SMALL = [*FOUNTAIN_SIFT, "--no-plots"]
 # Measured: 4/4 queries within (0.25 m, 2 deg) for heavy, light and vanilla (median ~1 cm);
 # the floor leaves room for one query lost to RANSAC/platform differences.
 MIN_RECALL = 0.75
+HEAVY = f"heavy-{DEFAULT_FUSION.tag}"  # the run folder of the default preset
+FUSED = f"codebook-sift-k512-r640+vlad16-sift-k512-r640+{DEFAULT_FUSION.tag}.npz"
 
 
 @pytest.fixture(scope="module")
@@ -51,13 +54,13 @@ def _summary(out, run: str) -> dict:
 def test_run_localizes_most_queries(runs, manifest):
     out, codes = runs
     assert codes == {"fuseloc-heavy": 0, "vanilla": 0}
-    s = _summary(out, "heavy-fuse-l0.7-random-0-gunit")
+    s = _summary(out, HEAVY)
     assert s["num_queries"] == 4
     assert s["thresholds"][0]["translation_m"] == 0.25 and s["thresholds"][0]["rotation_deg"] == 2.0
     assert s["recall"][0] >= MIN_RECALL, s["recall"]
-    results = read_poses(out / "heavy-fuse-l0.7-random-0-gunit" / "results-heavy.txt")
+    results = read_poses(out / HEAVY / "results-heavy.txt")
     assert len(results) >= 3 and all(name.startswith("fountain-P11/images/") for name in results)
-    records = read_records(out / "heavy-fuse-l0.7-random-0-gunit" / "records-heavy.parquet")
+    records = read_records(out / HEAVY / "records-heavy.parquet")
     assert len(records) == 4 and all(r.variant == "heavy" for r in records)
     assert all("localize" in r.timings and "extract" not in r.timings for r in records)
     assert all(r.info["retrieved"].startswith("fountain-P11/") for r in records)  # heavy: nearest database image
@@ -68,7 +71,7 @@ def test_run_localizes_most_queries(runs, manifest):
 
 def test_vanilla_and_fused_codebooks_both_localize(runs):
     out, _ = runs
-    fused = load_codebook(out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.7-random-0-gunit.npz")
+    fused = load_codebook(out / FUSED)
     vanilla = load_codebook(out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l1-random-0.npz")
     assert fused.meta["fusion"]["lambda_"] == 0.7 and vanilla.meta["fusion"]["lambda_"] == 1.0
     np.testing.assert_array_equal(fused.point_ids, vanilla.point_ids)  # one map, two codebooks
@@ -80,7 +83,7 @@ def test_vanilla_and_fused_codebooks_both_localize(runs):
 
 def test_stage_commands_localize_with_hloc_and_light(runs, manifest, tmp_path):
     out, _ = runs
-    codebook = out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.7-random-0-gunit.npz"
+    codebook = out / FUSED
     for variant in ("hloc", "light"):
         assert main(["localize", str(manifest), str(codebook), "--variant", variant, "--out", str(tmp_path)]) == 0
     hloc = read_records(tmp_path / "records-hloc-top10-mnn.parquet")
@@ -96,7 +99,7 @@ def test_localize_index_flags(runs, manifest, tmp_path, capsys):
     """--index / --nprobe / --nlist reach the index: an IVF visiting every cell finds what
     exact search finds; an unknown preset exits 2 naming the known ones."""
     out, _ = runs
-    codebook = out / "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.7-random-0-gunit.npz"
+    codebook = out / FUSED
     labels = {"exact": "light-flat", "ivf": "light-ivf-flat-nlist8-nprobe8"}  # provenance in the names
     for name, flags in (("exact", ["--index", "exact"]), ("ivf", ["--index", "ivf", "--nlist", "8", "--nprobe", "8"])):
         assert main(["localize", str(manifest), str(codebook), "--out", str(tmp_path / name), *flags]) == 0
@@ -201,7 +204,7 @@ def test_codebook_build_reads_the_maps_features(runs, tmp_path):
     (db_globals,) = out.glob("global-*-db.npz")
     assert main(["codebook", "build", "--model", str(model), "--global-descriptors", str(db_globals), "--out", str(tmp_path)]) == 0
     (built,) = tmp_path.glob("codebook-*.npz")
-    assert built.name == "codebook-sift-k512-r640+vlad16-sift-k512-r640+fuse-l0.7-random-0-gunit.npz"
+    assert built.name == FUSED
     ours, runs_own = load_codebook(built), load_codebook(out / built.name)
     np.testing.assert_array_equal(ours.sums, runs_own.sums)
     assert ours.meta["local_features"] == runs_own.meta["local_features"]

@@ -17,7 +17,7 @@ from fuseloc.pipeline.fusion import (
 )
 
 G, D = 96, 16
-TRUNCATIONS = ["random-0", "random-7", "first", "center", "last", "gaussian", "pca"]
+TRUNCATIONS = ["random-0", "random-7", "first", "center", "last", "gaussian", "pca", "pcaw"]
 
 
 def unit_rows(x):
@@ -227,6 +227,22 @@ def test_pca_fit(data):
     np.testing.assert_allclose(np.abs(p_cov.matrix.T @ vt[:4].T), np.eye(4), atol=1e-4)
 
 
+def test_pcaw_whitens_the_pca_directions(data):
+    """`pcaw` (the default's truncation): the directions of `pca`, each output entry of the
+    database at one variance 1/D, so a database descriptor keeps a norm of about 1 and no
+    direction dominates the distance; the stored state gives the same transform back."""
+    _, glob, db = data
+    pca, pcaw = made("pca", db), made("pcaw", db)
+    assert pcaw.needs_fit
+    np.testing.assert_allclose(pcaw.apply(db).var(axis=0), np.full(D, 1 / D), rtol=1e-4)
+    assert np.mean(np.linalg.norm(pcaw.apply(db), axis=1) ** 2) == pytest.approx(1.0, rel=1e-4)
+    # the same directions, rescaled: cosine 1 column by column
+    cols = pca.matrix / np.linalg.norm(pca.matrix, axis=0), pcaw.matrix / np.linalg.norm(pcaw.matrix, axis=0)
+    np.testing.assert_allclose(np.sum(cols[0] * cols[1], axis=0), 1.0, atol=1e-5)
+    again = Truncation.from_state(pcaw.state())
+    assert again.name == "pcaw" and np.array_equal(again.apply(glob), pcaw.apply(glob))
+
+
 def test_pca_with_fewer_descriptors_than_dimensions(data, caplog):
     _, _, db = data
     pca = make_truncation(TruncationConfig("pca"), G, D).fit(db[:5])
@@ -272,6 +288,6 @@ def test_codebook_meta_records_the_effective_global_weight():
     from fuseloc.pipeline.codebook import codebook_meta
     from fuseloc.pipeline.fusion import DEFAULT_FUSION
 
-    state = {"name": np.array("random-0"), "in_dim": np.array(8192), "out_dim": np.array(128)}
+    state = {"name": np.array(DEFAULT_FUSION.truncation.name), "in_dim": np.array(8192), "out_dim": np.array(128)}
     meta = codebook_meta(DEFAULT_FUSION, state, None, None)
     assert meta["effective_global_weight"] == pytest.approx(0.3 / 0.7)
