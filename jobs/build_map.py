@@ -6,9 +6,10 @@
 The job, stage by stage (each stage function is usable on its own):
 
 1. `plan_image_build` (driver): reads the COLMAP model, fits what is fitted on the database
-   (the global model, e.g. the VLAD vocabulary, and a pca truncation) on `fit_sample_images`
-   images spread evenly over the image ids (stored with the version; with a sample covering
-   every image the result is the reference builder's), and writes to the spill folder: the
+   (the global model, e.g. the VLAD vocabulary, on `fit_sample_images` images, and a fitted
+   truncation, e.g. the default's pcaw, on `truncation_fit_images`), spread evenly over the
+   image ids (stored with the version; with samples covering every image the result is the
+   reference builder's), and writes to the spill folder: the
    shard inputs (the images of each shard with their observations as dense point indices; every
    database image is in a shard, also those observing nothing, because the heavy variant needs
    every image's global descriptor) and the point table of each range (ids, xyz, track lengths).
@@ -294,8 +295,9 @@ def fit_database_models(names: list[str], config: BuildConfig, images_root: str 
                         feature_dir: str | Path | None, reconstruction=None) -> tuple[dict, dict, int]:
     """Fit the global model and the truncation on a sample of database images, in this process.
 
-    Returns (global_state, truncation_state, global dimension G). The sample is
-    `config.fit_sample_images` names spread evenly over `names` (image-id order). A global
+    Returns (global_state, truncation_state, global dimension G). The global model's sample is
+    `config.fit_sample_images` names spread evenly over `names` (image-id order), a fitted
+    truncation's `config.truncation_fit_images` names spread the same way. A global
     model that trains on the database poses (`needs_poses`, e.g. the map-trained place
     descriptor) trains on all of `names` with their poses in `reconstruction`.
     """
@@ -322,7 +324,9 @@ def fit_database_models(names: list[str], config: BuildConfig, images_root: str 
             extractor.fit(images=(encoder.image(n) for n in sample))
     truncation = make_truncation(config.fusion.truncation, extractor.dim, feature_spec(feature.name).dim)
     if truncation.needs_fit:
-        truncation.fit(np.stack([encoder.encode(n)[1] for n in tqdm(sample, desc="truncation fit", leave=False)]))
+        fit_names = _sample(names, config.truncation_fit_images)
+        logger.info("fitting the %s truncation on %d of %d database images", truncation.name, len(fit_names), len(names))
+        truncation.fit(np.stack([encoder.encode(n)[1] for n in tqdm(fit_names, desc="truncation fit", leave=False)]))
     return extractor.state(), truncation.state(), int(extractor.dim)
 
 
@@ -422,7 +426,8 @@ def plan_image_build(model_path: str | Path, images_root: str | Path, store_url:
                          feature_store=feature_dir,  # the store publishes num_observations
                          build={"job": "fuseloc.jobs.build_map", "shards": num_shards,
                                 "shard_images": config.shard_images, "num_images": len(names),
-                                "fit_sample_images": len(_sample(names, config.fit_sample_images))})
+                                "fit_sample_images": len(_sample(names, config.fit_sample_images)),
+                                "truncation_fit_images": len(_sample(names, config.truncation_fit_images))})
     logger.info("plan: %d images in %d shards, %d points in %d ranges, D=%d, G=%d, %s", len(names), num_shards,
                 len(point_ids), -(-len(point_ids) // config.chunk_points), dim, global_dim, config.fusion.tag)
     return ImageBuildPlan(spill=spill, store_url=store_url, images_root=str(images_root),

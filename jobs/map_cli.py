@@ -201,6 +201,8 @@ def _register_build(map_subparsers) -> None:
                    help="GPUs reserved per actor (networks on cuda if > 0; default: the build preset's)")
     p.add_argument("--fit-sample", type=int, default=None, metavar="N",
                    help="images the global descriptor is fitted on (default: the build preset's)")
+    p.add_argument("--truncation-fit", type=int, default=None, metavar="N",
+                   help="images a fitted truncation (pca, pcaw) is fitted on (default: the build preset's, 1024)")
     p.add_argument("--spill-dir", default=None, metavar="DIR",
                    help="resumable work folder (default: STORE.spill)")
     p.add_argument("--keep-spill", action="store_true", help="keep the work folder after publishing")
@@ -226,7 +228,8 @@ def config_from_args(args: argparse.Namespace):
     changes = {"feature": feature, "global_": global_, "fusion": fusion, "keep_spill": args.keep_spill,
                "skip_bad_images": args.skip_bad_images}
     for flag, field in (("chunk_points", "chunk_points"), ("shard_images", "shard_images"), ("actors", "actors_max"),
-                        ("gpus_per_actor", "gpus_per_actor"), ("fit_sample", "fit_sample_images")):
+                        ("gpus_per_actor", "gpus_per_actor"), ("fit_sample", "fit_sample_images"),
+                        ("truncation_fit", "truncation_fit_images")):
         if getattr(args, flag) is not None:
             changes[field] = getattr(args, flag)
     if args.actors is not None:

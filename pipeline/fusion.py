@@ -295,7 +295,9 @@ class ProjectionTruncation(Truncation):
         check_shape("global descriptors", x, (None, self.in_dim))
         check_finite("global descriptors", x)
         if len(x) < 2:
-            raise ShapeError(f"pca truncation needs at least 2 database global descriptors, got {len(x)}")
+            raise ShapeError(f"{self.name} truncation needs at least 2 database global descriptors, got {len(x)} "
+                             "(for a map of one image, take a truncation that is not fitted: the fusion "
+                             "preset random-unit)")
         mean = x.mean(axis=0)
         xc = x - mean
         if len(x) <= self.in_dim:  # thin SVD of the data, cheaper than a G x G covariance

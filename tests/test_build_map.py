@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fuseloc.core.errors import ConfigError
 from fuseloc.jobs.build import BuildConfig, SyntheticObservations
 from fuseloc.jobs.build.reduce import reduce_range
 from fuseloc.jobs.build.spill import SpillDir, SpillMismatchError, preaggregate
@@ -120,6 +121,35 @@ def test_ray_build_equals_reference_builder(ray_session, fountain, tmp_path, lam
         assert np.abs(got.mean_descriptors() - vanilla.mean_descriptors()).max() > 1e-2
     record = json.loads((tmp_path / "store.spill" / "build.json").read_text())
     assert record["version"] == version and record["map"]["shards"] == 4 and record["map"]["skipped_shards"] == 0
+
+
+def test_a_fitted_truncation_has_its_own_larger_sample(fountain, tmp_path):
+    """The default fusion's `pcaw` projection needs more images than a VLAD vocabulary: with the
+    vocabulary fitted on 2 of the 7 database images, the truncation is still fitted on all 7
+    (the default `truncation_fit_images` covers them), as the reference builder fits it; with
+    `truncation_fit_images=2` it has a single direction of variance."""
+    from fuseloc.pipeline.features.registry import feature_spec
+    from fuseloc.pipeline.fusion import DEFAULT_FUSION, Truncation, make_truncation
+
+    assert DEFAULT_FUSION.truncation.name == "pcaw"
+    config = _config(0.5, fusion=replace(DEFAULT_FUSION, lambda_=0.5), fit_sample_images=2)
+    plan = plan_image_build(fountain["model"], fountain["images"], tmp_path / "store", config,
+                            fountain["features"], tmp_path / "spill")
+    assert plan.meta["build"]["fit_sample_images"] == 2 and plan.meta["build"]["truncation_fit_images"] == 7
+    extractor = get_global_extractor(GLOBAL, state=plan.global_state)
+    store = FeatureStore(fountain["features"])
+    names = sorted(im.name for im in fountain["rec"].images.values())
+    db = np.stack([extractor.extract(None, store.get(n)) for n in names])
+    want = make_truncation(DEFAULT_FUSION.truncation, db.shape[1], feature_spec(FEATURE.name).dim).fit(db)
+    got = Truncation.from_state(plan.truncation_state)
+    np.testing.assert_allclose(got.apply(db), want.apply(db), rtol=1e-4, atol=1e-5)
+    assert np.count_nonzero(np.abs(got.apply(db)).max(axis=0) > 1e-6) == 6  # 7 images: 6 directions
+
+    few = plan_image_build(fountain["model"], fountain["images"], tmp_path / "store2",
+                           replace(config, truncation_fit_images=2), fountain["features"], tmp_path / "spill2")
+    assert np.count_nonzero(np.abs(Truncation.from_state(few.truncation_state).apply(db)).max(axis=0) > 1e-6) == 1
+    with pytest.raises(ConfigError, match="truncation_fit_images"):
+        replace(config, truncation_fit_images=1)
 
 
 def test_killed_image_build_resumes_without_redoing_finished_shards(ray_session, fountain, tmp_path):

@@ -29,8 +29,14 @@ class BuildConfig:
     reduce_tasks: how many Ray tasks share the ranges (None: 2 per CPU of the cluster, at most
         one per range); cpus_per_reducer: their CPU request.
     fit_sample_images: database images the driver fits the global model (e.g. the VLAD
-        vocabulary) and a fitted truncation (pca) on, spread evenly over the image ids; the
-        fitted state is stored with the version. None: all images.
+        vocabulary) on, spread evenly over the image ids; the fitted state is stored with the
+        version. None: all images.
+    truncation_fit_images: database images a fitted truncation (pca, pcaw: the default fusion's)
+        is fitted on, spread the same way. It needs more than the vocabulary: a D-dimensional
+        projection needs at least D + 1 images, so the 64 that fit a vocabulary would leave half
+        of 128 directions empty. Their global descriptors come from the map's feature store
+        (a VLAD is an aggregation, milliseconds an image), and the fit holds `[N x G]`. None: all
+        images; a map of up to this many images gets the reference builder's truncation.
     keypoint_tolerance_px: check that the model's 2D points are the features' keypoints
         (None: off), as the reference builder does.
     keep_spill: keep the spill folder after publishing (else it is deleted).
@@ -56,6 +62,7 @@ class BuildConfig:
     reduce_tasks: int | None = None
     cpus_per_reducer: float = 1.0
     fit_sample_images: int | None = 64
+    truncation_fit_images: int | None = 1024
     keypoint_tolerance_px: float | None = 0.25
     keep_spill: bool = False
     worker_retries: int = 3
@@ -74,8 +81,9 @@ class BuildConfig:
             raise ConfigError(f"BuildConfig.reduce_tasks must be >= 1, got {self.reduce_tasks}")
         if self.worker_retries < 0:
             raise ConfigError(f"BuildConfig.worker_retries must be >= 0, got {self.worker_retries}")
-        if self.fit_sample_images is not None and self.fit_sample_images < 2:
-            raise ConfigError(f"BuildConfig.fit_sample_images must be >= 2 (or None), got {self.fit_sample_images}")
+        for name in ("fit_sample_images", "truncation_fit_images"):
+            if getattr(self, name) is not None and getattr(self, name) < 2:
+                raise ConfigError(f"BuildConfig.{name} must be >= 2 (or None), got {getattr(self, name)}")
 
     @property
     def device(self) -> str:
@@ -87,10 +95,10 @@ class BuildConfig:
 
     def fingerprint(self) -> str:
         """What must not change between a killed build and its resumption (the shards' content):
-        features, global descriptor, fusion, chunking, sharding, fit sample."""
+        features, global descriptor, fusion, chunking, sharding, fit samples."""
         keys = {k: v for k, v in asdict(self).items()
                 if k in ("feature", "global_", "fusion", "chunk_points", "shard_images", "fit_sample_images",
-                         "keypoint_tolerance_px", "skip_bad_images")}
+                         "truncation_fit_images", "keypoint_tolerance_px", "skip_bad_images")}
         keys["feature"].pop("device", None)
         keys["feature"].pop("memory_budget_mb", None)  # how features are computed, not which ones
         keys["global_"].pop("device", None)
