@@ -120,6 +120,7 @@ from bench.fuseloc_benchmark import (  # noqa: E402
     interval_cells,
     prepare_bench_scene,
     prepare_dataset,
+    run_folder,
     write_with_notes,
 )
 from fuseloc.jobs.localize_set import (  # noqa: E402
@@ -198,7 +199,7 @@ def localize_preset_setting(ds: BenchDataset, fusion: FusionConfig, variant: str
         label, config = "local-only", bench_config("vanilla", None)
     else:
         label, config = f"fuseloc-{variant}", bench_config(f"fuseloc-{variant}", None)
-    run_dir = ds.out / (label if fusion.lambda_ == 1.0 else f"{label}-{fusion.tag}")
+    run_dir = ds.out / run_folder(label, fusion)
     results = run_dir / f"results-{label}.txt"
     if not records_path(results).is_file():
         t = time.perf_counter()
