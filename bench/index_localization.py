@@ -189,6 +189,14 @@ class QuerySet:
     ground_truth: dict
 
 
+def cache_dir(dataset: str) -> Path:
+    """Where bench/fuseloc_benchmark.py caches `dataset`: OUT/<dataset>, and for a benchmark
+    scene (small-bench, small-bench-s1) its SIFT folder OUT/<scene>/sift-k1024-r1024."""
+    from bench.fuseloc_benchmark import BENCH_SCENES, bench_out
+
+    return bench_out(dataset, BENCH, None) if dataset in BENCH_SCENES else BENCH / dataset
+
+
 def load_queries(dataset: str) -> QuerySet:
     from fuseloc.storage.codebook_file import read_global_descriptors
     from fuseloc.storage.feature_store import FeatureStore
@@ -196,8 +204,10 @@ def load_queries(dataset: str) -> QuerySet:
     from fuseloc.storage.poses import read_poses
     from fuseloc.storage.queries import read_query_list
 
-    out = BENCH / dataset
-    manifest = out / "data" / "dataset.json"
+    from bench.fuseloc_benchmark import BENCH_SCENES, dataset_manifest
+
+    out = cache_dir(dataset)
+    manifest = Path(dataset_manifest(dataset, out)) if dataset in BENCH_SCENES else out / "data" / "dataset.json"
     if dataset == "strecha-hard":  # same queries (and feature store) as strecha
         out = BENCH / "strecha"
     if not manifest.is_file() or not (out / GLOBAL_QUERIES).is_file():
@@ -235,7 +245,7 @@ def run_recall(args) -> int:
         for tag, variant in RECALL_RUNS[dataset]:
             if args.variants and variant not in args.variants:
                 continue
-            path = BENCH / dataset / CODEBOOK.format(tag=tag)
+            path = cache_dir(dataset) / CODEBOOK.format(tag=tag)
             codebook = load_codebook(path)
             flat_recall, flat_matches = None, None
             for label, config in RECALL_INDICES:

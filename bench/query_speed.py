@@ -1,7 +1,8 @@
 """Time per query of matching + PnP for FUSELOC's localizer presets and hierarchical
 localization, in one run on the same queries (feature extraction excluded, as in the paper).
 
-    .venv/bin/python -m bench.query_speed --dataset city-small-s1 --threads 1
+    .venv/bin/python -m bench.query_speed --dataset small-bench --threads 1
+    .venv/bin/python -m bench.query_speed --dataset city-small-s1 --fusion fuse-l0.7-random-0-gunit --threads 1
     .venv/bin/python -m bench.query_speed --dataset city-small --methods light-fast heavy hloc --pose preset
 
 Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset> (precomputed query
@@ -10,7 +11,7 @@ local features and global descriptors, codebooks, the map). `--methods` are loca
 verification) and `hloc`; the default is the issue's pair, the default fast light preset
 `light-fast` against hloc (top-10 retrieval, mutual-NN 2D-2D matching with ratio 0.8, lifting,
 PnP), plus `heavy`. The FUSELOC methods use the codebook `--fusion` (default: the default
-fusion's, unit l0.7); hloc the vanilla codebook's database global descriptors and the map and
+fusion's: pcaw, unit norm, lambda 0.7); hloc the vanilla codebook's database global descriptors and the map and
 database features that codebook records. `--pose`: `preset` (each FUSELOC preset's own
 RANSAC, hloc the pipeline's, `LOCALIZER_POSE`) or a `pipeline.pose.POSE_PRESETS` name for every
 method. Index and vote flags (`--index`, `--nprobe`, `--nlist`, `--covisibility`) override the
@@ -28,8 +29,25 @@ medians (search/match vs vote + pose), the PnP iterations (median, max), localiz
 recall at (0.25 m, 2 deg) and (5 m, 10 deg), precision, and hloc's time over each method's
 (median and mean).
 
-The issue-17 bar (the default fast light preset's mean matching + PnP time at least 3x below
-hloc's, in one run), measured 2026-12-17 with the SIFT caches, all 96 queries per seed, one
+The issue-17 bar on the benchmark scenes with the current defaults (SIFT, the pcaw fusion),
+measured 2026-12-18 on the quiet machine (load average 0.6-1.0, nothing else running), all 440
+queries per seed, one thread: `--dataset small-bench` and `--dataset small-bench-s1`, the
+default methods, each preset's own RANSAC; recall in queries of 440:
+
+| seed | method | localized | (0.25 m, 2°) | (5 m, 10°) | precision | p50 ms | p90 ms | p99 ms | mean ms | hloc / method (median, mean) |
+|---|---|---|---|---|---|---|---|---|---|---|
+| 0 | light-fast | 286/440 | 194 | 196 | 68.5 | 15.7 | 26.8 | 48.7 | 16.9 | 5.63x, 4.36x |
+| 0 | heavy | 294/440 | 211 | 213 | 72.4 | 65.8 | 91.7 | 101.6 | 65.7 | 1.34x, 1.12x |
+| 0 | hloc | 294/440 | 183 | 183 | 62.2 | 88.4 | 114.3 | 126.7 | 73.9 | |
+| 1 | light-fast | 298/440 | 240 | 240 | 80.5 | 14.6 | 23.9 | 40.0 | 15.5 | 5.09x, 4.42x |
+| 1 | heavy | 304/440 | 251 | 252 | 82.9 | 62.1 | 88.7 | 97.5 | 62.1 | 1.20x, 1.10x |
+| 1 | hloc | 304/440 | 217 | 217 | 71.4 | 74.3 | 106.0 | 114.4 | 68.3 | |
+
+The bar is met on both seeds by the mean (4.4x) as by the median (5.1-5.6x), and light-fast
+localizes more queries within (0.25 m, 2°) than hloc on both (194 against 183, 240 against
+217). Heavy (no vote, nprobe 32, 1,024 1-NN matches, RANSAC to its cap) costs about hloc's time.
+
+The same bar on the city-small caches (the `random-unit` fusion, the default then), measured 2026-12-17 with the SIFT caches, all 96 queries per seed, one
 thread, on the shared machine under other engineers' work (load average 18-28: hloc's torch
 matching is slowed by load more than FUSELOC's numpy/FAISS work, see below, so the ratios are
 indicative). Before: `--methods light-fast hloc --pose strict` (every method at the RANSAC the
@@ -119,7 +137,7 @@ from dataclasses import replace
 import numpy as np
 
 from bench.common import load_average, set_threads
-from bench.index_localization import BENCH, CODEBOOK, load_queries
+from bench.index_localization import CODEBOOK, cache_dir, load_queries
 from fuseloc.core.geometry import pose_error
 from fuseloc.pipeline.evaluation import PRECISION_THRESHOLD
 
@@ -155,11 +173,11 @@ def build_localizers(dataset: str, methods, fusion_tag: str, pose_name: str = "p
         pose = preset_pose if pose_name == "preset" else POSE_PRESETS[pose_name]
         return pose if min_iterations is None else replace(pose, min_iterations=min_iterations)
 
-    fused = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion_tag))
+    fused = load_codebook(cache_dir(dataset) / CODEBOOK.format(tag=fusion_tag))
     localizers, indexes, visibility = {}, {}, None
     for m in methods:
         if m == "hloc":
-            vanilla = load_codebook(BENCH / dataset / CODEBOOK.format(tag="fuse-l1-random-0"))
+            vanilla = load_codebook(cache_dir(dataset) / CODEBOOK.format(tag="fuse-l1-random-0"))
             meta = vanilla.meta["local_features"]
             hloc = _localizer(vanilla, "hloc", None, HierarchicalConfig(num_retrieved=10, pose=pose_of(LOCALIZER_POSE)),
                               MatcherConfig(), meta["model"], meta["store"])
@@ -193,8 +211,8 @@ def main(argv=None) -> int:
     from fuseloc.pipeline.fusion import DEFAULT_FUSION
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="city-small-s1",
-                    choices=["city-small", "city-small-s1", "strecha", "strecha-hard"])
+    ap.add_argument("--dataset", default="small-bench",
+                    choices=["small-bench", "small-bench-s1", "city-small", "city-small-s1", "strecha", "strecha-hard"])
     ap.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
                     help="localizer presets and/or hloc (default: light-fast heavy hloc)")
     ap.add_argument("--fusion", default=DEFAULT_FUSION.tag, help="codebook tag of the FUSELOC methods")
