@@ -500,7 +500,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
     t = time.perf_counter()
-    command = "bench/ablation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "-m bench.ablation " + " ".join(argv if argv is not None else sys.argv[1:])
     if set(args.datasets) <= set(BENCH_SCENES):
         grid = grid_ablation(args.datasets, args.out, tuple(args.grid_lambdas), tuple(args.grid_truncations),
                              tuple(args.variants))
