@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.fuseloc_benchmark import BENCH_SCENES, ROOT, bench_out, condition_of, dataset_manifest
+from bench.fuseloc_benchmark import BENCH_SCENES, ROOT, bench_config, bench_out, condition_of, dataset_manifest
 
 TRUNCATIONS = ("random-0", "pca", "pcaw")
 
@@ -57,15 +57,16 @@ def recall_at_1(db: np.ndarray, queries: np.ndarray, correct) -> np.ndarray:
 def scene_table(name: str, out_root: Path, truncations=TRUNCATIONS) -> list[list[str]]:
     from bench.oracle_retrieval import centre_and_axis, database_poses, pose_close
     from fuseloc.pipeline.fusion import TruncationConfig, make_truncation
+    from fuseloc.jobs.localize_set import codebook_path, global_path, global_tag
     from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
 
     out = bench_out(name, out_root, None)
-    (db_file,) = out.glob("global-*-db.npz")
-    db = read_global_descriptors(db_file)
-    qs = read_global_descriptors(db_file.with_name(db_file.name.replace("-db.npz", "-queries.npz")))
-    (codebook,) = out.glob("codebook-*fuse-l1-*.npz")
+    base = bench_config("vanilla", None)  # the benchmark's own stages: its global and local-only codebook
+    db = read_global_descriptors(global_path(out, base.global_descriptor, "db"))
+    qs = read_global_descriptors(global_path(out, base.global_descriptor, "queries"))
+    codebook = codebook_path(out, base.feature, global_tag(base.global_descriptor), base.fusion)
     book = load_codebook(codebook)
     if list(map(str, book.db_image_names)) != list(map(str, db.names)):
         raise SystemExit(f"{db_file} and {codebook} list other database images")

@@ -137,15 +137,16 @@ def scene_groups(name: str, out_root: Path, min_share: float = MIN_SHARE) -> dic
 def vlad_hits(name: str, out_root: Path) -> dict[str, bool]:
     """{query: VLAD's top-1 is a correct retrieval}, from the benchmark's cached descriptors."""
     from bench.oracle_retrieval import centre_and_axis, database_poses, pose_close
+    from fuseloc.jobs.localize_set import codebook_path, global_path, global_tag
     from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
 
     out = bench_out(name, out_root, None)
-    (db_file,) = out.glob("global-*-db.npz")
-    db = read_global_descriptors(db_file)
-    qs = read_global_descriptors(db_file.with_name(db_file.name.replace("-db.npz", "-queries.npz")))
-    (codebook,) = out.glob("codebook-*fuse-l1-*.npz")
+    base = bench_config("vanilla", None)  # the benchmark's own stages: its global and local-only codebook
+    db = read_global_descriptors(global_path(out, base.global_descriptor, "db"))
+    qs = read_global_descriptors(global_path(out, base.global_descriptor, "queries"))
+    codebook = codebook_path(out, base.feature, global_tag(base.global_descriptor), base.fusion)
     db_c, db_a = database_poses(load_codebook(codebook))
     gt = read_poses(load_manifest(dataset_manifest(name, out)).resolve().ground_truth)
 
