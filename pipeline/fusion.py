@@ -137,7 +137,7 @@ class FusionConfig:
 FUSION_PRESETS: dict[str, FusionConfig] = {
     # the default: the global descriptor PCA-whitened onto the local dimension (fitted on the
     # database), rescaled to unit norm, at lambda 0.7: the best measured for both variants on
-    # the benchmark scenes (docs/ablation.md, two seeds pooled: light +7.3 points over
+    # the benchmark scenes (docs/ablation.md, two seeds pooled: light +7.4 points over
     # local-only, heavy +8.8). A random subset of 128 of VLAD's 8192 entries keeps little of
     # the place: by itself it retrieves the right place for a third of the blurred and dark
     # queries, the whitened projection for four fifths. The global term weighs 0.43 of the
