@@ -36,6 +36,8 @@ logger = logging.getLogger(__name__)
 TRUNCATIONS = ("random", "first", "center", "last", "gaussian", "pca", "pcaw")
 #: the truncations fitted on the database global descriptors
 FITTED_TRUNCATIONS = ("pca", "pcaw")
+#: pcaw whitens no direction by less than this share of the largest standard deviation
+PCAW_MIN_STD = 0.01
 NORMALIZE = ("none", "before", "after", "both")
 GLOBAL_SCALES = ("none", "unit")
 
@@ -283,8 +285,9 @@ class ProjectionTruncation(Truncation):
 
     def fit(self, global_descs: np.ndarray) -> "ProjectionTruncation":
         """PCA: the top-D principal directions of the database global descriptors `[M x G]`;
-        `pcaw` also divides each by its standard deviation times sqrt(D), so every output entry
-        has the same variance and a database descriptor keeps a norm of about 1.
+        `pcaw` also divides each by its standard deviation (floored at PCAW_MIN_STD of the
+        largest) times sqrt(D), so every output entry has the same variance and a database
+        descriptor keeps a norm of about 1.
 
         With M <= D there are fewer than D directions of variance; the missing components are
         zero columns (those output entries are always 0) and a warning says so.
@@ -317,7 +320,10 @@ class ProjectionTruncation(Truncation):
         signs = np.sign(comps[np.arange(k), np.abs(comps).argmax(axis=1)])
         comps = comps * signs[:, None]
         if _parse_truncation_name(self.name)[0] == "pcaw":
-            std = np.sqrt(var[:k] / len(x))
+            # a floor at 1 % of the largest deviation: a direction of almost no variance (two
+            # near-identical database images) would otherwise be blown up into noise; a real
+            # map's 128th direction keeps about 30 % of the first's, far above it
+            std = np.maximum(np.sqrt(var[:k] / len(x)), PCAW_MIN_STD * np.sqrt(var[0] / len(x)))
             comps = comps / (std[:, None] * np.sqrt(self.out_dim))
         matrix = np.zeros((self.in_dim, self.out_dim), np.float64)
         matrix[:, :k] = comps.T

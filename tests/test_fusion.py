@@ -243,6 +243,24 @@ def test_pcaw_whitens_the_pca_directions(data):
     assert again.name == "pcaw" and np.array_equal(again.apply(glob), pcaw.apply(glob))
 
 
+def test_pcaw_does_not_blow_up_a_direction_of_almost_no_variance(data):
+    """Two near-identical database descriptors leave a direction with almost no variance;
+    whitening it fully would multiply whatever a query has along it by ~10^5."""
+    from fuseloc.pipeline.fusion import PCAW_MIN_STD
+
+    _, glob, db = data
+    db = db[:6].copy()
+    # ~1e-3 of the spread apart: a 5th direction of variance, its deviation ~1e-3 of the first's
+    db[5] = db[4] + 1e-4 * np.random.default_rng(0).standard_normal(G).astype(np.float32)
+    pcaw = made("pcaw", db)
+    col = np.linalg.norm(pcaw.matrix[:, :5], axis=0)  # 1 / (deviation x sqrt(D)) per direction
+    assert np.all(col > 0)
+    # floored: the weakest direction weighs at most 1 / PCAW_MIN_STD times the strongest
+    assert col.max() <= col.min() / PCAW_MIN_STD * (1 + 1e-4)
+    assert col.max() >= 0.99 * col.min() / PCAW_MIN_STD  # ...and the floor is what bounds it
+    assert np.all(np.isfinite(pcaw.apply(glob)))
+
+
 def test_pca_with_fewer_descriptors_than_dimensions(data, caplog):
     _, _, db = data
     pca = make_truncation(TruncationConfig("pca"), G, D).fit(db[:5])
