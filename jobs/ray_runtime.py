@@ -28,6 +28,10 @@ A local cluster is closed to the network and to other users of the machine
   Processes are recognised by a per-cluster token in their environment: every process of the
   cluster inherits it (the driver's environment at `ray.init`, then the raylet's), and keeps it
   however Ray renames the process (`ray::DashboardAgent`) or whoever it is reparented to.
+
+Ray gives a new node's raylet a fixed 30 s to register with its GCS; on a loaded machine that
+can pass. A local start that fails that way is stopped (every process carrying its token) and
+started again once, with a warning (`STARTUP_ATTEMPTS`).
 """
 from __future__ import annotations
 
@@ -51,6 +55,10 @@ CLUSTER_TOKEN_ENV = "FUSELOC_LOCAL_RAY_CLUSTER"
 LOOPBACK = "127.0.0.1"
 #: seconds a signalled command gets to shut down cleanly before its cluster is killed
 SHUTDOWN_GRACE_S = 30.0
+#: Ray waits a fixed 30 s for a new node's raylet to register with its GCS and then gives up
+#: with this message; on a loaded machine that can pass, and a second start usually succeeds
+STARTUP_TIMEOUT_MESSAGE = "timed out during startup"
+STARTUP_ATTEMPTS = 2
 
 #: {"token", "driver_pid", "session_dir"} of each local cluster this process started
 _clusters: list[dict] = []
@@ -148,13 +156,26 @@ def _join_loopback(ray, kwargs: dict) -> None:
 
 def _start_local(ray, kwargs: dict) -> None:
     node_ip = os.environ.get(NODE_IP_ENV) or LOOPBACK
-    token = secrets.token_hex(8)
-    os.environ[CLUSTER_TOKEN_ENV] = token  # every process the cluster starts inherits it
-    try:
-        with _single_machine_mode(node_ip == LOOPBACK):
-            ray.init(_node_ip_address=node_ip, **kwargs)
-    finally:
-        os.environ.pop(CLUSTER_TOKEN_ENV, None)  # the driver's own later children are not the cluster's
+    for attempt in range(1, STARTUP_ATTEMPTS + 1):
+        token = secrets.token_hex(8)
+        os.environ[CLUSTER_TOKEN_ENV] = token  # every process the cluster starts inherits it
+        try:
+            with _single_machine_mode(node_ip == LOOPBACK):
+                ray.init(_node_ip_address=node_ip, **kwargs)
+            break
+        except Exception as e:
+            if STARTUP_TIMEOUT_MESSAGE not in str(e) or attempt == STARTUP_ATTEMPTS:
+                raise
+            logger.warning("the local Ray node did not register within Ray's fixed startup wait (a loaded "
+                           "machine?): stopping what it started and starting again (attempt %d of %d)",
+                           attempt + 1, STARTUP_ATTEMPTS)
+            try:
+                ray.shutdown()  # whatever of the failed start Ray itself keeps
+            except Exception:  # noqa: BLE001 (its processes are stopped below anyway)
+                logger.debug("ray.shutdown after a failed start failed", exc_info=True)
+            _stop_processes(_token_processes({token}), grace_s=0.0)
+        finally:
+            os.environ.pop(CLUSTER_TOKEN_ENV, None)  # the driver's own later children are not the cluster's
     from ray._private import worker as ray_worker  # noqa: PLC0415
 
     node = ray_worker._global_node
@@ -184,10 +205,16 @@ def _start_local(ray, kwargs: dict) -> None:
 def local_cluster_processes() -> list:
     """psutil.Process of every live process of the local clusters this process started (those
     carrying one of their tokens), or [] when it started none."""
-    import psutil  # noqa: PLC0415
-
     with _lock:
         tokens = {c["token"] for c in _clusters if c["driver_pid"] == os.getpid()}
+    return _token_processes(tokens)
+
+
+def _token_processes(tokens: set[str]) -> list:
+    """psutil.Process of every live process (but this one) whose environment carries one of
+    `tokens` as CLUSTER_TOKEN_ENV."""
+    import psutil  # noqa: PLC0415
+
     if not tokens:
         return []
     found = []
@@ -207,8 +234,6 @@ def stop_local_ray(grace_s: float = 5.0) -> list[int]:
     left: `ray.shutdown()`, then SIGTERM to what still runs after `grace_s`, then SIGKILL.
     Returns the pids that outlived `ray.shutdown()` and had to be stopped. A no-op where this
     process started no local cluster (a joined cluster is never touched). Safe to call again."""
-    import psutil  # noqa: PLC0415
-
     before = local_cluster_processes()
     if not before and not _clusters:
         return []
@@ -223,7 +248,15 @@ def stop_local_ray(grace_s: float = 5.0) -> list[int]:
     except Exception:  # noqa: BLE001 (a half-dead cluster: its processes are stopped below anyway)
         logger.debug("ray.shutdown failed", exc_info=True)
     procs = {p.pid: p for p in before + local_cluster_processes()}
-    _, alive = psutil.wait_procs(list(procs.values()), timeout=grace_s)
+    return _stop_processes(list(procs.values()), grace_s)
+
+
+def _stop_processes(procs: list, grace_s: float = 5.0) -> list[int]:
+    """Wait `grace_s` for `procs` to end, then SIGTERM, then SIGKILL what is left; returns the
+    pids that had to be stopped."""
+    import psutil  # noqa: PLC0415
+
+    _, alive = psutil.wait_procs(procs, timeout=grace_s)
     forced = [p.pid for p in alive]
     for action in ("terminate", "kill"):
         if not alive:

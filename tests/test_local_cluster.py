@@ -180,6 +180,42 @@ time.sleep(600)
 """
 
 
+FLAKY_START = """
+import ray
+from fuseloc.jobs import ray_runtime
+real, calls = ray.init, []
+
+def init(*args, **kwargs):  # the first start fails as Ray's does when the raylet registers too late
+    calls.append(1)
+    if len(calls) == 1:
+        raise Exception("The current node timed out during startup. This could happen because some of "
+                        "the raylet failed to startup or the GCS has become overloaded.")
+    return real(*args, **kwargs)
+
+ray.init = init
+resources = ray_runtime.init_ray(num_cpus=1)
+print("STARTED", len(calls), resources.get("CPU"), flush=True)
+print("ANSWER", ray.get(ray.remote(lambda: 42).remote()), flush=True)
+"""
+
+
+def test_a_local_start_that_times_out_is_retried_once(tmp_path, ray_tmp):
+    """Ray gives a new node's raylet a fixed 30 s to register (on a loaded machine that can
+    pass): the local cluster is started again, once, with a warning, and the command runs and
+    leaves nothing behind. Ray's own failure is simulated (it cannot be provoked on purpose);
+    the second start is a real one."""
+    cmd = Command([sys.executable, "-c", FLAKY_START], ray_tmp, str(tmp_path))
+    try:
+        cmd.wait_for("ANSWER", timeout=120)
+        assert cmd.proc.wait(60) == 0, "".join(cmd.lines[-40:])
+        out = "".join(cmd.lines)
+        assert "STARTED 2 1.0" in out and "ANSWER 42" in out, out[-2000:]
+        assert "did not register within Ray's fixed startup wait" in out and "attempt 2 of 2" in out
+        assert_none_left(cmd)
+    finally:
+        cmd.kill_all()
+
+
 def test_sigint_of_a_command_with_a_local_cluster_stops_everything(tmp_path, ray_tmp):
     """The smallest command that starts the local cluster the way every job does (init_ray),
     with an actor in a runtime env; Ctrl-C (SIGINT) ends it with its whole cluster."""
