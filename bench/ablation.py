@@ -187,10 +187,6 @@ GRID_LAMBDAS = (0.5, 0.6, 0.7, 0.8, 0.9)
 GRID_TRUNCATIONS = ("random-0", "pca", "pcaw")
 
 
-def grid_fusion(lambda_: float, truncation: str) -> FusionConfig:
-    return fusion_for(lambda_, "unit", truncation)
-
-
 def localize_preset_setting(ds: BenchDataset, fusion: FusionConfig, variant: str) -> Evaluation:
     """The pipeline preset `fuseloc-<variant>` as a user gets it (its localizer, verification
     and RANSAC) on the codebook of `fusion`: run folder `fuseloc-<variant>-<fusion tag>`, run
@@ -221,7 +217,7 @@ def grid_ablation(names, out_root: Path, lambdas=GRID_LAMBDAS, truncations=GRID_
         for lambda_ in lambdas:
             for variant in variants:
                 grid["settings"][(variant, truncation, lambda_)] = {
-                    n: localize_preset_setting(ds, grid_fusion(lambda_, truncation), variant)
+                    n: localize_preset_setting(ds, fusion_for(lambda_, "unit", truncation), variant)
                     for n, ds in scenes.items()}
     return grid
 

@@ -42,24 +42,23 @@ THRESHOLDS = (0.27, 0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99)
 
 
 def pooled_curve(label: str, preset: str, scenes, out_root: Path):
-    """(scores `[M]`, right within (5 m, 10 deg) `[M]`, right within (0.25 m, 2 deg) `[M]`, queries)
-    of one method's scored poses over `scenes`."""
+    """One method's ScoreCurve (`pipeline.evaluation`) over the scored poses of all `scenes`."""
     from fuseloc.jobs.localize_set import records_path
-    from fuseloc.pipeline.evaluation import score_curve
+    from fuseloc.pipeline.evaluation import ScoreCurve, score_curve
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
     from fuseloc.storage.records import read_records
 
-    scores, coarse, fine, n = [], [], [], 0
+    curves = []
     for scene in scenes:
         out = bench_out(scene, out_root, None)
         gt = read_poses(load_manifest(dataset_manifest(scene, out)).resolve().ground_truth)
         folder = out / run_folder(label, bench_config(preset, None).fusion)
-        curve = score_curve(read_records(records_path(folder / f"results-{label}.txt")), gt)
-        t, r = curve.translation_errors_m, curve.rotation_errors_deg
-        scores.append(curve.scores), coarse.append((t <= 5) & (r <= 10)), fine.append((t <= 0.25) & (r <= 2))
-        n += curve.num_queries
-    return np.concatenate(scores), np.concatenate(coarse), np.concatenate(fine), n
+        curves.append(score_curve(read_records(records_path(folder / f"results-{label}.txt")), gt))
+    return ScoreCurve(np.concatenate([c.scores for c in curves]),
+                      np.concatenate([c.translation_errors_m for c in curves]),
+                      np.concatenate([c.rotation_errors_deg for c in curves]),
+                      sum(c.num_queries for c in curves), curves[0].thresholds)
 
 
 def main(argv=None) -> int:
@@ -70,12 +69,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for label, preset in METHODS:
-        s, coarse, fine, n = pooled_curve(label, preset, args.datasets, args.out)
+        curve = pooled_curve(label, preset, args.datasets, args.out)
         for th in args.thresholds:
-            keep = s >= th
-            rows.append([label, f"{th:.2f}", str(int(keep.sum())),
-                         f"{100 * coarse[keep].mean():.1f}" if keep.any() else "n/a",
-                         f"{100 * (fine & keep).sum() / n:.1f}"])
+            precision, recall, returned = curve.at(th)
+            rows.append([label, f"{th:.2f}", str(returned),
+                         "n/a" if np.isnan(precision) else f"{100 * precision:.1f}", f"{100 * recall[0]:.1f}"])
     print(markdown_table(["method", "threshold", "returned", "precision", "recall 0.25m/2°"], rows))
     return 0
 

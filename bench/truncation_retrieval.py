@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import collections
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,19 +45,38 @@ from bench.fuseloc_benchmark import BENCH_SCENES, ROOT, bench_config, bench_out,
 TRUNCATIONS = ("random-0", "pca", "pcaw")
 
 
-def recall_at_1(db: np.ndarray, queries: np.ndarray, correct) -> np.ndarray:
-    """`[M x G]` database, `[Q x G]` queries -> `[Q]` bool: is the cosine top-1 correct
-    (`correct(q, j)`)?"""
-    def unit(x):
-        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+@dataclass(frozen=True)
+class SceneRetrieval:
+    """A benchmark scene's retrieval inputs, as bench/fuseloc_benchmark.py cached them: the
+    database and query global descriptors `[M x G]` / `[Q x G]`, the query names, the database
+    cameras (centres and viewing directions `[M x 3]`), the query poses by name, and the local
+    descriptors' dimension D."""
 
-    top = (unit(queries) @ unit(db).T).argmax(axis=1)
-    return np.array([correct(q, int(j)) for q, j in enumerate(top)])
+    db: np.ndarray
+    queries: np.ndarray
+    names: list[str]
+    db_centres: np.ndarray
+    db_axes: np.ndarray
+    ground_truth: dict
+    local_dim: int
+
+    def top1_correct(self, db: np.ndarray | None = None, queries: np.ndarray | None = None) -> np.ndarray:
+        """`[Q]` bool: is each query's cosine top-1 database image a correct retrieval (camera
+        within 10 m and 45 deg, bench/oracle_retrieval.py's rule)? `db` / `queries`: other
+        descriptors of the same images (e.g. truncated ones); default the cached globals."""
+        from bench.oracle_retrieval import centre_and_axis, pose_close
+        from fuseloc.pipeline.global_features.base import l2_normalise
+        from fuseloc.pipeline.global_features.retrieval import nearest_database_images
+
+        db = self.db if db is None else db
+        queries = self.queries if queries is None else queries
+        top, _ = nearest_database_images(l2_normalise(queries), l2_normalise(db))
+        return np.array([pose_close(*centre_and_axis(self.ground_truth[n]), self.db_centres[j], self.db_axes[j])
+                         for n, j in zip(self.names, top[:, 0])])
 
 
-def scene_table(name: str, out_root: Path, truncations=TRUNCATIONS) -> list[list[str]]:
-    from bench.oracle_retrieval import centre_and_axis, database_poses, pose_close
-    from fuseloc.pipeline.fusion import TruncationConfig, make_truncation
+def load_scene_retrieval(name: str, out_root: Path) -> SceneRetrieval:
+    from bench.oracle_retrieval import database_poses
     from fuseloc.jobs.localize_set import codebook_path, global_path, global_tag
     from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
     from fuseloc.storage.manifest import load_manifest
@@ -64,7 +84,8 @@ def scene_table(name: str, out_root: Path, truncations=TRUNCATIONS) -> list[list
 
     out = bench_out(name, out_root, None)
     base = bench_config("vanilla", None)  # the benchmark's own stages: its global and local-only codebook
-    db = read_global_descriptors(global_path(out, base.global_descriptor, "db"))
+    db_file = global_path(out, base.global_descriptor, "db")
+    db = read_global_descriptors(db_file)
     qs = read_global_descriptors(global_path(out, base.global_descriptor, "queries"))
     codebook = codebook_path(out, base.feature, global_tag(base.global_descriptor), base.fusion)
     book = load_codebook(codebook)
@@ -72,25 +93,26 @@ def scene_table(name: str, out_root: Path, truncations=TRUNCATIONS) -> list[list
         raise SystemExit(f"{db_file} and {codebook} list other database images")
     db_c, db_a = database_poses(book)
     gt = read_poses(load_manifest(dataset_manifest(name, out)).resolve().ground_truth)
-    names = [str(n) for n in qs.names]
-    poses = [centre_and_axis(gt[n]) for n in names]
+    return SceneRetrieval(db.descriptors.astype(np.float32), qs.descriptors.astype(np.float32),
+                          [str(n) for n in qs.names], db_c, db_a, gt, int(book.descriptors.shape[1]))
 
-    def correct(q, j):
-        return pose_close(*poses[q], db_c[j], db_a[j])
 
-    conditions = sorted({condition_of(n) for n in names})
-    rows = []
-    X, Q = db.descriptors.astype(np.float32), qs.descriptors.astype(np.float32)
+def scene_table(name: str, out_root: Path, truncations=TRUNCATIONS) -> list[list[str]]:
+    from fuseloc.pipeline.fusion import TruncationConfig, make_truncation
+
+    scene = load_scene_retrieval(name, out_root)
+    X, Q = scene.db, scene.queries
     variants = [(f"full ({X.shape[1]})", X, Q)]
     for t in truncations:
-        trunc = make_truncation(TruncationConfig(t), X.shape[1], book.descriptors.shape[1])
+        trunc = make_truncation(TruncationConfig(t), X.shape[1], scene.local_dim)
         if trunc.needs_fit:
             trunc.fit(X)
         variants.append((t, trunc.apply(X), trunc.apply(Q)))
+    conditions = sorted({condition_of(n) for n in scene.names})
+    rows = []
     for label, x, q in variants:
-        hit = recall_at_1(x, q, correct)
         by = collections.defaultdict(list)
-        for n, h in zip(names, hit):
+        for n, h in zip(scene.names, scene.top1_correct(x, q)):
             by[condition_of(n)].append(h)
         rows.append([name, label, *[f"{np.mean(by[c]):.2f}" for c in conditions]])
     return [["scene", "descriptor", *conditions]] + rows

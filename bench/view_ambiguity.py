@@ -97,7 +97,7 @@ def contains_in_order(outer: tuple[int, ...], inner: tuple[int, ...]) -> bool:
 
 
 def scene_groups(name: str, out_root: Path, min_share: float = MIN_SHARE) -> dict:
-    """{"aliased": {pose: bool}, "db_sequences": ..., "twins": {pose: [db index]}} of one scene."""
+    """{"aliased": {pose: bool}, "twins": {pose: [wrong-place database views showing its designs]}}."""
     from bench.oracle_retrieval import centre_and_axis, pose_close
     from fuseloc.pipeline.scene.layout import load_layout
     from fuseloc.pipeline.scene.render import Intrinsics, SceneAssets
@@ -113,9 +113,7 @@ def scene_groups(name: str, out_root: Path, min_share: float = MIN_SHARE) -> dic
     assets = SceneAssets(load_layout(scene / "scene.json"))
     m = load_manifest(dataset_manifest(name, bench_out(name, out_root, None))).resolve()
     rec = read_model(m.model)
-    db = sorted(rec.images.values(), key=lambda im: im.name)
-    db_names = [im.name for im in db]
-    db_poses = [im.cam_from_world() for im in db]
+    db_poses = [im.cam_from_world() for im in sorted(rec.images.values(), key=lambda im: im.name)]
     db_ca = [centre_and_axis(p) for p in db_poses]
     db_seq = [design_sequence(assets, intr, p.rotation.matrix(), p.translation, js["far"], min_share)[0]
               for p in db_poses]
@@ -123,38 +121,22 @@ def scene_groups(name: str, out_root: Path, min_share: float = MIN_SHARE) -> dic
     first = {}
     for n in sorted(gt):
         first.setdefault(pose_of(n), n)
-    aliased, twins, seqs = {}, {}, {}
+    aliased, twins = {}, {}
     for pose, n in first.items():
         p = gt[n]
         seq, landmark = design_sequence(assets, intr, p.rotation.matrix(), p.translation, js["far"], min_share)
         c, a = centre_and_axis(p)
         twins[pose] = [j for j, s in enumerate(db_seq) if not pose_close(c, a, *db_ca[j]) and contains_in_order(s, seq)]
         aliased[pose] = bool(seq) and not landmark and bool(twins[pose])
-        seqs[pose] = seq
-    return {"aliased": aliased, "twins": twins, "sequences": seqs, "db_names": db_names}
+    return {"aliased": aliased, "twins": twins}
 
 
 def vlad_hits(name: str, out_root: Path) -> dict[str, bool]:
     """{query: VLAD's top-1 is a correct retrieval}, from the benchmark's cached descriptors."""
-    from bench.oracle_retrieval import centre_and_axis, database_poses, pose_close
-    from fuseloc.jobs.localize_set import codebook_path, global_path, global_tag
-    from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
-    from fuseloc.storage.manifest import load_manifest
-    from fuseloc.storage.poses import read_poses
+    from bench.truncation_retrieval import load_scene_retrieval
 
-    out = bench_out(name, out_root, None)
-    base = bench_config("vanilla", None)  # the benchmark's own stages: its global and local-only codebook
-    db = read_global_descriptors(global_path(out, base.global_descriptor, "db"))
-    qs = read_global_descriptors(global_path(out, base.global_descriptor, "queries"))
-    codebook = codebook_path(out, base.feature, global_tag(base.global_descriptor), base.fusion)
-    db_c, db_a = database_poses(load_codebook(codebook))
-    gt = read_poses(load_manifest(dataset_manifest(name, out)).resolve().ground_truth)
-
-    def unit(x):
-        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-
-    top = (unit(qs.descriptors) @ unit(db.descriptors).T).argmax(axis=1)
-    return {n: pose_close(*centre_and_axis(gt[n]), db_c[j], db_a[j]) for n, j in zip(qs.names, top)}
+    scene = load_scene_retrieval(name, out_root)
+    return dict(zip(scene.names, scene.top1_correct()))
 
 
 def scene_rows(name: str, out_root: Path, min_share: float = MIN_SHARE) -> tuple[list[list[str]], dict]:
@@ -165,7 +147,7 @@ def scene_rows(name: str, out_root: Path, min_share: float = MIN_SHARE) -> tuple
     runs = {}
     for label, preset in (("local-only", "vanilla"), ("fuseloc-heavy", "fuseloc-heavy")):
         folder = out / run_folder(label, bench_config(preset, None).fusion)
-        runs[label] = query_flags(_score(manifest, folder / f"results-{label}.txt")[0])
+        runs[label] = _score(manifest, folder / f"results-{label}.txt")[0]
     rows = []
     aliased = groups["aliased"]
     for flag, group in ((True, "aliased"), (False, "not aliased")):
@@ -173,11 +155,10 @@ def scene_rows(name: str, out_root: Path, min_share: float = MIN_SHARE) -> tuple
         names = [n for n in hits if pose_of(n) in poses and condition_of(n) in DAY_LIKE]
         row = [name, group, f"{len(poses)} ({100 * len(poses) / len(aliased):.0f} %)", str(len(names)),
                f"{np.mean([hits[n] for n in names]):.2f}" if names else "n/a"]
-        for label in runs:
-            qn, within, ok, loc = runs[label]
-            idx = np.array([i for i, n in enumerate(qn) if n in set(names)], int)
-            rec = within[idx, 0].mean() if len(idx) else float("nan")
-            prec = (ok[idx] & loc[idx]).sum() / max(loc[idx].sum(), 1)
+        for evaluation in runs.values():
+            _, within, ok, loc = query_flags(evaluation, names)
+            rec = within[:, 0].mean() if len(names) else float("nan")
+            prec = (ok & loc).sum() / max(loc.sum(), 1)
             row += [f"{100 * rec:.1f}", f"{100 * prec:.1f}"]
         rows.append(row)
     return rows, groups

@@ -132,7 +132,7 @@ def test_a_fitted_truncation_has_its_own_larger_sample(fountain, tmp_path):
     from fuseloc.pipeline.fusion import DEFAULT_FUSION, Truncation, make_truncation
 
     assert DEFAULT_FUSION.truncation.name == "pcaw"
-    config = _config(0.5, fusion=replace(DEFAULT_FUSION, lambda_=0.5), fit_sample_images=2)
+    config = _config(DEFAULT_FUSION.lambda_, fusion=DEFAULT_FUSION, fit_sample_images=2)  # the default fusion as shipped
     plan = plan_image_build(fountain["model"], fountain["images"], tmp_path / "store", config,
                             fountain["features"], tmp_path / "spill")
     assert plan.meta["build"]["fit_sample_images"] == 2 and plan.meta["build"]["truncation_fit_images"] == 7
