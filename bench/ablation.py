@@ -111,6 +111,7 @@ import numpy as np
 
 from bench.fuseloc_benchmark import (  # noqa: E402
     BENCH_SCENES,
+    DATASETS,
     INDEX,
     POSE,
     ROOT,
@@ -209,8 +210,9 @@ def localize_preset_setting(ds: BenchDataset, fusion: FusionConfig, variant: str
 def grid_ablation(names, out_root: Path, lambdas=GRID_LAMBDAS, truncations=GRID_TRUNCATIONS,
                   variants=VARIANTS) -> dict:
     """{"settings": {(variant, truncation, lambda): {scene: Evaluation}}, "local-only": {scene:
-    Evaluation}} over the benchmark scenes `names` (their caches under `out_root`)."""
-    scenes = {name: prepare_bench_scene(name, out_root) for name in names}
+    Evaluation}} over the datasets `names` (the benchmark's caches under `out_root`)."""
+    scenes = {name: prepare_bench_scene(name, out_root) if name in BENCH_SCENES else prepare_dataset(name, out_root)
+              for name in names}
     grid = {"settings": {}, "local-only": {n: localize_preset_setting(ds, FusionConfig(lambda_=1.0), "light")
                                             for n, ds in scenes.items()}}
     for truncation in truncations:
@@ -477,7 +479,7 @@ points, one Strecha query 6.7 points."""
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", default=["city-small", "strecha-hard"],
-                    choices=(*INDEXES, *BENCH_SCENES),
+                    choices=DATASETS,
                     help="the benchmark scenes (small-bench small-bench-s1) run the lambda x truncation grid "
                          "with the presets' localizers, pooled over the scenes")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
@@ -490,6 +492,9 @@ def main(argv=None) -> int:
                     help="datasets whose lambda sweep includes the paper's scaling (default: all)")
     ap.add_argument("--docs", type=Path, default=None, help="write the tables into this markdown file")
     ap.add_argument("--figures", type=Path, default=None, help="write ablation-lambda.png / -truncation.png here")
+    ap.add_argument("--grid", action="store_true",
+                    help="the lambda x truncation grid through the presets' localizers on these datasets too "
+                         "(the benchmark scenes always get it)")
     ap.add_argument("--grid-lambdas", nargs="+", type=float, default=list(GRID_LAMBDAS))
     ap.add_argument("--grid-truncations", nargs="+", default=list(GRID_TRUNCATIONS))
     args = ap.parse_args(argv)
@@ -497,7 +502,7 @@ def main(argv=None) -> int:
                         datefmt="%H:%M:%S")
     t = time.perf_counter()
     command = "-m bench.ablation " + " ".join(argv if argv is not None else sys.argv[1:])
-    if set(args.datasets) <= set(BENCH_SCENES):
+    if args.grid or set(args.datasets) <= set(BENCH_SCENES):
         grid = grid_ablation(args.datasets, args.out, tuple(args.grid_lambdas), tuple(args.grid_truncations),
                              tuple(args.variants))
         table = format_grid_table(grid)
@@ -508,6 +513,8 @@ def main(argv=None) -> int:
         return 0
     if set(args.datasets) & set(BENCH_SCENES):
         ap.error("the benchmark scenes run their own grid: give them without the other datasets")
+    if set(args.datasets) - set(INDEXES):
+        ap.error(f"the earlier sweep runs on {', '.join(INDEXES)}; the others take --grid")
     results = run(args.datasets, args.out, tuple(round(l, 3) for l in args.lambdas), tuple(args.truncations),
                   args.truncation_paper, args.paper_scaling_on, tuple(args.variants))
     seconds = time.perf_counter() - t
