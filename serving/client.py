@@ -7,12 +7,17 @@
 
 Results are the pipeline's `LocalizationResult` (pose None when not localized, with the
 service's reason); refused requests raise `ServiceError` with the HTTP status, message and the
-request id the service logged. Features travel as safetensors (docs/wire-format.md; FLF1 with
+request id the service logged. A 503 (queue full, or no map loaded yet) is retried after its
+Retry-After, up to `retries` times: the service sheds load at once instead of queueing without
+bound, so a burst of requests is expected to meet a few of them. Features travel as safetensors (docs/wire-format.md; FLF1 with
 `wire="flf1"`).
 """
 from __future__ import annotations
 
 import json
+import logging
+import math
+import time
 from pathlib import Path
 
 import httpx
@@ -30,6 +35,11 @@ from .codec import (
     result_from_dict,
 )
 
+log = logging.getLogger(__name__)
+
+#: a Retry-After longer than this is waited as this long (a client must not stall on a bad header)
+MAX_RETRY_WAIT_S = 10.0
+
 
 class ServiceError(FuseLocError):
     """The service refused a request (4xx) or failed (5xx)."""
@@ -39,11 +49,25 @@ class ServiceError(FuseLocError):
         super().__init__(f"HTTP {status} from {url}: {detail}")
 
 
-class LocalizationClient:
-    """`url`: the service root (e.g. http://127.0.0.1:8000). Thread-safe (one httpx.Client)."""
+def retry_wait_s(response: httpx.Response) -> float:
+    """Seconds a 503 asks the client to wait (Retry-After in seconds; 1 when absent or not a
+    number, e.g. an HTTP date), capped at MAX_RETRY_WAIT_S."""
+    try:
+        wait = float(response.headers.get("retry-after", "1"))
+    except ValueError:
+        return 1.0
+    return 1.0 if math.isnan(wait) else min(max(wait, 0.0), MAX_RETRY_WAIT_S)
 
-    def __init__(self, url: str, timeout: float = 60.0):
+
+class LocalizationClient:
+    """`url`: the service root (e.g. http://127.0.0.1:8000). Thread-safe (one httpx.Client).
+    `retries`: how many times a 503 is retried after its Retry-After (0: never)."""
+
+    def __init__(self, url: str, timeout: float = 60.0, retries: int = 3):
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
         self.url = url.rstrip("/")
+        self.retries = retries
         self._http = httpx.Client(base_url=self.url, timeout=timeout)
 
     def close(self) -> None:
@@ -65,11 +89,24 @@ class LocalizationClient:
                                response.headers.get("x-request-id"))
         return response.json()
 
+    def _request(self, method: str, path: str, **kwargs) -> dict:
+        """One call, its 503s retried; the last answer is checked like any other."""
+        for attempt in range(self.retries + 1):
+            response = self._http.request(method, path, **kwargs)
+            if response.status_code != 503 or attempt == self.retries:
+                return self._check(response)
+            wait = retry_wait_s(response)
+            log.info("%s %s: 503 (%s), retry %d of %d in %.1f s", method, path, response.text[:120].strip(),
+                     attempt + 1, self.retries, wait)
+            time.sleep(wait)
+        raise AssertionError("unreachable")
+
     def health(self) -> dict:
+        """The service's state; a loading service raises its 503 at once (a probe, not retried)."""
         return self._check(self._http.get("/healthz"))
 
     def maps(self) -> dict:
-        return self._check(self._http.get("/maps"))
+        return self._request("GET", "/maps")
 
     @staticmethod
     def _params(variant: str | None, version: str | None, name: str | None = None) -> dict:
@@ -86,8 +123,8 @@ class LocalizationClient:
         kind = "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
         files = {"image": (name or "query", data, kind)}
         form = {"camera": json.dumps(camera_to_dict(camera)), "name": name or "query"}
-        response = self._http.post("/localize", params=self._params(variant, version), files=files, data=form)
-        return result_from_dict(self._check(response))
+        return result_from_dict(self._request("POST", "/localize", params=self._params(variant, version),
+                                              files=files, data=form))
 
     def localize_features(self, local: LocalFeatures | tuple[np.ndarray, np.ndarray], global_desc: np.ndarray,
                           camera: pycolmap.Camera, name: str = "query", variant: str | None = None,
@@ -104,6 +141,5 @@ class LocalizationClient:
     def localize_encoded(self, body: bytes, variant: str | None = None, version: str | None = None) -> LocalizationResult:
         """A body from `codec.encode_safetensors` or `codec.encode_features` (encode once, send
         many: load tests)."""
-        response = self._http.post("/localize", params=self._params(variant, version), content=body,
-                                   headers={"content-type": features_content_type(body)})
-        return result_from_dict(self._check(response))
+        return result_from_dict(self._request("POST", "/localize", params=self._params(variant, version),
+                                              content=body, headers={"content-type": features_content_type(body)}))

@@ -504,6 +504,50 @@ def test_slow_bodies_are_cut_off_and_a_full_queue_answers_503(service):
     assert service["http"].get("/healthz").json()["status"] == "ok"
 
 
+def test_the_client_waits_out_a_full_queue_after_retry_after(fountain, service, caplog):
+    """Twenty slow bodies fill the replica and its queue. A client that may not retry gets the
+    proxy's 503 as a ServiceError at once; the default-minded client waits Retry-After between
+    tries and is answered, with the same pose, once the slow bodies are cut off."""
+    import logging
+
+    from fuseloc.serving.client import LocalizationClient, ServiceError
+
+    q = fountain["queries"][0]
+    local, g = fountain["local"][q.name], fountain["global"][q.name]
+    clients = []
+    try:
+        for _ in range(20):
+            clients.append(_slow_client(service["config"].port))
+            time.sleep(0.05)
+        with LocalizationClient(service["url"], retries=0) as impatient, pytest.raises(ServiceError) as refused:
+            impatient.localize_features(local, g, q.camera, q.name)
+        assert refused.value.status == 503 and "backpressure" in refused.value.detail
+        with caplog.at_level(logging.INFO, "fuseloc.serving.client"), \
+                LocalizationClient(service["url"], retries=20) as patient:
+            t = time.perf_counter()
+            result = patient.localize_features(local, g, q.camera, q.name)
+            elapsed = time.perf_counter() - t
+    finally:
+        for s in clients:
+            s.close()
+    retries = [r.getMessage() for r in caplog.records if "503" in r.getMessage()]
+    print(f"answered after {len(retries)} retries in {elapsed:.2f} s: {retries[:1]}")
+    assert retries and elapsed >= len(retries) * 1.0  # each retry waited the proxy's Retry-After: 1
+    assert_same_pose(result, localizers(fountain["codebooks"][0])["light"].localize_features(local, g, q.camera, q.name))
+    assert service["http"].get("/healthz").json()["status"] == "ok"
+
+
+def test_retry_wait_reads_retry_after_and_caps_it():
+    from fuseloc.serving.client import MAX_RETRY_WAIT_S, retry_wait_s
+
+    def wait(value=None):
+        return retry_wait_s(httpx.Response(503, headers={} if value is None else {"Retry-After": value}))
+
+    assert wait("2") == 2.0 and wait("0.5") == 0.5 and wait() == 1.0
+    assert wait("Wed, 21 Oct 2026 07:28:00 GMT") == 1.0 and wait("nan") == 1.0  # dates and junk: 1 s
+    assert wait("86400") == MAX_RETRY_WAIT_S and wait("-3") == 0.0
+
+
 def test_slow_headers_hold_no_replica(service):
     """Clients that never finish their headers hold only a socket in the HTTP proxy (uvicorn, as
     Ray Serve runs it, has no header timeout: docs/wire-format.md); requests keep being answered."""
