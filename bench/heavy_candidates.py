@@ -3,8 +3,9 @@
     .venv/bin/python -m bench.heavy_candidates --datasets city-small city-small-s1 --threads 1
 
 Inputs: `bench/fuseloc_benchmark.py`'s caches under outputs/bench/<dataset>, read only (the
-map's codebook with the fusion preset `random-unit`, the default when these were measured: unit-norm global at lambda 0.7; the
-queries' precomputed SIFT features and VLAD descriptors; the ground truth). Every
+map's codebook with the fusion preset `--fusion`, the shipped default unless told, the tables
+below name theirs; the queries' precomputed SIFT features and VLAD descriptors; the ground
+truth). Every
 configuration is the `--localizer` preset (default `heavy`, as shipped: its index and
 verification; RANSAC-PnP `--pose`: `benchmark`, the setup of every table in docs/benchmark.md,
 8 px and at most 10^4 iterations, or `preset`, the preset's own) with `candidates` = k and `candidate_mode` best (one RANSAC-PnP per candidate,
@@ -19,7 +20,7 @@ search, vote, PnP, verification; extraction excluded) as mean / p50 / p90 and th
 mean to k = 1's. Records go to `--out`/<dataset>/<config>.parquet, the summary beside them
 (<config>.json).
 
-Measured 2026-12-17, the presets as shipped: `--datasets city-small --pose preset --modes best
+Measured 2026-12-17 with `--fusion random-unit` (the default then), the presets as shipped: `--datasets city-small --pose preset --modes best
 --out outputs/topk/prosac` and the same for city-small-s1 (one process each, `--threads 1`, at
 the same time; RANSAC-PnP `LOCALIZER_POSE`: PROSAC, at most 10^4 iterations), all 96 queries
 per seed, shared machine at load average 18-27 (times: ratios within a seed):
@@ -115,7 +116,7 @@ import numpy as np
 
 from bench.common import ROOT, load_average, markdown_table, set_threads
 from bench.fuseloc_benchmark import condition_of
-from bench.index_localization import BENCH, CODEBOOK, load_queries
+from bench.index_localization import CODEBOOK, cache_dir, load_queries
 
 logger = logging.getLogger("heavy_candidates")
 
@@ -177,20 +178,20 @@ def summarize(names, results, ground_truth, seconds) -> dict:
 
 
 def run_dataset(dataset: str, base: str, ks, modes, out: Path, max_queries: int | None,
-                pose: str = "benchmark") -> dict[str, dict]:
+                pose: str = "benchmark", fusion_preset: str = "default") -> dict[str, dict]:
     from fuseloc.pipeline.fusion import FUSION_PRESETS
     from fuseloc.pipeline.index import build_index
     from fuseloc.pipeline.localize import Localizer, localizer_preset
     from fuseloc.storage.codebook_file import load_codebook
     from fuseloc.storage.records import write_records
 
-    fusion = FUSION_PRESETS["random-unit"]  # the fusion of the tables above (the default until pcaw)
+    fusion = FUSION_PRESETS[fusion_preset]
 
     qs = load_queries(dataset)
     queries = qs.queries
     if max_queries and max_queries < len(queries):  # evenly spaced: every condition
         queries = [queries[i] for i in np.linspace(0, len(queries) - 1, max_queries).round().astype(int)]
-    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion.tag))
+    codebook = load_codebook(cache_dir(dataset) / CODEBOOK.format(tag=fusion.tag))
     configs = configurations(ks, modes)
     preset = localizer_preset(base)
     if pose == "benchmark":
@@ -253,6 +254,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "topk")
     ap.add_argument("--pose", default="benchmark", choices=["benchmark", "preset"],
                     help="RANSAC-PnP: the benchmark's (8 px, at most 10^4 iterations) or the preset's own")
+    ap.add_argument("--fusion", default="default",
+                    help="fusion preset of the codebook (the tables above: random-unit, the default then)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-queries", type=int, default=None)
     args = ap.parse_args(argv)
@@ -262,7 +265,7 @@ def main(argv=None) -> int:
     print(f"{args.threads} thread(s); before: {load_average()}", flush=True)
     for dataset in args.datasets:
         summary = run_dataset(dataset, args.localizer, args.ks, args.modes, args.out, args.max_queries,
-                              args.pose)
+                              args.pose, args.fusion)
         print(f"after {dataset}: {load_average()}\n\n" + format_tables(dataset, summary), flush=True)
     return 0
 

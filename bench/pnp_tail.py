@@ -4,16 +4,17 @@
 
 Each query's 2D-3D matches, exactly as the localizer preset (`--methods`, as shipped) hands them
 to RANSAC (`Localizer.matches`: fused search, covisibility vote), are computed once from
-`bench/fuseloc_benchmark.py`'s caches (outputs/bench/<dataset>, read only) and kept under
-`--out`/<dataset>/ransac-input-<method>.npz, with each match's descriptor distance (PROSAC's
-sampling priority). Then every
+`bench/fuseloc_benchmark.py`'s caches (outputs/bench/<dataset>, read only; the codebook of the
+fusion preset `--fusion`, the shipped default unless told) and kept under
+`--out`/<dataset>/ransac-input-<method>-<fusion tag>.npz, with each match's descriptor distance
+(PROSAC's sampling priority). Then every
 PoseConfig variant (`VARIANTS`) estimates and verifies the pose of every query
 (`pipeline.pose.estimate_pose`, `pipeline.verification.verify_pose`, the preset's verification),
 variants interleaved per query. Reported per (method, variant): recall at (0.25 m, 2 deg) and
 (5 m, 10 deg), precision, and PnP + verification time per query: p50 / p90 / p99 / mean, and
 the mean over the queries that return no pose (where a long RANSAC buys nothing).
 
-Measured 2026-12-17, `--datasets city-small city-small-s1 --methods light-fast heavy --threads 1`,
+Measured 2026-12-17, `--datasets city-small city-small-s1 --methods light-fast heavy --threads 1 --fusion random-unit`,
 all 96 queries per seed (4 conditions), on the shared machine at load average 15-28 (other
 work running: times are for comparing rows within one dataset and method only). "uniform 100k"
 is every preset's RANSAC before this change (`LOCALIZER_POSE` then: 8 px, at most 10^5
@@ -68,7 +69,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import ROOT, load_average, markdown_table, set_threads
-from bench.index_localization import BENCH, CODEBOOK, load_queries
+from bench.index_localization import CODEBOOK, cache_dir, load_queries
 
 logger = logging.getLogger("pnp_tail")
 
@@ -89,18 +90,18 @@ def variants(base) -> dict:
     }
 
 
-def dump_matches(dataset: str, method: str, path: Path) -> Path:
-    """The RANSAC input of every query of `dataset` under preset `method` -> npz at `path`."""
+def dump_matches(dataset: str, method: str, path: Path, fusion_preset: str = "default") -> Path:
+    """The RANSAC input of every query of `dataset` under preset `method`, on the codebook fused
+    with `fusion_preset` -> npz at `path`."""
     from fuseloc.pipeline.fusion import FUSION_PRESETS
     from fuseloc.pipeline.localize import Localizer, localizer_preset
     from fuseloc.storage.codebook_file import load_codebook
 
-    fusion = FUSION_PRESETS["random-unit"]  # the fusion of the tables above (the default until pcaw)
-
     if path.is_file():
         return path
+    fusion = FUSION_PRESETS[fusion_preset]
     qs = load_queries(dataset)
-    codebook = load_codebook(BENCH / dataset / CODEBOOK.format(tag=fusion.tag))
+    codebook = load_codebook(cache_dir(dataset) / CODEBOOK.format(tag=fusion.tag))
     localizer = Localizer(codebook, localizer_preset(method))
     arrays = {}
     for i, q in enumerate(qs.queries):
@@ -118,14 +119,17 @@ def dump_matches(dataset: str, method: str, path: Path) -> Path:
     return path
 
 
-def run(dataset: str, method: str, out: Path, only=None) -> dict[str, dict]:
+def run(dataset: str, method: str, out: Path, only=None, fusion_preset: str = "default") -> dict[str, dict]:
     from fuseloc.core.geometry import pose_error
     from fuseloc.pipeline.localize import localizer_preset
     from fuseloc.pipeline.pose import estimate_pose
     from fuseloc.pipeline.verification import verify_pose
 
     qs = load_queries(dataset)
-    data = np.load(dump_matches(dataset, method, out / dataset / f"ransac-input-{method}.npz"))
+    from fuseloc.pipeline.fusion import FUSION_PRESETS
+
+    tag = FUSION_PRESETS[fusion_preset].tag  # in the file name: matches of another fusion are never reused
+    data = np.load(dump_matches(dataset, method, out / dataset / f"ransac-input-{method}-{tag}.npz", fusion_preset))
     preset = localizer_preset(method)
     configs = {k: v for k, v in variants(preset.pose).items() if only is None or k in only}
     labels = list(configs)
@@ -168,6 +172,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="+", default=["light-fast", "heavy"])
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "topk")
     ap.add_argument("--variants", nargs="+", default=None, help="labels of VARIANTS to run (default: all)")
+    ap.add_argument("--fusion", default="default",
+                    help="fusion preset of the codebook (the tables above: random-unit, the default then)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
@@ -178,7 +184,7 @@ def main(argv=None) -> int:
     rows = []
     for dataset in args.datasets:
         for method in args.methods:
-            done = run(dataset, method, args.out, args.variants)
+            done = run(dataset, method, args.out, args.variants, args.fusion)
             for label, r in done.items():
                 rows.append([dataset, method, label, f"{r['localized']}/{r['n']}", f"{r['fine']:.1f}",
                              f"{r['coarse']:.1f}", f"{r['precision']:.1f}", f"{r['p50']:.1f}", f"{r['p90']:.1f}",

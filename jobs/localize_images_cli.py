@@ -26,12 +26,14 @@ def _localize_images(args) -> int:
 
     if args.concurrency < 1:
         raise ConfigError(f"--concurrency must be >= 1, got {args.concurrency}")
+    if args.retries < 0:
+        raise ConfigError(f"--retries must be >= 0, got {args.retries}")
     queries = read_query_list(args.queries)
     folder = Path(args.images)
     for q in queries:
         if not (folder / q.name).is_file():
             raise ImageReadError(folder / q.name, "no such file (query list entry)")
-    with LocalizationClient(args.url) as client:
+    with LocalizationClient(args.url, retries=args.retries) as client:
         client.health()
 
         def one(q):
@@ -61,4 +63,6 @@ def register(subparsers) -> None:
                    help="localization variant (light or heavy; default: the service's)")
     add_version_arg(p=q, detail="the one that must answer; default: the one the service serves")
     q.add_argument("--concurrency", type=int, default=2, metavar="N", help="requests in flight (default: 2)")
+    q.add_argument("--retries", type=int, default=3, metavar="N",
+                   help="times a 503 (queue full, map loading) is retried after its Retry-After (default: 3)")
     q.set_defaults(func=_localize_images)

@@ -48,7 +48,9 @@ from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from ray import serve
+from ray.exceptions import TaskCancelledError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from ..core.errors import (
     ConfigError,
@@ -66,6 +68,7 @@ from .codec import (
     FEATURES_CONTENT_TYPE,
     IMAGE_CONTENT_TYPES,
     SAFETENSORS_CONTENT_TYPE,
+    ClientDisconnected,
     Conflict,
     PayloadTooLarge,
     RequestError,
@@ -211,7 +214,8 @@ async def _fuseloc_error(request: Request, error: FuseLocError):
     if status is None:  # e.g. a store that cannot be read: not the client's fault
         return internal_error(request.scope, error)
     # a body cut off (408) or refused (413) may still be arriving: close the connection after the answer
-    close = {"Connection": "close"} if isinstance(error, (RequestTimeout, PayloadTooLarge)) else None
+    close = ({"Connection": "close"} if isinstance(error, (RequestTimeout, PayloadTooLarge, ClientDisconnected))
+             else None)
     return _error(status, type(error).__name__, str(error), request_id(request.scope), close)
 
 
@@ -259,6 +263,9 @@ async def read_body(request: Request, limit: int, timeout_s: float = 30.0) -> by
         return await asyncio.wait_for(receive(), timeout_s)
     except asyncio.TimeoutError:
         raise RequestTimeout(f"the request body did not arrive within {timeout_s:g} s") from None
+    except (ClientDisconnect, TaskCancelledError):
+        # behind Ray Serve's proxy a hang-up mid-body surfaces as the proxy's receive task cancelled
+        raise ClientDisconnected("the client closed the connection before its body arrived") from None
 
 
 def probe_image(data: bytes, config: ServeConfig) -> tuple[int, int]:

@@ -40,6 +40,7 @@ from ..core.geometry import camera_center, quat_wxyz, rotation_from_wxyz
 from ..core.results import LocalizationResult
 from .validation import (  # noqa: F401 (re-exported: the service's error types and camera codec)
     MAX_JSON_BYTES,
+    ClientDisconnected,
     Conflict,
     PayloadTooLarge,
     RequestError,

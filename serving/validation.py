@@ -71,6 +71,13 @@ class RequestTimeout(RequestError):
     status = 408
 
 
+class ClientDisconnected(RequestError):
+    """The client closed the connection before its body arrived: its fault, not the service's
+    (never an internal error); the 400 goes nowhere but keeps the books straight."""
+
+    status = 400
+
+
 class UnsupportedMediaType(RequestError):
     status = 415
 

@@ -507,13 +507,15 @@ def test_slow_bodies_are_cut_off_and_a_full_queue_answers_503(service):
 def test_the_client_waits_out_a_full_queue_after_retry_after(fountain, service, caplog):
     """Twenty slow bodies fill the replica and its queue. A client that may not retry gets the
     proxy's 503 as a ServiceError at once; the default-minded client waits Retry-After between
-    tries and is answered, with the same pose, once the slow bodies are cut off."""
+    tries and is answered, with the same pose, once the slow bodies are cut off. The slow clients
+    then hang up mid-body, which is not the service's error."""
     import logging
 
     from fuseloc.serving.client import LocalizationClient, ServiceError
 
     q = fountain["queries"][0]
     local, g = fountain["local"][q.name], fountain["global"][q.name]
+    errors_before = service["http"].get("/healthz").json()["internal_errors"]
     clients = []
     try:
         for _ in range(20):
@@ -534,7 +536,10 @@ def test_the_client_waits_out_a_full_queue_after_retry_after(fountain, service, 
     print(f"answered after {len(retries)} retries in {elapsed:.2f} s: {retries[:1]}")
     assert retries and elapsed >= len(retries) * 1.0  # each retry waited the proxy's Retry-After: 1
     assert_same_pose(result, localizers(fountain["codebooks"][0])["light"].localize_features(local, g, q.camera, q.name))
-    assert service["http"].get("/healthz").json()["status"] == "ok"
+    time.sleep(2.0)  # the replica sees the hang-ups at once; its handlers finish within this
+    health = service["http"].get("/healthz").json()
+    # the slow clients hung up mid-body: their fault, so no internal error was counted for them
+    assert health["status"] == "ok" and health["internal_errors"] == errors_before, health
 
 
 def test_retry_wait_reads_retry_after_and_caps_it():
@@ -669,6 +674,10 @@ def test_localize_images_cli_against_the_service(fountain, service, strecha_root
                  "--out", str(out)]) == 0
     dt, dr = pose_error(read_poses(out)[q.name], fountain["truth"][q.name])
     assert dt < 0.25 and dr < 2.0
+    for bad in (["--retries", "-1"], ["--concurrency", "0"]):  # refused before any request
+        assert main(["localize-images", service["url"], str(strecha_root), "--queries", str(queries),
+                     "--out", str(tmp_path / "refused.txt"), *bad]) == 2
+    assert not (tmp_path / "refused.txt").exists()
 
 
 class RequestLoop:
