@@ -20,6 +20,28 @@ search, vote, PnP, verification; extraction excluded) as mean / p50 / p90 and th
 mean to k = 1's. Records go to `--out`/<dataset>/<config>.parquet, the summary beside them
 (<config>.json).
 
+Measured 2026-12-18 on the benchmark scenes with the shipped default fusion (pcaw), the presets
+as shipped: `--datasets small-bench --pose preset --modes best --out outputs/topk-pcaw/prosac`
+and the same for small-bench-s1, one thread each, side by side, quiet machine (load 1-2), all
+440 queries per seed (k1 equals the benchmark's fuseloc-heavy row, docs/benchmark.md):
+
+| seed | config | localized | (0.25 m, 2°) | (5 m, 10°) | precision | unverified (0.25 m, 2°) / (5 m, 10°) | mean ms | p50 ms | p90 ms | mean / k1 |
+|---|---|---|---|---|---|---|---|---|---|---|
+| 0 | k1 | 294/440 | 48.0 | 48.4 | 72.4 | 49.3 / 50.0 | 83 | 84 | 126 | 1.00x |
+| 0 | k2-best | 299/440 | 45.9 | 46.1 | 67.9 | 47.0 / 47.5 | 165 | 165 | 248 | 1.98x |
+| 0 | k3-best | 300/440 | 45.7 | 45.7 | 67.0 | 46.8 / 46.8 | 249 | 251 | 374 | 3.00x |
+| 0 | k5-best | 306/440 | 45.2 | 45.2 | 65.0 | 45.9 / 45.9 | 419 | 431 | 604 | 5.03x |
+| 1 | k1 | 304/440 | 57.0 | 57.3 | 82.9 | 58.2 / 58.9 | 78 | 75 | 126 | 1.00x |
+| 1 | k2-best | 308/440 | 56.4 | 56.8 | 81.2 | 57.7 / 58.6 | 157 | 152 | 243 | 2.01x |
+| 1 | k3-best | 310/440 | 56.1 | 56.1 | 79.7 | 57.3 / 57.7 | 241 | 237 | 362 | 3.07x |
+| 1 | k5-best | 311/440 | 55.5 | 55.5 | 78.5 | 56.4 / 56.8 | 406 | 396 | 608 | 5.17x |
+
+Every k > 1 loses recall on both seeds (-0.6 to -2.8 points) and precision (-1.7 to -7.4),
+at k times the time: the later candidates add poses, mostly wrong ones, as on city-small
+below. With the benchmark's uniform RANSAC (`--pose benchmark`, `--out outputs/topk-pcaw`,
+merged mode too) k1 is 46.8 / 53.4, k2-k5 best 45.2-45.7 / 53.0-53.4, merged 30.7-38.6 /
+35.7-48.0. k = 1 stays.
+
 Measured 2026-12-17 with `--fusion random-unit` (the default then), the presets as shipped: `--datasets city-small --pose preset --modes best
 --out outputs/topk/prosac` and the same for city-small-s1 (one process each, `--threads 1`, at
 the same time; RANSAC-PnP `LOCALIZER_POSE`: PROSAC, at most 10^4 iterations), all 96 queries

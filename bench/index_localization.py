@@ -95,6 +95,8 @@ RECALL_INDICES: list[tuple[str, IndexConfig]] = [
     ("ivf-flat nprobe=32", IndexConfig(kind="ivf-flat", nprobe=32)),
     ("ivf-flat nprobe=64", IndexConfig(kind="ivf-flat", nprobe=64)),
     ("ivf-fp16 nprobe=32", IndexConfig(kind="ivf-fp16", nprobe=32)),  # the `auto` default above 10k points
+    ("ivf-fp16 nprobe=64", IndexConfig(kind="ivf-fp16", nprobe=64)),
+    ("ivf-fp16 nprobe=128", IndexConfig(kind="ivf-fp16", nprobe=128)),
     ("hnsw ef=64", IndexConfig(kind="hnsw", ef_search=64)),
 ]
 #: (dataset, codebook fusion tag, variant) localized in `recall`
@@ -102,6 +104,9 @@ RECALL_RUNS = {
     "city-small": [("fuse-l1-random-0", "light"), ("fuse-l0.7-random-0-gunit", "heavy")],
     "strecha": [("fuse-l1-random-0", "light"), ("fuse-l0.7-random-0-gunit", "heavy")],
     "strecha-hard": [("fuse-l1-random-0", "light"), ("fuse-l0.7-random-0-gunit", "heavy")],
+    # the benchmark scenes with the default fusion (pcaw): local-only, light and heavy
+    **{scene: [("fuse-l1-random-0", "light"), ("fuse-l0.7-pcaw-gunit", "light"), ("fuse-l0.7-pcaw-gunit", "heavy")]
+       for scene in ("small-bench", "small-bench-s1")},
 }
 CODEBOOK = "codebook-sift-k1024-r1024+vlad64-sift-k1024-r1024+{tag}.npz"
 GLOBAL_QUERIES = "global-vlad64-sift-k1024-r1024-queries.npz"

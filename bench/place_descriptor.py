@@ -33,7 +33,7 @@ def cache(dataset: Path, out: Path, preset: str, seed: int) -> None:
     from fuseloc.pipeline.global_features.place import PlaceExtractor
     from fuseloc.pipeline.global_features.registry import global_config
 
-    images, _, _, centres, axes, query, conds = dataset_set(dataset, 640)
+    images, names, _, centres, axes, query, conds = dataset_set(dataset, 640)
     db, qi = np.flatnonzero(~query), np.flatnonzero(query)
     ex = PlaceExtractor(global_config(preset, seed=seed))
     t = time.perf_counter()
@@ -43,10 +43,11 @@ def cache(dataset: Path, out: Path, preset: str, seed: int) -> None:
     v = ex.trunk_views((images[i] for i in db), len(db), ex.training.views, seed)
     print(f"trunk views {len(db)} x {ex.training.views}: {time.perf_counter() - t:.0f} s ({load_average()})", flush=True)
     torch.save({"q": q, "v": v, "centres": centres, "axes": axes, "query": query,
-                "conds": [c or "db" for c in conds], "db": db, "qi": qi, "preset": preset, "seed": seed}, out)
+                "conds": [c or "db" for c in conds], "db": db, "qi": qi, "preset": preset, "seed": seed,
+                "names": names}, out)
 
 
-def head(path: Path, training: dict, pca: int | None, pool: int = 1) -> None:
+def head(path: Path, training: dict, pca: int | None, pool: int = 1, save: Path | None = None) -> None:
     from fuseloc.pipeline.global_features.pca import apply_pca, fit_pca_whitening
     from fuseloc.pipeline.global_features.place import _head_class, kmeans_centres
     from fuseloc.pipeline.global_features.place_training import (
@@ -94,8 +95,12 @@ def head(path: Path, training: dict, pca: int | None, pool: int = 1) -> None:
         stats = train_head(net, v, pos, neg, config, int(c["seed"]))
         desc = describe()
     row(f"trained ({config.steps} steps)", desc)
+    trained = desc
     if pca:
-        row(f"trained + PCA-whitening {pca}", apply_pca(desc, fit_pca_whitening(desc[db], pca)))
+        desc = apply_pca(desc, fit_pca_whitening(desc[db], pca))
+        row(f"trained + PCA-whitening {pca}", desc)
+    if save is not None:  # the descriptors by image name, for comparisons beside other descriptors
+        np.savez(save, names=np.array(c["names"]), descriptors=desc, trained=trained, query=c["query"])
     print(f"training: loss {stats['loss_start']:.2f} -> {stats['loss_end']:.2f}, {stats['seconds']:.0f} s ({load_average()})")
 
 
@@ -112,6 +117,7 @@ def main(argv=None) -> int:
     b.add_argument("--training", default="{}", help="PlaceTrainingConfig overrides as JSON")
     b.add_argument("--pca", type=int, default=256)
     b.add_argument("--pool", type=int, default=1, help="average-pool the cached maps (a cache taken before TRUNK_POOL)")
+    b.add_argument("--save", type=Path, default=None, help="npz of the final descriptors by image name")
     for p in (a, b):
         p.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
@@ -120,7 +126,7 @@ def main(argv=None) -> int:
     if args.step == "cache":
         cache(args.dataset, args.out, args.preset, args.seed)
     else:
-        head(args.cache, {"threads": args.threads, **json.loads(args.training)}, args.pca, args.pool)
+        head(args.cache, {"threads": args.threads, **json.loads(args.training)}, args.pca, args.pool, args.save)
     return 0
 
 
