@@ -59,6 +59,17 @@ recall, `recall --datasets strecha --threads 1` and `recall --datasets city-smal
 | city-small | heavy unit l0.7 | ivf-flat nprobe=32 | 37.5 | 37.5 | 38.5 | 1.000 | 0.946 |
 | city-small | heavy unit l0.7 | ivf-fp16 nprobe=32 | 37.5 | 37.5 | 38.5 | 1.000 | 0.946 |
 
+On a benchmark scene with the default fusion, `recall --datasets small-bench-s1 --indices fp16
+--variants heavy --threads 1` (2026-12-18, 440 queries, quiet machine, load 1-2.7; the benchmark's
+uniform RANSAC, so 53.0 here against the preset's PROSAC 57.0 in docs/benchmark.md):
+
+| dataset | codebook | index | 0.25m/2° | 0.5m/5° | 5m/10° | ratio | matches = flat | search ms/query |
+|---|---|---|---|---|---|---|---|---|
+| small-bench-s1 | heavy pcaw l0.7 (24,177 pts) | flat | 53.0 | 53.2 | 53.2 | 1.000 | 1.000 | 235.4 |
+| small-bench-s1 | heavy pcaw l0.7 | ivf-fp16 nprobe=32 | 53.4 | 53.9 | 53.9 | 1.009 | 0.936 | 22.9 |
+| small-bench-s1 | heavy pcaw l0.7 | ivf-fp16 nprobe=64 | 53.0 | 53.4 | 53.4 | 1.000 | 0.976 | 43.5 |
+| small-bench-s1 | heavy pcaw l0.7 | ivf-fp16 nprobe=128 | 53.0 | 53.2 | 53.2 | 1.000 | 0.994 | 111.1 |
+
 So the default approximate setting (`auto` above 10k points: ivf-fp16, nlist 4 sqrt(P),
 nprobe 32) meets both bars: localization recall unchanged (ratio 1.000) and 13-28x faster search
 at 1M points (ivf-flat 16.7x). On the city the fp16 IVF searches a 1,024-descriptor query in
