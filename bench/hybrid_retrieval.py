@@ -25,7 +25,9 @@ VLAD with a 95 % bootstrap interval over query poses. The `vlad` row reproduces 
 benchmark's fuseloc-heavy row (the same retrieval, localizer and codebook).
 
 Training sees no query; but W is a free parameter, and a W picked on these queries is tuned on
-the test: quote a W fixed beforehand (0.5, equal shares) or chosen on other queries.
+the test: quote a W fixed beforehand (0.5, equal shares) or chosen on other queries. City-small
+(`--datasets city-small city-small-s1`, its place caches from `--dataset outputs/city-small`)
+has other query poses in the same kind of city: the place to choose W.
 """
 from __future__ import annotations
 
@@ -37,7 +39,15 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import ROOT, bootstrap_interval, load_average, markdown_table, set_threads
-from bench.fuseloc_benchmark import BENCH_SCENES, bench_config, condition_of, pose_of, prepare_bench_scene
+from bench.fuseloc_benchmark import (
+    BENCH_SCENES,
+    CITY_SEEDS,
+    bench_config,
+    condition_of,
+    pose_of,
+    prepare_bench_scene,
+    prepare_dataset,
+)
 from bench.truncation_retrieval import load_scene_retrieval
 
 FINE, COARSE = (0.25, 2.0), (5.0, 10.0)
@@ -82,7 +92,7 @@ def run_scene(name: str, place: Path, key: str, weights) -> tuple[list[list[str]
     from fuseloc.storage.queries import read_query_list
 
     out_root = ROOT / "outputs" / "bench"
-    ds = prepare_bench_scene(name, out_root)
+    ds = prepare_bench_scene(name, out_root) if name in BENCH_SCENES else prepare_dataset(name, out_root)
     config = bench_config("fuseloc-heavy", None)
     book = load_codebook(codebook_path(ds.out, config.feature, global_tag(config.global_descriptor), config.fusion))
     scene = load_scene_retrieval(name, out_root)  # checks that its globals list the codebook's images
@@ -143,7 +153,7 @@ def pooled_differences(per_scene: list[dict]) -> list[list[str]]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--datasets", nargs="+", default=list(BENCH_SCENES), choices=list(BENCH_SCENES))
+    ap.add_argument("--datasets", nargs="+", default=list(BENCH_SCENES), choices=[*BENCH_SCENES, *CITY_SEEDS])
     ap.add_argument("--place", nargs="+", type=Path, default=None,
                     help="the head's saved descriptors per dataset (default outputs/place/<dataset>.npz)")
     ap.add_argument("--place-key", default="descriptors", choices=["descriptors", "trained"],

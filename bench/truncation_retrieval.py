@@ -82,7 +82,7 @@ def load_scene_retrieval(name: str, out_root: Path) -> SceneRetrieval:
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
 
-    out = bench_out(name, out_root, None)
+    out = bench_out(name, out_root, None) if name in BENCH_SCENES else out_root / name  # city-small: no feature folder
     base = bench_config("vanilla", None)  # the benchmark's own stages: its global and local-only codebook
     db_file = global_path(out, base.global_descriptor, "db")
     db = read_global_descriptors(db_file)

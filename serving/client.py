@@ -9,8 +9,8 @@ Results are the pipeline's `LocalizationResult` (pose None when not localized, w
 service's reason); refused requests raise `ServiceError` with the HTTP status, message and the
 request id the service logged. A 503 (queue full, or no map loaded yet) is retried after its
 Retry-After, up to `retries` times: the service sheds load at once instead of queueing without
-bound, so a burst of requests is expected to meet a few of them. Features travel as safetensors (docs/wire-format.md; FLF1 with
-`wire="flf1"`).
+bound, so a burst of requests is expected to meet a few of them. Features travel as
+safetensors (docs/wire-format.md; FLF1 with `wire="flf1"`).
 """
 from __future__ import annotations
 
@@ -91,15 +91,16 @@ class LocalizationClient:
 
     def _request(self, method: str, path: str, **kwargs) -> dict:
         """One call, its 503s retried; the last answer is checked like any other."""
-        for attempt in range(self.retries + 1):
+        retried = 0
+        while True:
             response = self._http.request(method, path, **kwargs)
-            if response.status_code != 503 or attempt == self.retries:
+            if response.status_code != 503 or retried == self.retries:
                 return self._check(response)
+            retried += 1
             wait = retry_wait_s(response)
             log.info("%s %s: 503 (%s), retry %d of %d in %.1f s", method, path, response.text[:120].strip(),
-                     attempt + 1, self.retries, wait)
+                     retried, self.retries, wait)
             time.sleep(wait)
-        raise AssertionError("unreachable")
 
     def health(self) -> dict:
         """The service's state; a loading service raises its 503 at once (a probe, not retried)."""
