@@ -28,6 +28,12 @@ Training sees no query; but W is a free parameter, and a W picked on these queri
 the test: quote a W fixed beforehand (0.5, equal shares) or chosen on other queries. City-small
 (`--datasets city-small city-small-s1`, its place caches from `--dataset outputs/city-small`)
 has other query poses in the same kind of city: the place to choose W.
+
+Measured 2026-12-18, quiet machine (load 1-2), one thread (docs/place-descriptor.md has the
+tables). Benchmark scenes, pooled (880 queries), heavy at (0.25 m, 2 deg): VLAD 52.5, concat
+W 0.2 / 0.3 / 0.4 / 0.5: +1.8 / +1.9 / +2.8 / +2.4 points (W 0.3 +1.9 [+0.5, +3.6]), oracle
++6.0. City-small, pooled (192 queries): VLAD 37.0, W 0.2-0.6: -0.5 to -2.1 (intervals include
+0), oracle +4.7. W 0.3, the best recall@1 of city-small's best two, is the held-out choice.
 """
 from __future__ import annotations
 
