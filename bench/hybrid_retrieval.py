@@ -53,10 +53,9 @@ from bench.fuseloc_benchmark import (
     pose_of,
     prepare_bench_scene,
     prepare_dataset,
+    query_flags,
 )
 from bench.truncation_retrieval import load_scene_retrieval
-
-FINE, COARSE = (0.25, 2.0), (5.0, 10.0)
 
 
 def place_descriptors(path: Path, key: str, db_names: list[str], query_names: list[str]):
@@ -85,16 +84,16 @@ def retrievals(vlad_db, vlad_q, place_db, place_q, weights) -> dict[str, tuple[n
     return out
 
 
-def run_scene(name: str, place: Path, key: str, weights) -> tuple[list[list[str]], list[list[str]], dict]:
-    """(recall@1 rows, heavy rows, {label: (fine `[Q]`, coarse `[Q]`, localized `[Q]`)}) of one scene."""
+def run_scene(name: str, place: Path, key: str, weights):
+    """(recall@1 rows, heavy rows, {label: heavy within (0.25 m, 2 deg) `[Q]`}, the queries'
+    bootstrap clusters `[Q]`) of one scene."""
     from bench.oracle_retrieval import centre_and_axis, oracle_images
-    from fuseloc.core.geometry import pose_error
     from fuseloc.jobs.localize_set import codebook_path, encode_queries, global_tag, make_localizer
+    from fuseloc.pipeline.evaluation import estimates_from_records, evaluate
     from fuseloc.pipeline.global_features.retrieval import nearest_database_images
     from fuseloc.pipeline.query_encoder import QueryEncoder
     from fuseloc.storage.codebook_file import load_codebook
     from fuseloc.storage.manifest import load_manifest
-    from fuseloc.storage.poses import read_poses
     from fuseloc.storage.queries import read_query_list
 
     out_root = ROOT / "outputs" / "bench"
@@ -103,9 +102,9 @@ def run_scene(name: str, place: Path, key: str, weights) -> tuple[list[list[str]
     book = load_codebook(codebook_path(ds.out, config.feature, global_tag(config.global_descriptor), config.fusion))
     scene = load_scene_retrieval(name, out_root)  # checks that its globals list the codebook's images
     m = load_manifest(ds.manifest).resolve()
-    gt = read_poses(m.ground_truth)
     queries = {q.name: q for q in read_query_list(m.queries)}
     names = scene.names
+    gt = {n: scene.ground_truth[n] for n in names}  # the queries with cached globals (city-small: 4 conditions)
     db_names = [str(n) for n in book.db_image_names]
     place_db, place_q = place_descriptors(place, key, db_names, names)
     compared = retrievals(scene.db, scene.queries, place_db, place_q, weights)
@@ -125,31 +124,27 @@ def run_scene(name: str, place: Path, key: str, weights) -> tuple[list[list[str]
     flags, heavy_rows = {}, []
     for label, top in top1.items():
         t = time.perf_counter()
-        fine, coarse, localized = (np.zeros(len(names), bool) for _ in range(3))
-        for i, n in enumerate(names):
-            r = localizer.localize_features(qlocal[n], book.db_global[top[i]], queries[n].camera, n)
-            if r.cam_from_world is not None:
-                dt, dr = pose_error(r.cam_from_world, gt[n])
-                localized[i] = True
-                fine[i], coarse[i] = dt <= FINE[0] and dr <= FINE[1], dt <= COARSE[0] and dr <= COARSE[1]
-        flags[label] = (fine, coarse, localized)
-        precision = 100 * coarse[localized].mean() if localized.any() else float("nan")
+        results = [localizer.localize_features(qlocal[n], book.db_global[top[i]], queries[n].camera, n)
+                   for i, n in enumerate(names)]
+        _, within, right, localized = query_flags(evaluate(estimates_from_records(results), gt), names)
+        fine = flags[label] = within[:, 0]
+        precision = 100 * right[localized].mean() if localized.any() else float("nan")
         heavy_rows.append([name, label, f"{100 * fine.mean():.1f}", f"{precision:.1f}",
                            *[f"{100 * fine[cond == c].mean():.1f}" for c in conditions]])
         print(f"{name} heavy, {label} retrieval: {heavy_rows[-1][2]} % ({time.perf_counter() - t:.0f} s, "
               f"{load_average()})", flush=True)
-    flags["_poses"] = np.array([f"{name}/{pose_of(n)}" for n in names])
+    poses = np.array([f"{name}/{pose_of(n)}" for n in names])
     return [["scene", "descriptor", *conditions, "all"]] + recall_rows, \
-        [["scene", "retrieval", "(0.25 m, 2°)", "precision (5 m, 10°)", *conditions]] + heavy_rows, flags
+        [["scene", "retrieval", "(0.25 m, 2°)", "precision (5 m, 10°)", *conditions]] + heavy_rows, flags, poses
 
 
-def pooled_differences(per_scene: list[dict]) -> list[list[str]]:
-    """Each retrieval's heavy recall and its paired difference to VLAD's, pooled over the scenes."""
-    poses = np.concatenate([f["_poses"] for f in per_scene])
+def pooled_differences(per_scene: list[dict], poses: np.ndarray) -> list[list[str]]:
+    """Each retrieval's heavy recall and its paired difference to VLAD's, pooled over the scenes
+    (`poses`: the bootstrap cluster of every pooled query)."""
     rows = []
-    for label in [k for k in per_scene[0] if k != "_poses"]:
-        fine = np.concatenate([f[label][0] for f in per_scene]).astype(float)
-        base = np.concatenate([f["vlad"][0] for f in per_scene]).astype(float)
+    for label in per_scene[0]:
+        fine = np.concatenate([f[label] for f in per_scene]).astype(float)
+        base = np.concatenate([f["vlad"] for f in per_scene]).astype(float)
         lo, hi = bootstrap_interval(fine, clusters=poses)
         dlo, dhi = bootstrap_interval(fine - base, clusters=poses)
         rows.append([label, f"{100 * fine.mean():.1f} [{100 * lo:.1f}, {100 * hi:.1f}]",
@@ -174,15 +169,16 @@ def main(argv=None) -> int:
         ap.error("--weights must be in (0, 1)")
     set_threads(args.threads)
     print(f"{args.threads} thread(s); before: {load_average()}", flush=True)
-    recall, heavy, flags = [], [], []
+    recall, heavy, flags, poses = [], [], [], []
     for dataset, place in zip(args.datasets, places):
-        r, h, f = run_scene(dataset, place, args.place_key, args.weights)
+        r, h, f, c = run_scene(dataset, place, args.place_key, args.weights)
         recall += r if not recall else r[1:]
         heavy += h if not heavy else h[1:]
         flags.append(f)
+        poses.append(c)
     print(f"after: {load_average()}\n\nrecall@1 by pose:\n\n" + markdown_table(recall[0], recall[1:]))
     print("\nheavy with each retrieval's top-1:\n\n" + markdown_table(heavy[0], heavy[1:]))
-    pooled = pooled_differences(flags)
+    pooled = pooled_differences(flags, np.concatenate(poses))
     print(f"\npooled over {', '.join(args.datasets)}:\n\n" + markdown_table(pooled[0], pooled[1:]))
     return 0
 

@@ -12,6 +12,7 @@ service on 127.0.0.1."""
 from __future__ import annotations
 
 import json
+import logging
 import re
 import socket
 import struct
@@ -461,6 +462,15 @@ def _slow_client(port: int, declared: int = 1_000_000) -> socket.socket:
     return s
 
 
+def _slow_clients(port: int, count: int = 20) -> list[socket.socket]:
+    """`count` slow clients, 50 ms apart."""
+    clients = []
+    for _ in range(count):
+        clients.append(_slow_client(port))
+        time.sleep(0.05)
+    return clients
+
+
 def _answer(s: socket.socket, t0: float) -> tuple[float, bytes]:
     """(seconds until the response head arrived, the head)."""
     data = b""
@@ -482,10 +492,7 @@ def test_slow_bodies_are_cut_off_and_a_full_queue_answers_503(service):
     config = service["config"]
     port = config.port
     t0 = time.perf_counter()
-    clients = []
-    for _ in range(20):
-        clients.append(_slow_client(port))
-        time.sleep(0.05)
+    clients = _slow_clients(port)
     with ThreadPoolExecutor(len(clients)) as pool:
         answers = list(pool.map(lambda s: _answer(s, t0), clients))
     for s in clients:
@@ -509,18 +516,13 @@ def test_the_client_waits_out_a_full_queue_after_retry_after(fountain, service, 
     proxy's 503 as a ServiceError at once; the default-minded client waits Retry-After between
     tries and is answered, with the same pose, once the slow bodies are cut off. The slow clients
     then hang up mid-body, which is not the service's error."""
-    import logging
-
     from fuseloc.serving.client import LocalizationClient, ServiceError
 
     q = fountain["queries"][0]
     local, g = fountain["local"][q.name], fountain["global"][q.name]
     errors_before = service["http"].get("/healthz").json()["internal_errors"]
-    clients = []
+    clients = _slow_clients(service["config"].port)
     try:
-        for _ in range(20):
-            clients.append(_slow_client(service["config"].port))
-            time.sleep(0.05)
         with LocalizationClient(service["url"], retries=0) as impatient, pytest.raises(ServiceError) as refused:
             impatient.localize_features(local, g, q.camera, q.name)
         assert refused.value.status == 503 and "backpressure" in refused.value.detail
