@@ -115,7 +115,7 @@ def run_scene(name: str, place: Path, key: str, weights):
     for label, (x, q) in compared.items():
         ok = scene.top1_correct(x, q)
         recall_rows.append([name, label, *[f"{ok[cond == c].mean():.3f}" for c in conditions], f"{ok.mean():.3f}"])
-    top1 = {label: nearest_database_images(q, x)[0][:, 0] for label, (x, q) in compared.items() if label != "place"}
+    top1 = {label: nearest_database_images(q, x)[0][:, 0] for label, (x, q) in compared.items()}
     qc, qa = (np.array(v) for v in zip(*(centre_and_axis(gt[n]) for n in names)))
     top1["oracle"] = oracle_images(qc, qa, scene.db_centres, scene.db_axes)[0]
 

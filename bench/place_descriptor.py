@@ -29,13 +29,17 @@ from bench.oracle_retrieval import pose_close
 from bench.retrieval import dataset_set
 
 
-def cache(dataset: Path, out: Path, preset: str, seed: int) -> None:
+def cache(dataset: Path, out: Path, preset: str, seed: int, trunk_pool: int | None = None,
+          views: int | None = None) -> None:
     from fuseloc.pipeline.global_features.place import PlaceExtractor
+    from fuseloc.pipeline.global_features.place_training import PlaceTrainingConfig
     from fuseloc.pipeline.global_features.registry import global_config
 
     images, names, _, centres, axes, query, conds = dataset_set(dataset, 640)
     db, qi = np.flatnonzero(~query), np.flatnonzero(query)
-    ex = PlaceExtractor(global_config(preset, seed=seed))
+    config = global_config(preset, seed=seed)
+    config = config if trunk_pool is None else config.replace(trunk_pool=trunk_pool)
+    ex = PlaceExtractor(config, PlaceTrainingConfig() if views is None else PlaceTrainingConfig(views=views))
     t = time.perf_counter()
     q = torch.cat([ex.trunk(images[i]).half() for i in qi])
     print(f"queries: {time.perf_counter() - t:.0f} s ({load_average()})", flush=True)
@@ -44,7 +48,7 @@ def cache(dataset: Path, out: Path, preset: str, seed: int) -> None:
     print(f"trunk views {len(db)} x {ex.training.views}: {time.perf_counter() - t:.0f} s ({load_average()})", flush=True)
     torch.save({"q": q, "v": v, "centres": centres, "axes": axes, "query": query,
                 "conds": [c or "db" for c in conds], "db": db, "qi": qi, "preset": preset, "seed": seed,
-                "names": names}, out)
+                "trunk_pool": config.trunk_pool, "names": names}, out)
 
 
 def head(path: Path, training: dict, pca: int | None, pool: int = 1, save: Path | None = None) -> None:
@@ -57,11 +61,13 @@ def head(path: Path, training: dict, pca: int | None, pool: int = 1, save: Path 
         place_pairs,
         train_head,
     )
+    from fuseloc.pipeline.global_features.registry import global_config
 
     c = torch.load(path, weights_only=False)
     db, qi, v, q = c["db"], c["qi"], c["v"], c["q"]
     centres, axes, conds = c["centres"], c["axes"], np.array(c["conds"])
-    k = int(training.pop("num_clusters", 32))
+    k = int(training.pop("num_clusters", global_config(c["preset"]).num_clusters))
+    training.setdefault("views", v.shape[1])
     config = PlaceTrainingConfig(**training)
     if pool > 1:  # a cache of unpooled trunk maps
         v = torch.nn.functional.avg_pool2d(v.flatten(0, 1).float(), pool).half().unflatten(0, v.shape[:2])
@@ -75,7 +81,8 @@ def head(path: Path, training: dict, pca: int | None, pool: int = 1, save: Path 
         print(f"| {label} | " + " | ".join(f"{ok[conds[qi] == g].mean():.2f}" for g in groups) + f" | {ok.mean():.2f} |",
               flush=True)
 
-    print(f"{path}: {len(db)} database images x {v.shape[1]} views, trunk maps {list(v.shape[2:])}; {config.to_json()}")
+    print(f"{path}: {len(db)} database images x {v.shape[1]} views, trunk maps {list(v.shape[2:])} "
+          f"(pooled {c.get('trunk_pool', 2)} x {c.get('trunk_pool', 2)}), {k} clusters; {config.to_json()}")
     print("| descriptor | " + " | ".join(groups) + " | all |\n" + "|---" * (len(groups) + 2) + "|")
     ok = close.any(1)
     print("| oracle | " + " | ".join(f"{ok[conds[qi] == g].mean():.2f}" for g in groups) + f" | {ok.mean():.2f} |")
@@ -112,11 +119,13 @@ def main(argv=None) -> int:
     a.add_argument("--out", type=Path, required=True)
     a.add_argument("--preset", default="place-xfeat")
     a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--trunk-pool", type=int, default=None, help="pool the trunk maps over N x N cells (default: the preset's)")
+    a.add_argument("--views", type=int, default=None, help="views per database image (default: PlaceTrainingConfig's)")
     b = sub.add_parser("head", help="train the head on a cache and score it")
     b.add_argument("--cache", type=Path, required=True)
     b.add_argument("--training", default="{}", help="PlaceTrainingConfig overrides as JSON")
     b.add_argument("--pca", type=int, default=256)
-    b.add_argument("--pool", type=int, default=1, help="average-pool the cached maps (a cache taken before TRUNK_POOL)")
+    b.add_argument("--pool", type=int, default=1, help="average-pool the cached maps further (a cache of unpooled maps)")
     b.add_argument("--save", type=Path, default=None, help="npz of the final descriptors by image name")
     for p in (a, b):
         p.add_argument("--threads", type=int, default=1)
@@ -124,7 +133,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
     if args.step == "cache":
-        cache(args.dataset, args.out, args.preset, args.seed)
+        cache(args.dataset, args.out, args.preset, args.seed, args.trunk_pool, args.views)
     else:
         head(args.cache, {"threads": args.threads, **json.loads(args.training)}, args.pca, args.pool, args.save)
     return 0

@@ -159,7 +159,8 @@ def global_tag(config: GlobalConfig) -> str:
     if c.name == "hub":
         return f"hub-{Path(str(c.hub_repo)).name}-{c.hub_entry}" + size
     if c.name == "place":  # trained on the database poses with `seed`
-        return f"place{c.num_clusters}-{c.backbone}-{c.layer}" + (f"-pca{c.pca_dim}" if c.pca_dim else "") + f"-s{c.seed}" + size
+        return (f"place{c.num_clusters}-{c.backbone}-{c.layer}-pool{c.trunk_pool}" + (f"-pca{c.pca_dim}" if c.pca_dim else "")
+                + f"-s{c.seed}" + size)
     return f"{c.name}-{c.backbone}-{c.num_clusters}-{Path(str(c.weights)).stem}" + size
 
 

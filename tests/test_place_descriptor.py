@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from fuseloc.core.errors import ShapeError
+from fuseloc.core.errors import ConfigError, ShapeError
 from fuseloc.core.features import FeatureConfig
 from fuseloc.pipeline.global_features.base import NotFittedError
 from fuseloc.pipeline.global_features.place import PlaceExtractor
@@ -115,6 +115,9 @@ def test_bad_input_is_refused_clearly(strecha_views, trained):
         PlaceExtractor(CONFIG, TINY).fit([images[j] for j in db])
     with pytest.raises(NotFittedError):
         PlaceExtractor(CONFIG, TINY).extract(images[0])
+    for pool in (0, 1.5):
+        with pytest.raises(ConfigError, match="trunk_pool"):
+            PlaceExtractor(CONFIG.replace(trunk_pool=pool), TINY)
     state = trained.state()
     with pytest.raises(ShapeError, match="place/assign.weight: expected"):  # a state of another trunk or cluster count
         get_global_extractor(CONFIG.replace(num_clusters=16), state=state)

@@ -40,6 +40,9 @@ class GlobalConfig:
         config), `hub_source` must stay "github" (a local copy is the operator's to give:
         `FUSELOC_HUB_DIRS`), `hub_kwargs` as (key, value) pairs among those the entry point
         documents, `mean`/`std` input normalisation.
+    place (trained on the map): a NetVLAD head of `num_clusters` centres over `backbone`'s
+        `layer`, average-pooled over `trunk_pool` x `trunk_pool` cells first (1: the map as the
+        trunk gives it), then `pca_dim` PCA-whitening fitted on the database.
     netvlad (checkpoint): `weights` is a state-dict file of the model in `checkpoint.py`;
         for gem it replaces the backbone's shipped weights file.
     Input size: `resize` as a fixed (height, width), else `resize_max` as the longest side,
@@ -60,6 +63,7 @@ class GlobalConfig:
     gem_p: float = 3.0
     pyramid: int = 0
     pca_dim: int | None = None
+    trunk_pool: int = 2
     # published models
     weights: str | None = None
     hub_repo: str | None = None

@@ -19,7 +19,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ...core.errors import ShapeError
+from ...core.errors import ConfigError, ShapeError
 from ...core.features import LocalFeatures
 from ...core.shapes import check_shape
 from .backbones import DenseBackbone, image_to_tensor
@@ -39,10 +39,6 @@ logger = logging.getLogger(__name__)
 
 #: state keys of the head (torch parameter names under "place/") and the whitening
 HEAD_KEYS = ("place/assign.weight", "place/assign.bias", "place/centroids")
-#: the trunk's feature map is average-pooled over cells of this many pixels a side
-TRUNK_POOL = 2
-
-
 def _head_class():
     """The torch module, defined lazily: `pipeline.global_features` imports without torch."""
     import torch
@@ -108,6 +104,8 @@ class PlaceExtractor(GlobalExtractor):
 
     def __init__(self, config: GlobalConfig, training: PlaceTrainingConfig | None = None):
         super().__init__(config)
+        if not isinstance(config.trunk_pool, int) or config.trunk_pool < 1:
+            raise ConfigError(f"place descriptor: trunk_pool must be a whole number of cells >= 1, got {config.trunk_pool!r}")
         self.training = training or PlaceTrainingConfig()
         self.backbone = DenseBackbone(config.backbone, config.device, config.weights)
         self.channels = self.backbone.channels(config.layer)
@@ -121,13 +119,14 @@ class PlaceExtractor(GlobalExtractor):
 
     def trunk(self, image: np.ndarray):
         """`[H x W x 3]` uint8 -> `[1 x C x h x w]` trunk features (torch, float32), averaged over
-        TRUNK_POOL x TRUNK_POOL cells (XFeat's fusion map is 1/8 of the image: 1/16 keeps the
-        training on cached views within minutes on 2 cores)."""
+        `config.trunk_pool` x `trunk_pool` cells (XFeat's fusion map is 1/8 of the image; pooling
+        it to 1/16 trains 4-6x faster on cached views and retrieves worse, docs/place-descriptor.md)."""
         import torch.nn.functional as F
 
         c = self.config
         fmap = self.backbone.forward(image_to_tensor(check_image(image), c, c.device), c.layer)
-        return F.avg_pool2d(fmap, TRUNK_POOL) if TRUNK_POOL > 1 and min(fmap.shape[-2:]) >= TRUNK_POOL else fmap
+        pool = c.trunk_pool
+        return F.avg_pool2d(fmap, pool) if pool > 1 and min(fmap.shape[-2:]) >= pool else fmap
 
     def _head(self, fmaps) -> np.ndarray:
         import torch

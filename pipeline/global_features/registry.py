@@ -54,8 +54,14 @@ GLOBAL_PRESETS: dict[str, GlobalConfig] = {
     "salad": GlobalConfig(name="hub", hub_repo="serizba/salad", hub_entry="dinov2_salad", resize=(322, 322)),
     # NetVLAD head on the ALIKED trunk, from a user's state-dict file (set `weights`)
     "netvlad-aliked": GlobalConfig(name="netvlad", backbone="aliked-n16", layer="block4", num_clusters=64),
-    # trained on the map's database images with their poses (place.py, docs/place-descriptor.md)
-    "place-xfeat": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=32, pca_dim=256),
+    # trained on the map's database images with their poses (place.py, docs/place-descriptor.md);
+    # 128 clusters over the 2 x 2-pooled fusion map: the best recall@1 on city-small's queries of
+    # the 32 / 64 / 128 clusters and pooling 1 / 2 measured (the benchmark scenes agree)
+    "place-xfeat": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=128, trunk_pool=2,
+                                pca_dim=256),
+    # the first measured configuration (32 clusters)
+    "place-xfeat-k32": GlobalConfig(name="place", backbone="xfeat", layer="fusion", num_clusters=32, trunk_pool=2,
+                                    pca_dim=256),
 }
 
 #: the offline default: VLAD-64 over the default local features, which it reuses (database and
