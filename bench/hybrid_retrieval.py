@@ -34,6 +34,10 @@ tables). Benchmark scenes, pooled (880 queries), heavy at (0.25 m, 2 deg): VLAD 
 W 0.2 / 0.3 / 0.4 / 0.5: +1.8 / +1.9 / +2.8 / +2.4 points (W 0.3 +1.9 [+0.5, +3.6]), oracle
 +6.0. City-small, pooled (192 queries): VLAD 37.0, W 0.2-0.6: -0.5 to -2.1 (intervals include
 0), oracle +4.7. W 0.3, the best recall@1 of city-small's best two, is the held-out choice.
+Those were the 32-cluster head's (`place-xfeat-k32`). With the 128-cluster preset (`--place
+outputs/place/<scene>-k128.npz`, saved by `head --save`), benchmark scenes pooled: the head
+alone +1.7 [-0.9, +4.2], W 0.3 / 0.5 / 0.7 +1.6 / +1.7 / +1.9; with 64 clusters +2.3 alone,
++2.3 / +3.1 / +3.4 concatenated. City-small: within -1.0 and 0.0 of VLAD for every W.
 """
 from __future__ import annotations
 
@@ -49,6 +53,7 @@ from bench.fuseloc_benchmark import (
     BENCH_SCENES,
     CITY_SEEDS,
     bench_config,
+    bench_feature,
     condition_of,
     pose_of,
     prepare_bench_scene,
@@ -56,6 +61,7 @@ from bench.fuseloc_benchmark import (
     query_flags,
 )
 from bench.truncation_retrieval import load_scene_retrieval
+from fuseloc.pipeline.features import FEATURES
 
 
 def place_descriptors(path: Path, key: str, db_names: list[str], query_names: list[str]):
@@ -84,7 +90,7 @@ def retrievals(vlad_db, vlad_q, place_db, place_q, weights) -> dict[str, tuple[n
     return out
 
 
-def run_scene(name: str, place: Path, key: str, weights):
+def run_scene(name: str, place: Path, key: str, weights, feature: dict | None = None):
     """(recall@1 rows, heavy rows, {label: heavy within (0.25 m, 2 deg) `[Q]`}, the queries'
     bootstrap clusters `[Q]`) of one scene."""
     from bench.oracle_retrieval import centre_and_axis, oracle_images
@@ -97,10 +103,12 @@ def run_scene(name: str, place: Path, key: str, weights):
     from fuseloc.storage.queries import read_query_list
 
     out_root = ROOT / "outputs" / "bench"
-    ds = prepare_bench_scene(name, out_root) if name in BENCH_SCENES else prepare_dataset(name, out_root)
-    config = bench_config("fuseloc-heavy", None)
+    if feature is not None and name not in BENCH_SCENES:
+        raise SystemExit(f"{name}: --bench-feature needs a benchmark scene ({', '.join(BENCH_SCENES)})")
+    ds = prepare_bench_scene(name, out_root, feature) if name in BENCH_SCENES else prepare_dataset(name, out_root)
+    config = bench_config("fuseloc-heavy", feature)
     book = load_codebook(codebook_path(ds.out, config.feature, global_tag(config.global_descriptor), config.fusion))
-    scene = load_scene_retrieval(name, out_root)  # checks that its globals list the codebook's images
+    scene = load_scene_retrieval(name, out_root, feature)  # checks that its globals list the codebook's images
     m = load_manifest(ds.manifest).resolve()
     queries = {q.name: q for q in read_query_list(m.queries)}
     names = scene.names
@@ -129,13 +137,15 @@ def run_scene(name: str, place: Path, key: str, weights):
         _, within, right, localized = query_flags(evaluate(estimates_from_records(results), gt), names)
         fine = flags[label] = within[:, 0]
         precision = 100 * right[localized].mean() if localized.any() else float("nan")
+        coarse = [f"{100 * (right & localized)[cond == 'night'].mean():.1f}"] if "night" in conditions else []
         heavy_rows.append([name, label, f"{100 * fine.mean():.1f}", f"{precision:.1f}",
-                           *[f"{100 * fine[cond == c].mean():.1f}" for c in conditions]])
+                           *[f"{100 * fine[cond == c].mean():.1f}" for c in conditions], *coarse])
         print(f"{name} heavy, {label} retrieval: {heavy_rows[-1][2]} % ({time.perf_counter() - t:.0f} s, "
               f"{load_average()})", flush=True)
     poses = np.array([f"{name}/{pose_of(n)}" for n in names])
     return [["scene", "descriptor", *conditions, "all"]] + recall_rows, \
-        [["scene", "retrieval", "(0.25 m, 2°)", "precision (5 m, 10°)", *conditions]] + heavy_rows, flags, poses
+        [["scene", "retrieval", "(0.25 m, 2°)", "precision (5 m, 10°)", *conditions,
+          *(["night (5 m, 10°)"] if "night" in conditions else [])]] + heavy_rows, flags, poses
 
 
 def pooled_differences(per_scene: list[dict], poses: np.ndarray) -> list[list[str]]:
@@ -160,6 +170,9 @@ def main(argv=None) -> int:
     ap.add_argument("--place-key", default="descriptors", choices=["descriptors", "trained"],
                     help="descriptors: PCA-whitened (the place-xfeat default); trained: before whitening")
     ap.add_argument("--weights", type=float, nargs="+", default=[0.4, 0.5], help="the place part's share W")
+    ap.add_argument("--bench-feature", choices=("default", *FEATURES), default="default",
+                    help="the benchmark scenes' local feature (its map, codebook and VLAD; bench.fuseloc_benchmark "
+                         "--bench-feature F must have run)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     places = args.place or [ROOT / "outputs" / "place" / f"{d}.npz" for d in args.datasets]
@@ -171,7 +184,7 @@ def main(argv=None) -> int:
     print(f"{args.threads} thread(s); before: {load_average()}", flush=True)
     recall, heavy, flags, poses = [], [], [], []
     for dataset, place in zip(args.datasets, places):
-        r, h, f, c = run_scene(dataset, place, args.place_key, args.weights)
+        r, h, f, c = run_scene(dataset, place, args.place_key, args.weights, bench_feature(args.bench_feature))
         recall += r if not recall else r[1:]
         heavy += h if not heavy else h[1:]
         flags.append(f)

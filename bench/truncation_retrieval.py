@@ -75,15 +75,17 @@ class SceneRetrieval:
                          for n, j in zip(self.names, top[:, 0])])
 
 
-def load_scene_retrieval(name: str, out_root: Path) -> SceneRetrieval:
+def load_scene_retrieval(name: str, out_root: Path, feature: dict | None = None) -> SceneRetrieval:
+    """A scene's cached retrieval inputs with local features `feature` (bench_feature; None: the
+    default), whose VLAD they are."""
     from bench.oracle_retrieval import database_poses
     from fuseloc.jobs.localize_set import codebook_path, global_path, global_tag
     from fuseloc.storage.codebook_file import load_codebook, read_global_descriptors
     from fuseloc.storage.manifest import load_manifest
     from fuseloc.storage.poses import read_poses
 
-    out = bench_out(name, out_root, None) if name in BENCH_SCENES else out_root / name  # city-small: no feature folder
-    base = bench_config("vanilla", None)  # the benchmark's own stages: its global and local-only codebook
+    out = bench_out(name, out_root, feature) if name in BENCH_SCENES else out_root / name  # city-small: no feature folder
+    base = bench_config("vanilla", feature)  # the benchmark's own stages: its global and local-only codebook
     db_file = global_path(out, base.global_descriptor, "db")
     db = read_global_descriptors(db_file)
     qs = read_global_descriptors(global_path(out, base.global_descriptor, "queries"))
