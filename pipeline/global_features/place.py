@@ -39,6 +39,8 @@ logger = logging.getLogger(__name__)
 
 #: state keys of the head (torch parameter names under "place/") and the whitening
 HEAD_KEYS = ("place/assign.weight", "place/assign.bias", "place/centroids")
+
+
 def _head_class():
     """The torch module, defined lazily: `pipeline.global_features` imports without torch."""
     import torch
