@@ -81,8 +81,9 @@ def head(path: Path, training: dict, pca: int | None, pool: int = 1, save: Path 
         print(f"| {label} | " + " | ".join(f"{ok[conds[qi] == g].mean():.2f}" for g in groups) + f" | {ok.mean():.2f} |",
               flush=True)
 
+    trunk_pool = c.get("trunk_pool", 2)  # caches taken before it was recorded: the old constant
     print(f"{path}: {len(db)} database images x {v.shape[1]} views, trunk maps {list(v.shape[2:])} "
-          f"(pooled {c.get('trunk_pool', 2)} x {c.get('trunk_pool', 2)}), {k} clusters; {config.to_json()}")
+          f"(pooled {trunk_pool} x {trunk_pool}), {k} clusters; {config.to_json()}")
     print("| descriptor | " + " | ".join(groups) + " | all |\n" + "|---" * (len(groups) + 2) + "|")
     ok = close.any(1)
     print("| oracle | " + " | ".join(f"{ok[conds[qi] == g].mean():.2f}" for g in groups) + f" | {ok.mean():.2f} |")

@@ -463,11 +463,16 @@ def _slow_client(port: int, declared: int = 1_000_000) -> socket.socket:
 
 
 def _slow_clients(port: int, count: int = 20) -> list[socket.socket]:
-    """`count` slow clients, 50 ms apart."""
+    """`count` slow clients, 50 ms apart (those already open are closed if one fails)."""
     clients = []
-    for _ in range(count):
-        clients.append(_slow_client(port))
-        time.sleep(0.05)
+    try:
+        for _ in range(count):
+            clients.append(_slow_client(port))
+            time.sleep(0.05)
+    except BaseException:
+        for s in clients:
+            s.close()
+        raise
     return clients
 
 
